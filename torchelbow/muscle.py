@@ -1,0 +1,97 @@
+"""MuJoCo's ``muscle`` model: force–length–velocity, passive force (E2) and activation (E3).
+
+Elementwise functions of tensors shaped ``(batch, n_muscles)`` with per-muscle parameters
+shaped ``(n_muscles,)``; they follow ``mju_muscleGain``, ``mju_muscleBias`` and
+``mju_muscleDynamics`` (engine_util_misc.c), branch for branch.
+"""
+
+from __future__ import annotations
+
+import torch
+
+MJ_MINVAL = 1e-15
+
+__all__ = [
+    "normalized_length",
+    "normalized_velocity",
+    "active_force_length",
+    "force_velocity",
+    "passive_force_length",
+    "muscle_force",
+    "activation_rate",
+]
+
+
+def normalized_length(length: torch.Tensor, lengthrange: torch.Tensor, range_: torch.Tensor,
+                      optimal_length: torch.Tensor) -> torch.Tensor:
+    """E2: ``L = range0 + (L_mt - LR0) / L0`` (dimensionless)."""
+    return range_[..., 0] + (length - lengthrange[..., 0]) / optimal_length
+
+
+def normalized_velocity(velocity: torch.Tensor, optimal_length: torch.Tensor, vmax: torch.Tensor) -> torch.Tensor:
+    """E2: ``V = v_mt / (L0 * vmax)`` (dimensionless)."""
+    return velocity / torch.clamp(optimal_length * vmax, min=MJ_MINVAL)
+
+
+def active_force_length(L: torch.Tensor, lmin: torch.Tensor, lmax: torch.Tensor) -> torch.Tensor:
+    """E2 FL: four quadratic pieces on [lmin, lmax], peak 1 at L = 1, zero outside."""
+    a = 0.5 * (lmin + 1)
+    b = 0.5 * (1 + lmax)
+    x1 = (L - lmin) / torch.clamp(a - lmin, min=MJ_MINVAL)
+    x2 = (1 - L) / torch.clamp(1 - a, min=MJ_MINVAL)
+    x3 = (L - 1) / torch.clamp(b - 1, min=MJ_MINVAL)
+    x4 = (lmax - L) / torch.clamp(lmax - b, min=MJ_MINVAL)
+    fl = torch.where(L <= a, 0.5 * x1 * x1,
+         torch.where(L <= 1, 1 - 0.5 * x2 * x2,
+         torch.where(L <= b, 1 - 0.5 * x3 * x3, 0.5 * x4 * x4)))
+    return torch.where((L >= lmin) & (L <= lmax), fl, torch.zeros_like(fl))
+
+
+def force_velocity(V: torch.Tensor, fvmax: torch.Tensor) -> torch.Tensor:
+    """E2 FV: 0 below -1, ``(V+1)^2`` on (-1, 0], ``fvmax - (y-V)^2/y`` on (0, y], ``fvmax`` above."""
+    y = fvmax - 1
+    fv = torch.where(V <= 0, (V + 1) ** 2, fvmax - (y - V) ** 2 / torch.clamp(y, min=MJ_MINVAL))
+    fv = torch.where(V <= -1, torch.zeros_like(fv), fv)
+    return torch.where(V > y, fvmax.expand_as(fv), fv)
+
+
+def passive_force_length(L: torch.Tensor, lmax: torch.Tensor) -> torch.Tensor:
+    """E2 FP (per unit ``fpmax``): 0 for L ≤ 1, half-quadratic up to b = (1+lmax)/2, linear beyond."""
+    b = 0.5 * (1 + lmax)
+    width = torch.clamp(b - 1, min=MJ_MINVAL)
+    x_quad = (L - 1) / width
+    x_lin = (L - b) / width
+    fp = torch.where(L <= b, 0.5 * x_quad * x_quad, 0.5 + x_lin)
+    return torch.where(L <= 1, torch.zeros_like(fp), fp)
+
+
+def muscle_force(length: torch.Tensor, velocity: torch.Tensor, act: torch.Tensor, *, lengthrange: torch.Tensor,
+                 range_: torch.Tensor, optimal_length: torch.Tensor, force: torch.Tensor, lmin: torch.Tensor,
+                 lmax: torch.Tensor, vmax: torch.Tensor, fpmax: torch.Tensor, fvmax: torch.Tensor) -> torch.Tensor:
+    """E2: ``actuator_force = -F0*FL*FV*act - F0*fpmax*FP`` in N (negative = pulling)."""
+    L = normalized_length(length, lengthrange, range_, optimal_length)
+    V = normalized_velocity(velocity, optimal_length, vmax)
+    gain = -force * active_force_length(L, lmin, lmax) * force_velocity(V, fvmax)
+    bias = -force * fpmax * passive_force_length(L, lmax)
+    return gain * act + bias
+
+
+def _smoothstep(x: torch.Tensor) -> torch.Tensor:
+    """MuJoCo's ``mju_sigmoid``: quintic smoothstep on [0, 1]."""
+    xc = x.clamp(0.0, 1.0)
+    return xc ** 3 * (3 * xc * (2 * xc - 5) + 10)
+
+
+def activation_rate(ctrl: torch.Tensor, act: torch.Tensor, tau_act: torch.Tensor, tau_deact: torch.Tensor,
+                    tau_smooth: torch.Tensor) -> torch.Tensor:
+    """E3: ``act_dot = (clip(u,0,1) - act) / tau``, ``tau = t_act(0.5+1.5a)`` rising,
+    ``t_deact/(0.5+1.5a)`` falling, ``a = clip(act,0,1)``; optional smooth switch (dynprm[2])."""
+    u = ctrl.clamp(0.0, 1.0)
+    a = act.clamp(0.0, 1.0)
+    t_act = tau_act * (0.5 + 1.5 * a)
+    t_deact = tau_deact / (0.5 + 1.5 * a)
+    dctrl = u - act
+    hard = torch.where(dctrl > 0, t_act, t_deact)
+    smooth = t_deact + (t_act - t_deact) * _smoothstep(dctrl / torch.clamp(tau_smooth, min=MJ_MINVAL) + 0.5)
+    tau = torch.where(tau_smooth < MJ_MINVAL, hard, smooth)
+    return dctrl / torch.clamp(tau, min=MJ_MINVAL)

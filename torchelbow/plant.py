@@ -1,0 +1,233 @@
+"""The differentiable elbow plant: MuJoCo's forward dynamics and Euler step, batched in torch.
+
+One step (E1–E4), in MuJoCo's order: path geometry at ``q`` → muscle force from the current
+activation → control clamped to ``ctrlrange`` → activation rate → joint torque → implicit-damping
+Euler update of ``qdot``, then ``q`` with the new ``qdot``, then ``act``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from torchelbow.model import ElbowModel, load_model
+from torchelbow.muscle import activation_rate, muscle_force
+from torchelbow.paths import MusclePaths
+from torchelbow.state import Observation, PlantState
+
+__all__ = ["ElbowPlant", "StepResult"]
+
+
+class StepResult(NamedTuple):
+    """What one step produced: the next state and the quantities at the step's start.
+
+    ctrl: (B, U) control after MuJoCo's ``ctrlrange`` clamp. actuator_force: (B, U) MuJoCo's
+    ``actuator_force`` (muscles negative when pulling; motors ``gain × ctrl``).
+    motor_torque: (B,) joint torque of the motors (the robot), N·m. joint_torque: (B,) all joint
+    torques except damping (E4's ``tau_other``). qacc: (B,) the acceleration the Euler step used.
+    """
+
+    next_state: PlantState
+    observation: Observation
+    ctrl: torch.Tensor
+    actuator_force: torch.Tensor
+    motor_torque: torch.Tensor
+    joint_torque: torch.Tensor
+    qacc: torch.Tensor
+
+
+def _t(x, dtype, device) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+class ElbowPlant(torch.nn.Module):
+    """Batched MuJoCo-equivalent elbow (DESIGN.md §2), a ``torch.nn.Module`` of buffers.
+
+    Args:
+        model: a parsed model, an MJCF path, or ``None`` for the project's model.
+        gravity: ``True``/``False`` to switch gravity on/off (the stretch experiments use off);
+            ``None`` keeps the file's setting.
+        dtype, device: of every buffer; ``.to()`` works as for any module.
+    """
+
+    def __init__(self, model: ElbowModel | str | None = None, *, gravity: bool | None = None,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
+        super().__init__()
+        if not isinstance(model, ElbowModel):
+            model = load_model(model)
+        self.model = model
+        self.gravity_on = model.gravity_enabled if gravity is None else bool(gravity)
+        mus, mot, jnt = model.muscles, model.motors, model.joint
+        self.timestep = model.timestep
+        self.n_muscles = len(mus.names)
+        self.n_actuators = model.n_actuators
+        self.muscle_names = mus.names
+        self.actuator_names = model.actuator_names
+        self.paths = MusclePaths(model, dtype=dtype, device=device)
+        T = lambda x: _t(x, dtype, device)  # noqa: E731
+        for name, value in dict(
+            lengthrange=mus.lengthrange, range_=mus.range, optimal_length=mus.optimal_length, force=mus.force,
+            lmin=mus.lmin, lmax=mus.lmax, vmax=mus.vmax, fpmax=mus.fpmax, fvmax=mus.fvmax, muscle_gear=mus.gear,
+            tau_act=mus.tau_act, tau_deact=mus.tau_deact, tau_smooth=mus.tau_smooth,
+            ctrl_low=model.mj_model.actuator_ctrlrange[:, 0], ctrl_high=model.mj_model.actuator_ctrlrange[:, 1],
+            act_low=mus.actrange[:, 0], act_high=mus.actrange[:, 1], motor_gear=mot.gear, motor_gain=mot.gain,
+        ).items():
+            self.register_buffer(name, T(value))
+        ctrl_limited = np.asarray(model.mj_model.actuator_ctrllimited, dtype=bool) & model.clampctrl
+        self.register_buffer("ctrl_limited", torch.as_tensor(ctrl_limited, device=device), persistent=False)
+        self.register_buffer("act_limited", torch.as_tensor(mus.actlimited, device=device), persistent=False)
+        self.register_buffer("muscle_ctrl_index", torch.as_tensor(mus.actuator_ids, device=device), persistent=False)
+        self.register_buffer("motor_ctrl_index", torch.as_tensor(mot.actuator_ids, device=device), persistent=False)
+        self.register_buffer("muscle_tendon", torch.as_tensor(mus.tendon_ids, device=device), persistent=False)
+        self.inertia = jnt.inertia
+        self.damping = jnt.damping
+        self.stiffness = jnt.stiffness
+        self.spring_ref = jnt.spring_ref_rad
+        self.eulerdamp = model.eulerdamp
+        self.q_range = jnt.range_rad
+        self.joint_limited = jnt.limited
+        # gravity: generalized force of the moving bodies' weights, sum_i m_i g·(a × (c_i - o))
+        moving = [b for b in range(len(model.body_names)) if model.moving_body[b] and model.body_mass[b] > 0]
+        self.gravity_bodies = moving
+        self.register_buffer("gravity_vec", T(model.gravity if self.gravity_on else np.zeros(3)))
+        self.register_buffer("gravity_mass", T(model.body_mass[moving]))
+        self.register_buffer("gravity_com", T(model.body_com_local[moving]))
+        if self.gravity_on and moving:
+            from torchelbow.kinematics import ElbowKinematics
+            self.gravity_kinematics = ElbowKinematics(model, moving + [jnt.body_id], dtype=dtype, device=device)
+        else:
+            self.gravity_kinematics = None
+        self.register_buffer("axis_local", T(jnt.axis_local / np.linalg.norm(jnt.axis_local)))
+        self.register_buffer("anchor_local", T(jnt.anchor_local))
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.force.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.force.device
+
+    def initial_state(self, q: torch.Tensor | float, qdot: torch.Tensor | float = 0.0,
+                      act: torch.Tensor | float = 0.0, batch_size: int | None = None) -> PlantState:
+        """Build a :class:`PlantState` on this plant's dtype/device, broadcasting scalars.
+
+        ``q``, ``qdot``: scalar or (B,); ``act``: scalar, (M,) or (B, M).
+        """
+        q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+        B = batch_size or (q.shape[0] if q.ndim else 1)
+        q = q.expand(B).clone() if q.ndim == 0 else q
+        qdot = torch.as_tensor(qdot, dtype=self.dtype, device=self.device)
+        qdot = qdot.expand(B).clone() if qdot.ndim == 0 else qdot
+        act = torch.as_tensor(act, dtype=self.dtype, device=self.device)
+        act = act.expand(B, self.n_muscles).clone() if act.ndim <= 1 else act
+        state = PlantState(q, qdot, act)
+        self.check_state(state)
+        return state
+
+    def check_state(self, state: PlantState) -> None:
+        """Raise ``ValueError``/``TypeError`` naming the field for wrong shapes, dtypes, devices,
+        non-finite values or a joint angle outside the joint range."""
+        if not isinstance(state, PlantState):
+            raise TypeError(f"state must be a PlantState, got {type(state).__name__}")
+        B = state.q.shape[0] if state.q.ndim == 1 else None
+        expected = {"q": (B,), "qdot": (B,), "act": (B, self.n_muscles)}
+        for name, shape in expected.items():
+            x = getattr(state, name)
+            if not isinstance(x, torch.Tensor):
+                raise TypeError(f"state.{name} must be a torch.Tensor, got {type(x).__name__}")
+            if B is None or tuple(x.shape) != shape:
+                raise ValueError(f"state.{name} must have shape (batch,{' n_muscles' if name == 'act' else ''})"
+                                 f" = {shape if B else '(B, ...)'}, got {tuple(x.shape)}")
+            if x.dtype != self.dtype or x.device != self.device:
+                raise TypeError(f"state.{name} is {x.dtype} on {x.device}; the plant is {self.dtype} on {self.device}")
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"state.{name} contains NaN or inf")
+        lo, hi = self.q_range
+        if self.joint_limited and bool(((state.q < lo) | (state.q > hi)).any()):
+            bad = state.q[(state.q < lo) | (state.q > hi)]
+            raise ValueError(f"state.q must lie in the joint range [{lo}, {hi}] rad; got {bad.tolist()[:5]}")
+
+    def check_ctrl(self, ctrl: torch.Tensor, batch: int, name: str = "ctrl") -> None:
+        """Raise for a control of wrong shape/dtype/device or with NaN/inf."""
+        if not isinstance(ctrl, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(ctrl).__name__}")
+        if ctrl.shape[0] != batch or ctrl.shape[-1] != self.n_actuators:
+            raise ValueError(f"{name} must have shape (batch={batch}, ..., n_actuators={self.n_actuators}) "
+                             f"in actuator order {list(self.actuator_names)}, got {tuple(ctrl.shape)}")
+        if ctrl.dtype != self.dtype or ctrl.device != self.device:
+            raise TypeError(f"{name} is {ctrl.dtype} on {ctrl.device}; the plant is {self.dtype} on {self.device}")
+        if not bool(torch.isfinite(ctrl).all()):
+            raise ValueError(f"{name} contains NaN or inf")
+
+    def make_ctrl(self, excitation: torch.Tensor | None = None, motor: torch.Tensor | None = None,
+                  batch_size: int | None = None) -> torch.Tensor:
+        """Assemble a MuJoCo ``ctrl`` vector (B, U) from muscle excitations (B, M) and motor
+        controls (B,) or (B, K); missing parts are zero."""
+        ref = excitation if excitation is not None else motor
+        B = batch_size if ref is None else ref.shape[0]
+        ctrl = torch.zeros(B, self.n_actuators, dtype=self.dtype, device=self.device)
+        if excitation is not None:
+            ctrl = ctrl.index_copy(1, self.muscle_ctrl_index, excitation.to(ctrl))
+        if motor is not None:
+            motor = motor.to(ctrl)
+            ctrl = ctrl.index_copy(1, self.motor_ctrl_index, motor.reshape(B, -1))
+        return ctrl
+
+    # ------------------------------------------------------------------ dynamics
+    def observe(self, state: PlantState, time: torch.Tensor | float = 0.0) -> Observation:
+        """Position- and velocity-stage quantities at ``state`` (no control needed)."""
+        q, qdot, act = state
+        tendon_length, tendon_moment = self.paths(q)  # E1, (B, T)
+        length = tendon_length[:, self.muscle_tendon] * self.muscle_gear
+        moment = tendon_moment[:, self.muscle_tendon] * self.muscle_gear
+        velocity = moment * qdot.unsqueeze(-1)
+        force = muscle_force(length, velocity, act, lengthrange=self.lengthrange, range_=self.range_,
+                             optimal_length=self.optimal_length, force=self.force, lmin=self.lmin, lmax=self.lmax,
+                             vmax=self.vmax, fpmax=self.fpmax, fvmax=self.fvmax)  # E2
+        passive = -self.stiffness * (q - self.spring_ref) + self._gravity_torque(q)
+        time = torch.as_tensor(time, dtype=self.dtype, device=self.device).expand(q.shape[0])
+        return Observation(time, q, qdot, act, length, velocity, moment, force, moment * force, passive)
+
+    def _gravity_torque(self, q: torch.Tensor) -> torch.Tensor:
+        if self.gravity_kinematics is None:
+            return torch.zeros_like(q)
+        rot, pos = self.gravity_kinematics(q)
+        com = torch.einsum("bnij,nj->bni", rot[:, :-1], self.gravity_com) + pos[:, :-1]
+        axis = rot[:, -1] @ self.axis_local
+        anchor = rot[:, -1] @ self.anchor_local + pos[:, -1]
+        lever = torch.linalg.cross(axis.unsqueeze(1).expand_as(com), com - anchor.unsqueeze(1))
+        return ((lever @ self.gravity_vec) * self.gravity_mass).sum(-1)
+
+    def advance(self, state: PlantState, ctrl: torch.Tensor, obs: Observation) -> StepResult:
+        """Euler step from ``state`` with control ``ctrl`` (B, U), reusing ``obs = observe(state)``."""
+        q, qdot, act = state
+        h = self.timestep
+        ctrl = torch.where(self.ctrl_limited, torch.minimum(torch.maximum(ctrl, self.ctrl_low), self.ctrl_high), ctrl)
+        excitation = ctrl[:, self.muscle_ctrl_index]
+        act_dot = activation_rate(excitation, act, self.tau_act, self.tau_deact, self.tau_smooth)  # E3
+        motor_force = self.motor_gain * ctrl[:, self.motor_ctrl_index]  # (B, K)
+        motor_torque = (self.motor_gear * motor_force).sum(-1)
+        joint_torque = obs.muscle_torque.sum(-1) + motor_torque + obs.passive_torque  # E4 tau_other
+        damping = self.damping
+        if self.eulerdamp:  # E4: damping implicit in the Euler step
+            qacc = (joint_torque - damping * qdot) / (self.inertia + h * damping)
+        else:
+            qacc = (joint_torque - damping * qdot) / self.inertia
+        qdot_next = qdot + h * qacc
+        q_next = q + h * qdot_next
+        act_next = act + h * act_dot
+        if bool(self.act_limited.any()):
+            act_next = torch.where(self.act_limited, torch.minimum(torch.maximum(act_next, self.act_low), self.act_high),
+                                   act_next)
+        actuator_force = torch.zeros_like(ctrl).index_copy(1, self.muscle_ctrl_index, obs.muscle_force)
+        actuator_force = actuator_force.index_copy(1, self.motor_ctrl_index, motor_force)
+        return StepResult(PlantState(q_next, qdot_next, act_next), obs, ctrl, actuator_force, motor_torque,
+                          joint_torque, qacc)
+
+    def step(self, state: PlantState, ctrl: torch.Tensor, time: torch.Tensor | float = 0.0) -> StepResult:
+        """One MuJoCo step (``mj_step`` with the Euler integrator) from ``state`` under ``ctrl`` (B, U)."""
+        return self.advance(state, ctrl, self.observe(state, time))
