@@ -1,0 +1,274 @@
+"""Stretch-reflex controller of the spastic flexors (DESIGN.md §3, the paper's Eq. 1–8 = E5–E9).
+
+Split in two so that a learned reflex can replace the equations:
+
+* a *reflex law* — :class:`EquationReflex` here, or a neural module (``torchelbow.neural``) —
+  maps delayed length, velocity and force of the reflex muscles, each (B, R), to excitation (B, R);
+* :class:`ReflexLoop` owns the delay line (a true delay, default 30 ms, fractional delays by
+  linear interpolation so that the delay is differentiable), the update period with zero-order
+  hold, the supraspinal drive ``C`` and the placement into the plant's muscle vector.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
+
+import torch
+
+from torchelbow.state import Observation
+
+__all__ = [
+    "DEFAULT_REFLEX_MUSCLES",
+    "ReflexNormalizers",
+    "PAPER_NORMALIZERS",
+    "derive_normalizers",
+    "ReflexParams",
+    "SPASTICITY_MODELS",
+    "spasticity_preset",
+    "EquationReflex",
+    "ReflexConfig",
+    "ReflexLoop",
+    "ReflexLoopState",
+]
+
+DEFAULT_REFLEX_MUSCLES: tuple[str, ...] = ("BIClong", "BICshort", "BRA")  # the paper's LHB, SHB, BRD
+SPASTICITY_MODELS = ("none", "length", "velocity", "force", "hybrid")
+
+
+@dataclass(frozen=True)
+class ReflexNormalizers:
+    """Per reflex muscle: ``l_0`` (m, length at the stretch's start), ``l_r`` (m, length change over
+    the stretch), ``v_max`` (m/s), ``f_max`` (N). Each a tuple of R floats (same for all trials) or a
+    tensor (B, R)."""
+
+    muscles: tuple[str, ...]
+    l_0: Sequence[float] | torch.Tensor
+    l_r: Sequence[float] | torch.Tensor
+    v_max: Sequence[float] | torch.Tensor
+    f_max: Sequence[float] | torch.Tensor
+
+    def tensors(self, dtype: torch.dtype, device) -> tuple[torch.Tensor, ...]:
+        return tuple(torch.as_tensor(getattr(self, k), dtype=dtype, device=device) for k in ("l_0", "l_r", "v_max", "f_max"))
+
+
+# The paper's table (DESIGN.md §3), for reproducing the published numbers exactly.
+PAPER_NORMALIZERS = ReflexNormalizers(
+    muscles=DEFAULT_REFLEX_MUSCLES,
+    l_0=(0.36, 0.28, 0.12),
+    l_r=(0.054, 0.054, 0.024),
+    v_max=(0.18, 0.20, 0.13),
+    f_max=(729.0, 508.0, 1171.0),
+)
+
+
+def derive_normalizers(plant, muscles: Sequence[str] = DEFAULT_REFLEX_MUSCLES,
+                       start_deg: float | torch.Tensor = 80.0, end_deg: float | torch.Tensor = 160.0) -> ReflexNormalizers:
+    """Normalisers from the model and the protocol (DESIGN.md §3): ``l_0`` = muscle length at the
+    start angle, ``l_r`` = |length change| from start to end angle, ``v_max = 1.5 L0`` per s (L0 =
+    MuJoCo's optimal length), ``f_max = 1.2 F0``. Scalar angles give (R,) values, (B,) angles (B, R)."""
+    idx = [plant.model.muscles.index(m) for m in muscles]
+    start = torch.as_tensor(start_deg, dtype=plant.dtype, device=plant.device)
+    end = torch.as_tensor(end_deg, dtype=plant.dtype, device=plant.device)
+    batched = start.ndim > 0 or end.ndim > 0
+    start, end = torch.broadcast_tensors(start.reshape(-1), end.reshape(-1))
+    with torch.no_grad():
+        q = torch.deg2rad(180.0 - torch.cat([start, end]))
+        length, _ = plant.paths(q)
+        length = length[:, plant.muscle_tendon] * plant.muscle_gear
+        l_start, l_end = length[: start.shape[0], idx], length[start.shape[0]:, idx]
+    l_0, l_r = l_start, (l_end - l_start).abs()
+    v_max = (1.5 * plant.optimal_length[idx]).expand_as(l_0)
+    f_max = (1.2 * plant.force[idx]).expand_as(l_0)
+    if not batched:
+        l_0, l_r, v_max, f_max = (tuple(float(v) for v in x[0]) for x in (l_0, l_r, v_max, f_max))
+    return ReflexNormalizers(tuple(muscles), l_0, l_r, v_max, f_max)
+
+
+@dataclass(frozen=True)
+class ReflexParams:
+    """Gains (≥ 0) and threshold factors λ (in [0, 1]) of E5–E8, per feedback type.
+
+    Each value is a float, a sequence over the reflex muscles (R,), or a tensor broadcastable to
+    (B, R) — tensors may require grad. ``model`` names the spasticity model they came from.
+    """
+
+    gain_length: float | Sequence[float] | torch.Tensor = 0.0
+    gain_velocity: float | Sequence[float] | torch.Tensor = 0.0
+    gain_force: float | Sequence[float] | torch.Tensor = 0.0
+    threshold_length: float | Sequence[float] | torch.Tensor = 0.0
+    threshold_velocity: float | Sequence[float] | torch.Tensor = 0.0
+    threshold_force: float | Sequence[float] | torch.Tensor = 0.0
+    model: str = "custom"
+
+    GAINS = ("gain_length", "gain_velocity", "gain_force")
+    THRESHOLDS = ("threshold_length", "threshold_velocity", "threshold_force")
+
+    def __post_init__(self) -> None:
+        for name in self.GAINS + self.THRESHOLDS:
+            value = torch.as_tensor(getattr(self, name)).detach()
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"ReflexParams.{name} must be finite, got {value.tolist()}")
+            if name in self.GAINS and bool((value < 0).any()):
+                raise ValueError(f"ReflexParams.{name} must be ≥ 0 (allowed range [0, inf)), got {value.tolist()}")
+            if name in self.THRESHOLDS and bool(((value < 0) | (value > 1)).any()):
+                raise ValueError(f"ReflexParams.{name} must lie in [0, 1], got {value.tolist()}")
+
+    def tensors(self, dtype: torch.dtype, device) -> dict[str, torch.Tensor]:
+        return {name: torch.as_tensor(getattr(self, name), dtype=dtype, device=device)
+                for name in self.GAINS + self.THRESHOLDS}
+
+    def as_dict(self) -> dict[str, object]:
+        def plain(v):
+            t = torch.as_tensor(v).detach().cpu()
+            return float(t) if t.ndim == 0 else t.tolist()
+        return {"model": self.model, **{n: plain(getattr(self, n)) for n in self.GAINS + self.THRESHOLDS}}
+
+
+def spasticity_preset(model: Literal["none", "length", "velocity", "force", "hybrid"], gain: float = 0.0,
+                      threshold: float | None = None) -> ReflexParams:
+    """The paper's Table I models. ``gain`` G and ``threshold`` λ (default 0.1; the hybrid model uses
+    the same G and λ for length and velocity, the paper's ranges are G 1–3, hybrid G 1–2, λ 0.1–0.4).
+    Values outside the paper's ranges are allowed within the physical ones (G ≥ 0, λ ∈ [0, 1])."""
+    lam = 0.1 if threshold is None else float(threshold)
+    if model == "none":
+        return ReflexParams(model="none")
+    if model == "length":
+        return ReflexParams(gain_length=gain, threshold_length=lam, model=model)
+    if model == "velocity":
+        return ReflexParams(gain_velocity=gain, threshold_velocity=lam, model=model)
+    if model == "force":
+        return ReflexParams(gain_force=gain, threshold_force=lam, model=model)
+    if model == "hybrid":
+        return ReflexParams(gain_length=gain, gain_velocity=gain, threshold_length=lam, threshold_velocity=lam,
+                            model=model)
+    raise ValueError(f"unknown spasticity model {model!r}; choose one of {SPASTICITY_MODELS}")
+
+
+class EquationReflex(torch.nn.Module):
+    """The equation reflex law E5–E9 (without the drive ``C``, added by :class:`ReflexLoop`).
+
+    ``forward(length, velocity, force)``, each (B, R) with force = tension ≥ 0 (N), returns the reflex
+    excitation ``G_l R_l + G_v R_v + G_f R_f`` (B, R), not yet clipped.
+    """
+
+    def __init__(self, params: ReflexParams, normalizers: ReflexNormalizers, dtype=torch.float64, device=None):
+        super().__init__()
+        self.params = params
+        self.muscles = normalizers.muscles
+        p = params.tensors(dtype, device)
+        self.gains = {k: p[k] for k in ReflexParams.GAINS}
+        self.thresholds = {k: p[k] for k in ReflexParams.THRESHOLDS}
+        self.l_0, self.l_r, self.v_max, self.f_max = normalizers.tensors(dtype, device)
+
+    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
+        l_0, l_r, v_max, f_max = self.l_0, self.l_r, self.v_max, self.f_max
+        scale = 3 * l_r / (l_0 + l_r)  # E9: A
+        l_t = l_0 + self.thresholds["threshold_length"] * l_r  # E6
+        v_t = self.thresholds["threshold_velocity"] * v_max  # E7
+        f_t = self.thresholds["threshold_force"] * f_max  # E8
+        r_l = torch.relu(length - l_t) / (l_0 + l_r)
+        r_v = scale * torch.relu(velocity - v_t) / v_max
+        r_f = scale * torch.relu(force - f_t) / f_max
+        return (self.gains["gain_length"] * r_l + self.gains["gain_velocity"] * r_v
+                + self.gains["gain_force"] * r_f)  # E5 without C
+
+
+@dataclass(frozen=True)
+class ReflexConfig:
+    """Timing and muscles of the reflex loop.
+
+    ``delay_s``: feedback delay τ_r (default 0.030 s; a float or a (B,) tensor, may require grad);
+    ``period_s``: reflex update period with zero-order hold (``None`` = every plant step; the
+    published MyoSuite code used 0.020 s and no delay); ``muscles``: the reflex muscles by name.
+    """
+
+    delay_s: float | torch.Tensor = 0.030
+    period_s: float | None = None
+    muscles: tuple[str, ...] = field(default=DEFAULT_REFLEX_MUSCLES)
+    max_delay_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        d = torch.as_tensor(self.delay_s).detach()
+        if not bool(torch.isfinite(d).all()) or bool((d < 0).any()) or bool((d > self.max_delay_s).any()):
+            raise ValueError(f"reflex delay_s must lie in [0, {self.max_delay_s}] s, got {d.tolist()}")
+        if self.period_s is not None and not (math.isfinite(self.period_s) and self.period_s > 0):
+            raise ValueError(f"reflex period_s must be > 0 s or None (every step), got {self.period_s}")
+        if not self.muscles:
+            raise ValueError("ReflexConfig.muscles must name at least one muscle")
+
+
+class ReflexLoopState(NamedTuple):
+    history: torch.Tensor  # (B, H, 3, R) last H samples of (length, velocity, tension), newest last
+    held: torch.Tensor  # (B, R) excitation held between updates
+    step: int
+
+
+class ReflexLoop:
+    """Delay line + update period + reflex law + drive → muscle excitation (B, M) for the plant.
+
+    Args:
+        plant: the plant (for muscle indices, dtype, device, timestep).
+        law: ``nn.Module``/callable ``(length, velocity, tension) -> excitation`` (B, R) (unclipped).
+        config: timing and muscles.
+        drive: supraspinal drive ``C``: ``None`` (relaxed, 0) or ``f(obs) -> (B, M)`` excitation of
+            every muscle; the reflex muscles get ``C + reflex``, the others ``C``; all clipped to [0, 1].
+    """
+
+    def __init__(self, plant, law: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
+                 config: ReflexConfig | None = None, drive: Callable[[Observation], torch.Tensor] | None = None):
+        self.config = config or ReflexConfig()
+        self.law = law
+        self.drive = drive
+        self.n_muscles = plant.n_muscles
+        self.index = torch.tensor([plant.model.muscles.index(m) for m in self.config.muscles], device=plant.device)
+        h = plant.timestep
+        self.timestep = h
+        self.delay_steps = torch.as_tensor(self.config.delay_s, dtype=plant.dtype, device=plant.device) / h
+        max_steps = float(self.delay_steps.detach().max())
+        self.history_len = int(math.floor(max_steps + 1e-9)) + 2
+        if self.config.period_s is None:
+            self.period_steps = 1
+        else:
+            ratio = self.config.period_s / h
+            self.period_steps = round(ratio)
+            if abs(ratio - self.period_steps) > 1e-9 or self.period_steps < 1:
+                raise ValueError(f"reflex period_s={self.config.period_s} must be a positive multiple of the "
+                                 f"plant timestep {h} s")
+
+    def feedback(self, obs: Observation) -> torch.Tensor:
+        """(B, 3, R): length (m), lengthening velocity (m/s), tension = -actuator_force (N)."""
+        i = self.index
+        return torch.stack([obs.muscle_length[:, i], obs.muscle_velocity[:, i], -obs.muscle_force[:, i]], dim=1)
+
+    def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> ReflexLoopState:
+        R = len(self.index)
+        return ReflexLoopState(torch.empty(batch_size, 0, 3, R, dtype=dtype, device=device),
+                               torch.zeros(batch_size, R, dtype=dtype, device=device), 0)
+
+    def delayed(self, history: torch.Tensor) -> torch.Tensor:
+        """Feedback ``delay_steps`` ago, linearly interpolated between samples: (B, 3, R)."""
+        H = history.shape[1]
+        d = self.delay_steps.expand(history.shape[0]) if self.delay_steps.ndim == 0 else self.delay_steps
+        whole = torch.floor(d.detach() + 1e-9).clamp(max=H - 2)
+        frac = (d - whole).clamp(min=0.0)
+        newest = H - 1 - whole.long()
+        b = torch.arange(history.shape[0], device=history.device)
+        return history[b, newest] * (1 - frac)[:, None, None] + history[b, newest - 1] * frac[:, None, None]
+
+    def __call__(self, obs: Observation, state: ReflexLoopState) -> tuple[torch.Tensor, ReflexLoopState]:
+        fb = self.feedback(obs).unsqueeze(1)
+        if state.history.shape[1] == 0:  # before the first sample the plant is taken as it was at t0
+            history = fb.expand(-1, self.history_len, -1, -1)
+        else:
+            history = torch.cat([state.history[:, 1:], fb], dim=1)
+        if state.step % self.period_steps == 0:
+            delayed = self.delayed(history)
+            reflex = self.law(delayed[:, 0], delayed[:, 1], delayed[:, 2])
+        else:
+            reflex = state.held
+        drive = self.drive(obs) if self.drive is not None else torch.zeros_like(obs.act)
+        excitation = drive.index_add(1, self.index, reflex).clamp(0.0, 1.0)  # E5 clip to [0, 1]
+        return excitation, ReflexLoopState(history, reflex, state.step + 1)
