@@ -252,7 +252,7 @@ def _parse_tendon(m: mujoco.MjModel, t: int) -> TendonPath:
         geom = ids[j + 1]
         side = int(round(prm[j + 1]))
         wtype = "sphere" if types[j + 1] == sphere else "cylinder"
-        _check_side_site_outside(m, name, geom, side, wtype)
+        _check_side_site_outside(m, name, geom, side, wtype, ids[j], ids[j + 2])
         spans.append(PathSpan(ids[j], ids[j + 2], geom, wtype, side))
         j += 2
     if not spans:
@@ -260,8 +260,16 @@ def _parse_tendon(m: mujoco.MjModel, t: int) -> TendonPath:
     return TendonPath(name=name, spans=tuple(spans))
 
 
-def _check_side_site_outside(m: mujoco.MjModel, tendon: str, geom: int, side: int, wtype: str) -> None:
-    """MuJoCo switches to 'inside' wrapping when the side site is inside the geom; not supported."""
+def _check_side_site_outside(m: mujoco.MjModel, tendon: str, geom: int, side: int, wtype: str,
+                             site0: int, site1: int) -> None:
+    """MuJoCo switches to 'inside' wrapping when the side site, projected into the wrap plane, lies
+    inside the geom's circle (``mju_wrap``); that is not supported.
+
+    A cylinder's wrap plane is its cross-section, so the projected distance is constant (the side
+    site must be on the geom's body). A sphere's wrap plane passes through its centre and the two
+    path sites, so it turns with the joint when a site moves relative to the sphere: the projected
+    distance is then checked on a grid over the joint range.
+    """
     if side < 0:
         return
     if m.site_bodyid[side] != m.geom_bodyid[geom]:
@@ -270,14 +278,32 @@ def _check_side_site_outside(m: mujoco.MjModel, tendon: str, geom: int, side: in
             f"as its wrap geom {_name(m, mujoco.mjtObj.mjOBJ_GEOM, geom)!r}"
         )
     d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    local = d.geom_xmat[geom].reshape(3, 3).T @ (d.site_xpos[side] - d.geom_xpos[geom])
-    dist = np.linalg.norm(local[:2]) if wtype == "cylinder" else np.linalg.norm(local)
-    if dist < m.geom_size[geom, 0]:
-        raise ModelError(
-            f"tendon {tendon!r}: side site {_name(m, mujoco.mjtObj.mjOBJ_SITE, side)!r} lies inside wrap geom "
-            f"{_name(m, mujoco.mjtObj.mjOBJ_GEOM, geom)!r} (inside wrapping is not supported)"
-        )
+    lo, hi = (float(m.jnt_range[0, 0]), float(m.jnt_range[0, 1])) if m.jnt_limited[0] else (-np.pi, np.pi)
+    radius = m.geom_size[geom, 0]
+    for q in np.linspace(lo, hi, 361) if wtype == "sphere" else (float(m.qpos0[0]),):
+        d.qpos[0] = q
+        mujoco.mj_kinematics(m, d)
+        mat = d.geom_xmat[geom].reshape(3, 3)
+        local = mat.T @ (d.site_xpos[side] - d.geom_xpos[geom])
+        if wtype == "cylinder":
+            dist = np.linalg.norm(local[:2])
+        else:  # the 2-D frame of mju_wrap: axis0 = p0, axis1 = (p0 x p1) x p0
+            p0 = mat.T @ (d.site_xpos[site0] - d.geom_xpos[geom])
+            p1 = mat.T @ (d.site_xpos[site1] - d.geom_xpos[geom])
+            normal = np.cross(p0, p1)
+            if np.linalg.norm(p0) < MJ_MINVAL or np.linalg.norm(normal) < MJ_MINVAL:
+                continue  # no wrap (site at the centre) or the degenerate-plane branch: nothing to check
+            a0 = p0 / np.linalg.norm(p0)
+            a1 = np.cross(normal / np.linalg.norm(normal), a0)
+            a1 /= np.linalg.norm(a1)
+            dist = np.hypot(local @ a0, local @ a1)
+        if dist < radius:
+            at = f" at q = {q:.6g} rad" if wtype == "sphere" else ""
+            raise ModelError(
+                f"tendon {tendon!r}: side site {_name(m, mujoco.mjtObj.mjOBJ_SITE, side)!r} lies inside wrap geom "
+                f"{_name(m, mujoco.mjtObj.mjOBJ_GEOM, geom)!r}{at} (its projection into the wrap plane is "
+                f"{dist:.4g} m from the centre, radius {radius:.4g} m; MuJoCo's inside wrapping is not supported)"
+            )
 
 
 def _parse_actuators(m: mujoco.MjModel, tendon_rows: dict[int, int]) -> tuple[MuscleParams, MotorParams]:

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from torchelbow.model import ElbowModel, load_model
+from torchelbow.model import MJ_MINVAL, ElbowModel, load_model
 from torchelbow.muscle import activation_rate, muscle_force
 from torchelbow.paths import MusclePaths
 from torchelbow.state import Observation, PlantState
@@ -68,7 +68,7 @@ class ElbowPlant(torch.nn.Module):
         self.paths = MusclePaths(model, dtype=dtype, device=device)
         T = lambda x: _t(x, dtype, device)  # noqa: E731
         for name, value in dict(
-            lengthrange=mus.lengthrange, range_=mus.range, optimal_length=mus.optimal_length, force=mus.force,
+            lengthrange=mus.lengthrange, range_=mus.range, force=mus.force,
             lmin=mus.lmin, lmax=mus.lmax, vmax=mus.vmax, fpmax=mus.fpmax, fvmax=mus.fvmax, muscle_gear=mus.gear,
             tau_act=mus.tau_act, tau_deact=mus.tau_deact, tau_smooth=mus.tau_smooth,
             ctrl_low=model.mj_model.actuator_ctrlrange[:, 0], ctrl_high=model.mj_model.actuator_ctrlrange[:, 1],
@@ -110,6 +110,16 @@ class ElbowPlant(torch.nn.Module):
     @property
     def device(self) -> torch.device:
         return self.force.device
+
+    @property
+    def optimal_length(self) -> torch.Tensor:
+        """MuJoCo's L0 = (LR1 - LR0) / max(mjMINVAL, range1 - range0) per muscle, m (E2).
+
+        Computed from the ``lengthrange`` and ``range_`` buffers on every use (not stored), so that it
+        follows them when they are replaced, e.g. by tensors that require grad.
+        """
+        return (self.lengthrange[:, 1] - self.lengthrange[:, 0]) / torch.clamp(
+            self.range_[:, 1] - self.range_[:, 0], min=MJ_MINVAL)
 
     def initial_state(self, q: torch.Tensor | float, qdot: torch.Tensor | float = 0.0,
                       act: torch.Tensor | float = 0.0, batch_size: int | None = None) -> PlantState:

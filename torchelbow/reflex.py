@@ -122,7 +122,7 @@ class ReflexParams:
 
     def as_dict(self) -> dict[str, object]:
         def plain(v):
-            t = torch.as_tensor(v).detach().cpu()
+            t = v.detach().cpu() if isinstance(v, torch.Tensor) else torch.as_tensor(v, dtype=torch.float64)
             return float(t) if t.ndim == 0 else t.tolist()
         return {"model": self.model, **{n: plain(getattr(self, n)) for n in self.GAINS + self.THRESHOLDS}}
 

@@ -30,7 +30,9 @@ class RobotGains:
     N·m·s/rad, ``inner_ki`` N·m/rad, ``inner_kd`` N·m·s²/rad. Derivatives are low-pass filtered with
     time constant ``derivative_filter_s``; D terms are off (0) by default. ``torque_limit_nm``:
     saturation of the robot torque. ``velocity_feedforward`` adds the reference velocity to the
-    set-point. The inner integrator stops integrating while the torque saturates (anti-windup).
+    outer loop's set-point (on by default: without it the PI cascade lags the ramp start and then
+    overshoots the stretch velocity, by 7 % at 90 °/s; off reproduces a pure feedback cascade).
+    The inner integrator stops integrating while the torque saturates (anti-windup).
     """
 
     outer_kp: float = 30.0
@@ -41,7 +43,7 @@ class RobotGains:
     inner_kd: float = 0.0
     derivative_filter_s: float = 0.005
     torque_limit_nm: float = 30.0
-    velocity_feedforward: bool = False
+    velocity_feedforward: bool = True
 
     def __post_init__(self) -> None:
         for name in ("outer_kp", "outer_ki", "outer_kd", "inner_kp", "inner_ki", "inner_kd"):

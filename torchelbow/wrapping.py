@@ -42,8 +42,12 @@ def _safe(x: torch.Tensor, ok: torch.Tensor, fill: float = 1.0) -> torch.Tensor:
 
 
 def _normalize(v: torch.Tensor) -> torch.Tensor:
+    """MuJoCo's ``mju_normalize``: v / |v|, or the first unit vector where |v| < mjMINVAL."""
     n = v.norm(dim=-1, keepdim=True)
-    return v / _safe(n, n >= MJ_MINVAL)
+    ok = n >= MJ_MINVAL
+    e0 = torch.zeros_like(v)
+    e0[..., 0] = 1.0
+    return torch.where(ok, v / _safe(n, ok), e0)
 
 
 def _segments_intersect(p1: torch.Tensor, p2: torch.Tensor, p3: torch.Tensor, p4: torch.Tensor) -> torch.Tensor:
@@ -99,10 +103,12 @@ def _wrap_circle(d0: torch.Tensor, d1: torch.Tensor, side: torch.Tensor | None, 
     t1 = torch.where(pick, cands[0][1], cands[1][1])
     wrapped = wrapped & ~_segments_intersect(d0, t0, d1, t1)
 
-    # arc length; MuJoCo's mju_acos clamps to [-1, 1]
+    # arc length; MuJoCo's mju_acos clamps to [-1, 1]: acos(1) = 0, acos(-1) = pi (the clamped ends
+    # are filled in explicitly so that acos's infinite derivative there never reaches autograd)
     cos_angle = _dot(_normalize(t0), _normalize(t1)).clamp(-1.0, 1.0)
     angle = torch.acos(_safe(cos_angle, wrapped & (cos_angle.abs() < 1.0), 0.0))
     angle = torch.where(wrapped & (cos_angle >= 1.0), torch.zeros_like(angle), angle)
+    angle = torch.where(wrapped & (cos_angle <= -1.0), torch.full_like(angle, math.pi), angle)
     cross = t0[..., 1] * t1[..., 0] - t0[..., 0] * t1[..., 1]
     flip = torch.where(first, cross < 0, cross > 0)
     angle = torch.where(flip, 2 * math.pi - angle, angle)

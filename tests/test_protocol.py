@@ -1,0 +1,162 @@
+"""The stretch protocol: robot tracking, torch vs MuJoCo closed loop per model, batching, gradients."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from torchelbow import ElbowPlant
+from torchelbow.protocol import StretchProtocol, Trial, grid_trials, paper_trials, run_stretch
+from torchelbow.reflex import ReflexConfig, ReflexParams, spasticity_preset
+from torchelbow.robot import RobotGains, TorqueProfile, pulse_train
+from torchelbow.trajectory import RecordedTrajectory
+
+SHORT = StretchProtocol(start_deg=80.0, end_deg=160.0, hold_before_s=0.1, hold_after_s=0.2)
+MODELS = [spasticity_preset("none"), spasticity_preset("length", 2), spasticity_preset("velocity", 2),
+          spasticity_preset("force", 3), spasticity_preset("hybrid", 2, 0.35)]
+
+
+@pytest.fixture(scope="module")
+def plant() -> ElbowPlant:
+    return ElbowPlant(gravity=False)
+
+
+@pytest.fixture(scope="module")
+def both_backends(plant):
+    trials = grid_trials(MODELS, [90.0])
+    return run_stretch(trials, SHORT, plant=plant), run_stretch(trials, SHORT, plant=plant, backend="mujoco")
+
+
+@pytest.mark.parametrize("i", range(len(MODELS)), ids=[m.model for m in MODELS])
+def test_torch_and_mujoco_torque_traces_agree_for_every_model(both_backends, i):
+    a, b = both_backends
+    err = (a.resistance_torque_nm[i] - b.resistance_torque_nm[i]).abs().max().item()
+    # measured max over the five models: 1.1e-11 N·m (velocity model, which hits the 30 N·m limit),
+    # ≤ 2.8e-13 for the others; tolerance 100x the worst
+    assert err < 1e-9, f"{MODELS[i].model}: torque traces differ by {err:.3g} N·m"
+    assert (a.excitation[i] - b.excitation[i]).abs().max().item() < 1e-11  # measured ≤ 2.3e-13
+    assert (a.record.q[i] - b.record.q[i]).abs().max().item() < 1e-12  # measured ≤ 3.1e-14 rad
+
+
+def test_robot_tracks_the_ramp_velocity(both_backends):
+    a, _ = both_backends
+    passive = 0  # reflexes off
+    ramp = a.on_ramp[passive]
+    late = ramp & (a.time_s[passive] > SHORT.hold_before_s + 0.2)  # after the start transient
+    mean_v = a.velocity_deg_s[passive][late].mean().item()
+    assert mean_v == pytest.approx(90.0, rel=0.01)
+    final = a.angle_deg[passive][a.n_steps[passive] - 1].item()
+    assert final == pytest.approx(160.0, abs=0.5)
+
+
+def test_saturated_trials_are_flagged_and_finite(plant):
+    # measured with a 30 N·m limit: velocity G=3 peaks at 20.1 N·m, reflexes off at 6.7 N·m
+    proto = StretchProtocol(start_deg=80, end_deg=140, hold_before_s=0.1, hold_after_s=0.1,
+                            robot=RobotGains(torque_limit_nm=10.0))
+    res = run_stretch(grid_trials([spasticity_preset("velocity", 3), spasticity_preset("none")], [30.0]), proto,
+                      plant=plant)
+    assert res.saturated.tolist() == [True, False]
+    assert bool(torch.isfinite(res.resistance_torque_nm).all())
+    assert res.resistance_torque_nm.abs().max().item() <= 10.0 + 1e-12
+
+
+def test_velocity_model_reaches_the_robot_limit_without_nan(both_backends):
+    a, _ = both_backends
+    i = [m.model for m in MODELS].index("velocity")
+    assert bool(a.saturated[i])
+    assert bool(torch.isfinite(a.record.q).all())
+
+
+def test_trials_of_different_lengths_equal_their_solo_runs(plant):
+    proto = StretchProtocol(start_deg=80, end_deg=130, hold_before_s=0.1, hold_after_s=0.1)
+    trials = grid_trials([spasticity_preset("hybrid", 2, 0.2)], [30.0, 90.0])
+    together = run_stretch(trials, proto, plant=plant)
+    assert together.n_steps[0] > together.n_steps[1]
+    for b, trial in enumerate(trials):
+        alone = run_stretch([trial], proto, plant=plant)
+        n = int(alone.n_steps[0])
+        assert int(together.n_steps[b]) == n
+        diff = (together.resistance_torque_nm[b, :n] - alone.resistance_torque_nm[0, :n]).abs().max().item()
+        assert diff < 1e-12  # batched and solo runs do the same arithmetic up to round-off
+
+
+def test_paper_trials_cover_table_one():
+    trials = paper_trials()
+    assert len(trials) == (4 * 3 + 1 + 1) * 9
+    assert sorted({t.velocity_deg_s for t in trials}) == [10.0 * k for k in range(1, 10)]
+    hybrids = {(t.params.gain_length, t.params.threshold_length) for t in trials if t.params.model == "hybrid"}
+    assert hybrids == {(1.0, 0.1), (2.0, 0.1), (3.0, 0.1), (2.0, 0.35)}
+
+
+@pytest.mark.parametrize("protocol, velocity, match", [
+    (StretchProtocol(start_deg=10.0), 30.0, r"start_deg=10.0 must lie in the joint range"),
+    (StretchProtocol(end_deg=185.0), 30.0, r"end_deg=185.0 must lie in the joint range"),
+    (StretchProtocol(start_deg=150.0, end_deg=100.0), 30.0, "must be smaller than end_deg"),
+    (StretchProtocol(), 0.0, r"velocity 0.0 deg/s must lie in \(0, 180.0\]"),
+    (StretchProtocol(), -10.0, r"velocity -10.0 deg/s must lie in"),
+    (StretchProtocol(), 500.0, r"velocity 500.0 deg/s must lie in"),
+    (StretchProtocol(reflex=ReflexConfig(muscles=("BIClong", "BRD"))), 30.0, "unknown muscle 'BRD'"),
+])
+def test_bad_protocol_input(plant, protocol, velocity, match):
+    with pytest.raises((ValueError, KeyError), match=match):
+        run_stretch([Trial(spasticity_preset("length", 1), velocity)], protocol, plant=plant)
+
+
+def test_gravity_mismatch_is_an_error(plant):
+    with pytest.raises(ValueError, match="gravity"):
+        run_stretch([Trial(spasticity_preset("none"), 30.0)], StretchProtocol(gravity=True), plant=plant)
+
+
+@pytest.mark.parametrize("name, model", [
+    ("gain_length", "length"), ("threshold_length", "length"),
+    ("gain_velocity", "velocity"), ("threshold_velocity", "velocity"),
+    ("gain_force", "force"), ("threshold_force", "force"),
+])
+def test_gradients_reach_every_gain_and_threshold(plant, name, model):
+    proto = StretchProtocol(start_deg=80, end_deg=160, hold_before_s=0.05, hold_after_s=0.05)
+    base = spasticity_preset(model, 2.0, 0.1).as_dict()
+    base.pop("model")
+    leaf = torch.tensor(float(base[name]), dtype=torch.float64, requires_grad=True)
+    base[name] = leaf
+    res = run_stretch([Trial(ReflexParams(**base, model=model), 90.0)], proto, plant=plant)
+    loss = res.resistance_torque_nm.pow(2).mean()
+    (grad,) = torch.autograd.grad(loss, leaf)
+    assert torch.isfinite(grad) and grad.abs().item() > 0, f"d loss / d {name} = {grad}"
+    expected_sign = 1.0 if name.startswith("gain") else -1.0  # more gain → more torque; higher threshold → less
+    assert torch.sign(grad).item() == expected_sign
+
+
+def test_reflex_delay_is_differentiable(plant):
+    proto_args = dict(start_deg=80, end_deg=140, hold_before_s=0.05, hold_after_s=0.05)
+    delay = torch.tensor(0.0301, dtype=torch.float64, requires_grad=True)
+    proto = StretchProtocol(**proto_args, reflex=ReflexConfig(delay_s=delay))
+    res = run_stretch([Trial(spasticity_preset("velocity", 2), 60.0)], proto, plant=plant)
+    (grad,) = torch.autograd.grad(res.resistance_torque_nm.sum(), delay)
+    assert torch.isfinite(grad) and grad.item() != 0.0
+
+
+def test_recorded_trajectory_drives_the_robot(plant, tmp_path):
+    csv = tmp_path / "traj.csv"
+    csv.write_text("# a recorded stretch\ntime_s,angle_deg\n0,80\n0.2,80\n1.0,130\n1.3,130\n")
+    traj = RecordedTrajectory.from_csv(csv)
+    res = run_stretch([Trial(spasticity_preset("length", 1), 62.5, "recorded")], SHORT, plant=plant, trajectory=traj)
+    n = int(res.n_steps[0])
+    assert res.angle_deg[0, n - 1].item() == pytest.approx(130.0, abs=0.5)
+    assert (res.reference_deg[0, :n] - res.angle_deg[0, :n]).abs().max().item() < 3.0
+
+
+def test_torque_mode_pulses_move_the_relaxed_arm(plant):
+    from torchelbow.protocol import StretchController
+    from torchelbow.rollout import rollout
+
+    pulses = pulse_train(start_s=0.1, period_s=0.3, width_s=0.05, amplitude_nm=-2.0, count=2)
+    controller = StretchController(plant, TorqueProfile(pulses))
+    state = plant.initial_state(1.5, 0.0, 0.0, batch_size=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rec = rollout(plant, state, controller=controller, n_steps=400)
+    torque = rec.motor_torque[0]
+    assert torque[:50].abs().max().item() == 0.0 and torque[60].item() == pytest.approx(-2.0)
+    assert rec.q[0, -1].item() < 1.5  # negative torque extends the elbow
