@@ -195,7 +195,7 @@ def _parse_joint(m: mujoco.MjModel) -> JointParams:
             f"expected exactly one hinge joint (nq = nv = 1), found njnt={m.njnt}, nq={m.nq}, nv={m.nv}"
         )
     if int(m.jnt_type[0]) != int(mujoco.mjtJoint.mjJNT_HINGE):
-        raise ModelError(f"joint {_name(m, mujoco.mjtObj.mjOBJ_JOINT, 0)!r} must be a hinge, got type {int(m.jnt_type[0])}")
+        raise ModelError(f"joint {_name(m, mujoco.mjtObj.mjOBJ_JOINT, 0)!r} must be a hinge, got {mujoco.mjtJoint(int(m.jnt_type[0])).name}")
     if m.dof_frictionloss[0] != 0:
         raise ModelError("joint frictionloss is not supported (it is a constraint in MuJoCo); expected 0")
     d = mujoco.MjData(m)
@@ -252,7 +252,7 @@ def _parse_tendon(m: mujoco.MjModel, t: int) -> TendonPath:
         geom = ids[j + 1]
         side = int(round(prm[j + 1]))
         wtype = "sphere" if types[j + 1] == sphere else "cylinder"
-        _check_side_site_outside(m, name, geom, side, wtype, ids[j], ids[j + 2])
+        _check_side_site_outside(m, name, geom, side, wtype)
         spans.append(PathSpan(ids[j], ids[j + 2], geom, wtype, side))
         j += 2
     if not spans:
@@ -260,16 +260,8 @@ def _parse_tendon(m: mujoco.MjModel, t: int) -> TendonPath:
     return TendonPath(name=name, spans=tuple(spans))
 
 
-def _check_side_site_outside(m: mujoco.MjModel, tendon: str, geom: int, side: int, wtype: str,
-                             site0: int, site1: int) -> None:
-    """MuJoCo switches to 'inside' wrapping when the side site, projected into the wrap plane, lies
-    inside the geom's circle (``mju_wrap``); that is not supported.
-
-    A cylinder's wrap plane is its cross-section, so the projected distance is constant (the side
-    site must be on the geom's body). A sphere's wrap plane passes through its centre and the two
-    path sites, so it turns with the joint when a site moves relative to the sphere: the projected
-    distance is then checked on a grid over the joint range.
-    """
+def _check_side_site_outside(m: mujoco.MjModel, tendon: str, geom: int, side: int, wtype: str) -> None:
+    """MuJoCo switches to 'inside' wrapping when the side site is inside the geom; not supported."""
     if side < 0:
         return
     if m.site_bodyid[side] != m.geom_bodyid[geom]:
@@ -278,32 +270,14 @@ def _check_side_site_outside(m: mujoco.MjModel, tendon: str, geom: int, side: in
             f"as its wrap geom {_name(m, mujoco.mjtObj.mjOBJ_GEOM, geom)!r}"
         )
     d = mujoco.MjData(m)
-    lo, hi = (float(m.jnt_range[0, 0]), float(m.jnt_range[0, 1])) if m.jnt_limited[0] else (-np.pi, np.pi)
-    radius = m.geom_size[geom, 0]
-    for q in np.linspace(lo, hi, 361) if wtype == "sphere" else (float(m.qpos0[0]),):
-        d.qpos[0] = q
-        mujoco.mj_kinematics(m, d)
-        mat = d.geom_xmat[geom].reshape(3, 3)
-        local = mat.T @ (d.site_xpos[side] - d.geom_xpos[geom])
-        if wtype == "cylinder":
-            dist = np.linalg.norm(local[:2])
-        else:  # the 2-D frame of mju_wrap: axis0 = p0, axis1 = (p0 x p1) x p0
-            p0 = mat.T @ (d.site_xpos[site0] - d.geom_xpos[geom])
-            p1 = mat.T @ (d.site_xpos[site1] - d.geom_xpos[geom])
-            normal = np.cross(p0, p1)
-            if np.linalg.norm(p0) < MJ_MINVAL or np.linalg.norm(normal) < MJ_MINVAL:
-                continue  # no wrap (site at the centre) or the degenerate-plane branch: nothing to check
-            a0 = p0 / np.linalg.norm(p0)
-            a1 = np.cross(normal / np.linalg.norm(normal), a0)
-            a1 /= np.linalg.norm(a1)
-            dist = np.hypot(local @ a0, local @ a1)
-        if dist < radius:
-            at = f" at q = {q:.6g} rad" if wtype == "sphere" else ""
-            raise ModelError(
-                f"tendon {tendon!r}: side site {_name(m, mujoco.mjtObj.mjOBJ_SITE, side)!r} lies inside wrap geom "
-                f"{_name(m, mujoco.mjtObj.mjOBJ_GEOM, geom)!r}{at} (its projection into the wrap plane is "
-                f"{dist:.4g} m from the centre, radius {radius:.4g} m; MuJoCo's inside wrapping is not supported)"
-            )
+    mujoco.mj_kinematics(m, d)
+    local = d.geom_xmat[geom].reshape(3, 3).T @ (d.site_xpos[side] - d.geom_xpos[geom])
+    dist = np.linalg.norm(local[:2]) if wtype == "cylinder" else np.linalg.norm(local)
+    if dist < m.geom_size[geom, 0]:
+        raise ModelError(
+            f"tendon {tendon!r}: side site {_name(m, mujoco.mjtObj.mjOBJ_SITE, side)!r} lies inside wrap geom "
+            f"{_name(m, mujoco.mjtObj.mjOBJ_GEOM, geom)!r} (inside wrapping is not supported)"
+        )
 
 
 def _parse_actuators(m: mujoco.MjModel, tendon_rows: dict[int, int]) -> tuple[MuscleParams, MotorParams]:
@@ -390,7 +364,7 @@ def model_from_mjmodel(m: mujoco.MjModel, path: Path | None = None) -> ElbowMode
     muscles, motors = _parse_actuators(m, tendon_rows)
     disabled = int(m.opt.disableflags)
     moving = _subtree(np.array(m.body_parentid), joint.body_id)
-    return ElbowModel(
+    model = ElbowModel(
         path=path,
         mj_model=m,
         timestep=float(m.opt.timestep),
@@ -418,6 +392,11 @@ def model_from_mjmodel(m: mujoco.MjModel, path: Path | None = None) -> ElbowMode
         geom_quat=np.array(m.geom_quat, dtype=np.float64),
         geom_size=np.array(m.geom_size, dtype=np.float64),
     )
+    # the torch muscle paths must reproduce MuJoCo's on this model (see check_paths_against_mujoco)
+    from torchelbow.paths import check_paths_against_mujoco
+
+    check_paths_against_mujoco(model)
+    return model
 
 
 def load_model(path: str | Path | None = None, *, xml: str | None = None) -> ElbowModel:
@@ -429,7 +408,9 @@ def load_model(path: str | Path | None = None, *, xml: str | None = None) -> Elb
 
     Raises:
         ModelError: the file is missing, does not compile, or is not a compatible 1-DoF elbow
-            (one hinge, spatial tendons with site/sphere/cylinder wrapping, muscles and joint motors).
+            (one hinge, spatial tendons with site/sphere/cylinder wrapping, muscles and joint motors,
+            muscle paths that torchelbow reproduces: checked against MuJoCo over the joint range by
+            :func:`torchelbow.paths.check_paths_against_mujoco`).
     """
     if xml is not None:
         if path is not None:

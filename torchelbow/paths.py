@@ -14,13 +14,17 @@ unit ``qdot`` (tangent points move with their geom). It equals the derivative of
 
 from __future__ import annotations
 
+import math
+
+import mujoco
+import numpy as np
 import torch
 
 from torchelbow.kinematics import ElbowKinematics
-from torchelbow.model import ElbowModel
+from torchelbow.model import ElbowModel, ModelError
 from torchelbow.wrapping import wrap
 
-__all__ = ["MusclePaths"]
+__all__ = ["MusclePaths", "check_paths_against_mujoco"]
 
 _KINDS = ("none", "sphere", "cylinder")
 
@@ -181,3 +185,48 @@ class MusclePaths(torch.nn.Module):
             length = length.index_add(1, tendon, span_len)
             moment = moment.index_add(1, tendon, span_mom)
         return length, moment
+
+
+def check_paths_against_mujoco(model: ElbowModel, n_grid: int = 1441, tol_length: float = 1e-8,
+                               tol_moment: float = 1e-8) -> tuple[float, float]:
+    """Compare :class:`MusclePaths` (float64) with MuJoCo's ``ten_length`` / ``ten_J`` on a grid over
+    the joint range and raise :class:`~torchelbow.model.ModelError` where they differ.
+
+    :mod:`torchelbow.wrapping` follows MuJoCo's published ``mju_wrap``; MuJoCo 4.0.1 picks a
+    different tangent solution (or no wrap) for some placements of a side site relative to the two
+    path sites (found with random single-wrap test models; the MyoSuite elbow is not affected).
+    Such a model cannot be reproduced, so it is refused at load time instead of being simulated
+    wrongly. The tolerances are far above the round-off of a correct path (<= 3.4e-10 m next to a
+    wrap switch, where MuJoCo's ``acos`` of a cosine near 1 loses precision; ~1e-15 elsewhere).
+
+    Returns the maximum length and moment differences (m, m/rad).
+    """
+    lo, hi = model.joint.range_rad if model.joint.limited else (-math.pi, math.pi)
+    q = np.linspace(lo, hi, n_grid)
+    with torch.no_grad():
+        length, moment = MusclePaths(model, dtype=torch.float64)(torch.as_tensor(q, dtype=torch.float64))
+    m = model.mj_model
+    d = mujoco.MjData(m)
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, t.name) for t in model.tendons]
+    L_mj = np.empty((n_grid, len(ids)))
+    J_mj = np.empty((n_grid, len(ids)))
+    for i, qi in enumerate(q):
+        d.qpos[0] = qi
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_tendon(m, d)
+        L_mj[i] = d.ten_length[ids]
+        J_mj[i] = d.ten_J.reshape(m.ntendon, m.nv)[ids, 0]
+    err_L = np.abs(length.numpy() - L_mj)
+    err_J = np.abs(moment.numpy() - J_mj)
+    bad = (err_L > tol_length) | (err_J > tol_moment)
+    if bad.any():
+        i, t = (int(x) for x in np.argwhere(bad)[0])
+        n_bad = int(bad.any(axis=1).sum())
+        raise ModelError(
+            f"tendon {model.tendons[t].name!r}: torchelbow's muscle path differs from MuJoCo "
+            f"{mujoco.__version__} at q = {q[i]:.6g} rad (length {float(length[i, t]):.9g} vs {L_mj[i, t]:.9g} m, "
+            f"moment {float(moment[i, t]):.6g} vs {J_mj[i, t]:.6g} m/rad; {n_bad} of {n_grid} checked angles "
+            "differ): its wrapping (geom and side site placement) is not one torchelbow reproduces"
+        )
+    return float(err_L.max(initial=0.0)), float(err_J.max(initial=0.0))

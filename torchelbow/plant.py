@@ -17,7 +17,7 @@ from torchelbow.muscle import activation_rate, muscle_force
 from torchelbow.paths import MusclePaths
 from torchelbow.state import Observation, PlantState
 
-__all__ = ["ElbowPlant", "StepResult"]
+__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl"]
 
 
 class StepResult(NamedTuple):
@@ -36,6 +36,62 @@ class StepResult(NamedTuple):
     motor_torque: torch.Tensor
     joint_torque: torch.Tensor
     qacc: torch.Tensor
+
+
+def check_state(state: PlantState, *, n_muscles: int, dtype: torch.dtype, device: torch.device,
+                q_range: tuple[float, float] | None) -> None:
+    """Validate a batch of plant states; every error names the field.
+
+    Raises:
+        TypeError: ``state`` is not a :class:`PlantState`, a field is not a tensor, or has another
+            dtype/device than ``dtype``/``device``.
+        ValueError: wrong shapes (``q``, ``qdot``: (B,) with B >= 1; ``act``: (B, n_muscles)),
+            NaN/inf, or ``q`` outside ``q_range`` (``None``: no range).
+    """
+    if not isinstance(state, PlantState):
+        raise TypeError(f"state must be a PlantState, got {type(state).__name__}")
+    for name in PlantState._fields:
+        x = getattr(state, name)
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"state.{name} must be a torch.Tensor, got {type(x).__name__}")
+    if state.q.ndim != 1 or state.q.shape[0] < 1:
+        raise ValueError(f"state.q must have shape (batch,) with batch >= 1, got {tuple(state.q.shape)}")
+    B = state.q.shape[0]
+    expected = {"q": (B,), "qdot": (B,), "act": (B, n_muscles)}
+    for name, shape in expected.items():
+        x = getattr(state, name)
+        if tuple(x.shape) != shape:
+            dims = "(batch, n_muscles)" if name == "act" else "(batch,)"
+            raise ValueError(f"state.{name} must have shape {dims} = {shape}, got {tuple(x.shape)}")
+        if x.dtype != dtype or x.device != torch.device(device):
+            raise TypeError(f"state.{name} is {x.dtype} on {x.device}; the plant is {dtype} on {device}")
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"state.{name} contains NaN or inf")
+    if q_range is not None:
+        lo, hi = q_range
+        outside = (state.q < lo) | (state.q > hi)
+        if bool(outside.any()):
+            raise ValueError(f"state.q must lie in the joint range [{lo}, {hi}] rad; got {state.q[outside].tolist()[:5]}")
+
+
+def check_ctrl(ctrl: torch.Tensor, batch: int, *, n_actuators: int, dtype: torch.dtype, device: torch.device,
+               name: str = "ctrl", actuator_names: tuple[str, ...] | None = None) -> None:
+    """Validate a control tensor shaped (batch, ..., n_actuators); errors name it ``name``.
+
+    Raises:
+        TypeError: not a tensor, or another dtype/device than ``dtype``/``device``.
+        ValueError: wrong shape, or NaN/inf.
+    """
+    if not isinstance(ctrl, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(ctrl).__name__}")
+    if ctrl.ndim < 2 or ctrl.shape[0] != batch or ctrl.shape[-1] != n_actuators:
+        order = f" in actuator order {list(actuator_names)}" if actuator_names else ""
+        raise ValueError(f"{name} must have shape (batch={batch}, ..., n_actuators={n_actuators}){order}, "
+                         f"got {tuple(ctrl.shape)}")
+    if ctrl.dtype != dtype or ctrl.device != torch.device(device):
+        raise TypeError(f"{name} is {ctrl.dtype} on {ctrl.device}; the plant is {dtype} on {device}")
+    if not bool(torch.isfinite(ctrl).all()):
+        raise ValueError(f"{name} contains NaN or inf")
 
 
 def _t(x, dtype, device) -> torch.Tensor:
@@ -78,6 +134,7 @@ class ElbowPlant(torch.nn.Module):
         ctrl_limited = np.asarray(model.mj_model.actuator_ctrllimited, dtype=bool) & model.clampctrl
         self.register_buffer("ctrl_limited", torch.as_tensor(ctrl_limited, device=device), persistent=False)
         self.register_buffer("act_limited", torch.as_tensor(mus.actlimited, device=device), persistent=False)
+        self.any_act_limited = bool(np.any(mus.actlimited))  # a Python bool: no sync in the step
         self.register_buffer("muscle_ctrl_index", torch.as_tensor(mus.actuator_ids, device=device), persistent=False)
         self.register_buffer("motor_ctrl_index", torch.as_tensor(mot.actuator_ids, device=device), persistent=False)
         self.register_buffer("muscle_tendon", torch.as_tensor(mus.tendon_ids, device=device), persistent=False)
@@ -126,52 +183,39 @@ class ElbowPlant(torch.nn.Module):
         """Build a :class:`PlantState` on this plant's dtype/device, broadcasting scalars.
 
         ``q``, ``qdot``: scalar or (B,); ``act``: scalar, (M,) or (B, M).
+
+        Raises:
+            ValueError/TypeError: as :meth:`check_state`, naming the field.
         """
-        q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
+        def tensor(x, name):
+            try:
+                return torch.as_tensor(x, dtype=self.dtype, device=self.device)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise TypeError(f"{name} must be a number or a tensor of numbers, got {type(x).__name__}: {exc}") from None
+
+        q, qdot, act = tensor(q, "q"), tensor(qdot, "qdot"), tensor(act, "act")
         B = batch_size or (q.shape[0] if q.ndim else 1)
         q = q.expand(B).clone() if q.ndim == 0 else q
-        qdot = torch.as_tensor(qdot, dtype=self.dtype, device=self.device)
         qdot = qdot.expand(B).clone() if qdot.ndim == 0 else qdot
-        act = torch.as_tensor(act, dtype=self.dtype, device=self.device)
-        act = act.expand(B, self.n_muscles).clone() if act.ndim <= 1 else act
+        if act.ndim <= 1:
+            if act.ndim == 1 and act.shape[0] != self.n_muscles:
+                raise ValueError(f"act must be a scalar, (n_muscles={self.n_muscles},) or (batch, n_muscles), "
+                                 f"got shape {tuple(act.shape)}")
+            act = act.expand(B, self.n_muscles).clone()
         state = PlantState(q, qdot, act)
         self.check_state(state)
         return state
 
     def check_state(self, state: PlantState) -> None:
         """Raise ``ValueError``/``TypeError`` naming the field for wrong shapes, dtypes, devices,
-        non-finite values or a joint angle outside the joint range."""
-        if not isinstance(state, PlantState):
-            raise TypeError(f"state must be a PlantState, got {type(state).__name__}")
-        B = state.q.shape[0] if state.q.ndim == 1 else None
-        expected = {"q": (B,), "qdot": (B,), "act": (B, self.n_muscles)}
-        for name, shape in expected.items():
-            x = getattr(state, name)
-            if not isinstance(x, torch.Tensor):
-                raise TypeError(f"state.{name} must be a torch.Tensor, got {type(x).__name__}")
-            if B is None or tuple(x.shape) != shape:
-                raise ValueError(f"state.{name} must have shape (batch,{' n_muscles' if name == 'act' else ''})"
-                                 f" = {shape if B else '(B, ...)'}, got {tuple(x.shape)}")
-            if x.dtype != self.dtype or x.device != self.device:
-                raise TypeError(f"state.{name} is {x.dtype} on {x.device}; the plant is {self.dtype} on {self.device}")
-            if not bool(torch.isfinite(x).all()):
-                raise ValueError(f"state.{name} contains NaN or inf")
-        lo, hi = self.q_range
-        if self.joint_limited and bool(((state.q < lo) | (state.q > hi)).any()):
-            bad = state.q[(state.q < lo) | (state.q > hi)]
-            raise ValueError(f"state.q must lie in the joint range [{lo}, {hi}] rad; got {bad.tolist()[:5]}")
+        non-finite values or a joint angle outside the joint range (see :func:`check_state`)."""
+        check_state(state, n_muscles=self.n_muscles, dtype=self.dtype, device=self.device,
+                    q_range=self.q_range if self.joint_limited else None)
 
     def check_ctrl(self, ctrl: torch.Tensor, batch: int, name: str = "ctrl") -> None:
-        """Raise for a control of wrong shape/dtype/device or with NaN/inf."""
-        if not isinstance(ctrl, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(ctrl).__name__}")
-        if ctrl.shape[0] != batch or ctrl.shape[-1] != self.n_actuators:
-            raise ValueError(f"{name} must have shape (batch={batch}, ..., n_actuators={self.n_actuators}) "
-                             f"in actuator order {list(self.actuator_names)}, got {tuple(ctrl.shape)}")
-        if ctrl.dtype != self.dtype or ctrl.device != self.device:
-            raise TypeError(f"{name} is {ctrl.dtype} on {ctrl.device}; the plant is {self.dtype} on {self.device}")
-        if not bool(torch.isfinite(ctrl).all()):
-            raise ValueError(f"{name} contains NaN or inf")
+        """Raise for a control of wrong shape/dtype/device or with NaN/inf (see :func:`check_ctrl`)."""
+        check_ctrl(ctrl, batch, n_actuators=self.n_actuators, dtype=self.dtype, device=self.device, name=name,
+                   actuator_names=self.actuator_names)
 
     def make_ctrl(self, excitation: torch.Tensor | None = None, motor: torch.Tensor | None = None,
                   batch_size: int | None = None) -> torch.Tensor:
@@ -230,7 +274,7 @@ class ElbowPlant(torch.nn.Module):
         qdot_next = qdot + h * qacc
         q_next = q + h * qdot_next
         act_next = act + h * act_dot
-        if bool(self.act_limited.any()):
+        if self.any_act_limited:
             act_next = torch.where(self.act_limited, torch.minimum(torch.maximum(act_next, self.act_low), self.act_high),
                                    act_next)
         actuator_force = torch.zeros_like(ctrl).index_copy(1, self.muscle_ctrl_index, obs.muscle_force)

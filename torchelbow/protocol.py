@@ -239,7 +239,8 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
                 backend: Literal["torch", "mujoco"] = "torch", plant: ElbowPlant | None = None,
                 trajectory: Trajectory | None = None, law: Callable | None = None,
                 drive: Callable[[Observation], torch.Tensor] | None = None,
-                dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> StretchResult:
+                dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
+                compile: bool = False, checkpoint_every: int | None = None) -> StretchResult:
     """Run all ``trials`` as one batch and return their records.
 
     Args:
@@ -252,6 +253,7 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
         law: a reflex law replacing the equations (e.g. a neural reflex), same signature as
             :class:`~torchelbow.reflex.EquationReflex`.
         drive: supraspinal drive ``C``: ``f(obs) -> (B, M)`` (default relaxed, 0).
+        compile, checkpoint_every: passed to :func:`~torchelbow.rollout.rollout` (torch backend).
     """
     protocol = protocol or StretchProtocol()
     if not trials:
@@ -294,7 +296,8 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
     controller = _build_controller(sim, plant, trials, protocol, trajectory, law, drive)
     state0 = plant.initial_state(q0, 0.0, 0.0)
     if backend == "torch":
-        record = rollout(plant, state0, controller=controller, n_steps=T)
+        record = rollout(plant, state0, controller=controller, n_steps=T, compile=compile,
+                         checkpoint_every=checkpoint_every)
     else:
         record = sim.rollout(state0, controller=controller, n_steps=T)
     # trajectories broadcast a (T, B) time grid against their (B,) parameters

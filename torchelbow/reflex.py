@@ -203,7 +203,7 @@ class ReflexConfig:
 class ReflexLoopState(NamedTuple):
     history: torch.Tensor  # (B, H, 3, R) last H samples of (length, velocity, tension), newest last
     held: torch.Tensor  # (B, R) excitation held between updates
-    step: int
+    step: torch.Tensor  # () long, steps taken (a tensor, so compiled steps do not specialise on it)
 
 
 class ReflexLoop:
@@ -245,8 +245,9 @@ class ReflexLoop:
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> ReflexLoopState:
         R = len(self.index)
-        return ReflexLoopState(torch.empty(batch_size, 0, 3, R, dtype=dtype, device=device),
-                               torch.zeros(batch_size, R, dtype=dtype, device=device), 0)
+        return ReflexLoopState(torch.zeros(batch_size, self.history_len, 3, R, dtype=dtype, device=device),
+                               torch.zeros(batch_size, R, dtype=dtype, device=device),
+                               torch.zeros((), dtype=torch.long, device=device))
 
     def delayed(self, history: torch.Tensor) -> torch.Tensor:
         """Feedback ``delay_steps`` ago, linearly interpolated between samples: (B, 3, R)."""
@@ -260,15 +261,16 @@ class ReflexLoop:
 
     def __call__(self, obs: Observation, state: ReflexLoopState) -> tuple[torch.Tensor, ReflexLoopState]:
         fb = self.feedback(obs).unsqueeze(1)
-        if state.history.shape[1] == 0:  # before the first sample the plant is taken as it was at t0
-            history = fb.expand(-1, self.history_len, -1, -1)
-        else:
-            history = torch.cat([state.history[:, 1:], fb], dim=1)
-        if state.step % self.period_steps == 0:
+        first = state.step == 0  # before the first sample the plant is taken as it was at t0
+        history = torch.where(first, fb.expand(-1, self.history_len, -1, -1),
+                              torch.cat([state.history[:, 1:], fb], dim=1))
+        if self.period_steps == 1:
             delayed = self.delayed(history)
             reflex = self.law(delayed[:, 0], delayed[:, 1], delayed[:, 2])
-        else:
-            reflex = state.held
+        else:  # zero-order hold: the law is evaluated every step, its output used every period
+            delayed = self.delayed(history)
+            update = (state.step % self.period_steps) == 0
+            reflex = torch.where(update, self.law(delayed[:, 0], delayed[:, 1], delayed[:, 2]), state.held)
         drive = self.drive(obs) if self.drive is not None else torch.zeros_like(obs.act)
         excitation = drive.index_add(1, self.index, reflex).clamp(0.0, 1.0)  # E5 clip to [0, 1]
         return excitation, ReflexLoopState(history, reflex, state.step + 1)

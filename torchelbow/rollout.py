@@ -13,6 +13,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
 import torch
+import torch.utils.checkpoint
 
 from torchelbow.state import Observation, PlantState
 
@@ -115,9 +116,36 @@ def stack_record(obs_list: list[Observation], steps: list[dict[str, torch.Tensor
     return Record(**series, final_state=final_state, left_joint_range=left)
 
 
+def _closed_loop_step(plant, ctl, state: PlantState, ctl_state, time: torch.Tensor):
+    """observe → controller → advance; the unit that ``compile=True`` hands to ``torch.compile``."""
+    obs = plant.observe(state, time)
+    ctrl, ctl_state = ctl(obs, ctl_state)
+    res = plant.advance(state, ctrl, obs)
+    return res.next_state, ctl_state, obs, {name: getattr(res, name) for name in _STEP_FIELDS}
+
+
+def _open_loop_step(plant, ctrl: torch.Tensor, state: PlantState, ctl_state, time: torch.Tensor):
+    res = plant.step(state, ctrl, time)
+    return res.next_state, None, res.observation, {name: getattr(res, name) for name in _STEP_FIELDS}
+
+
+_COMPILED: dict[str, Callable] = {}
+
+
+def _compiled(name: str, fn: Callable) -> Callable:
+    """One ``torch.compile`` wrapper per step kind, shared by all rollouts: new plants/controllers
+    of the same structure and batch size reuse its graphs (tensors are graph inputs, not constants)."""
+    if name not in _COMPILED:
+        # Inductor's vectorised CPU code for the float64 backward of this step corrupts the heap in
+        # torch 2.13 ("free(): invalid next size", tests/test_compiled.py); scalar C++ code is correct.
+        _COMPILED[name] = torch.compile(fn, dynamic=False, options={"cpp.vec_isa_ok": False})
+    return _COMPILED[name]
+
+
 def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = None, *,
             controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
-            n_steps: int | None = None, start_time: float = 0.0) -> Record:
+            n_steps: int | None = None, start_time: float = 0.0, compile: bool = False,
+            checkpoint_every: int | None = None) -> Record:
     """Run the torch plant for ``T`` steps.
 
     Args:
@@ -126,6 +154,11 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         controls: (B, T, U) open-loop controls in actuator order, or ``None`` with ``controller``.
         controller: closed loop: a :class:`Controller` or ``f(obs) -> ctrl (B, U)``; needs ``n_steps``.
         start_time: time of the first step, s.
+        compile: run each step through ``torch.compile`` (one fused graph per step, forward and
+            backward). The first call for a new batch size/dtype/structure compiles (tens of seconds
+            on CPU); it pays off for repeated rollouts (fitting, training, sweeps), not for one.
+        checkpoint_every: gradient checkpointing: keep only every ``checkpoint_every``-th state for
+            backward and recompute the steps in between (memory ∝ T / checkpoint_every instead of T).
 
     Returns:
         A :class:`Record` with ``T`` entries per series.
@@ -147,23 +180,42 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         n_steps = controls.shape[1]
     elif n_steps is None or int(n_steps) < 1:
         raise ValueError(f"n_steps must be a positive integer with a controller, got {n_steps}")
+    if checkpoint_every is not None and int(checkpoint_every) < 1:
+        raise ValueError(f"checkpoint_every must be a positive number of steps or None, got {checkpoint_every}")
+    n_steps = int(n_steps)
     ctl = as_controller(controller) if controller is not None else None
     ctl_state = ctl.initial_state(B, plant.dtype, plant.device) if ctl is not None else None
+    h = plant.timestep
+    times = start_time + h * torch.arange(n_steps, dtype=plant.dtype, device=plant.device)
+
+    if ctl is not None:
+        step_fn = _compiled("closed", _closed_loop_step) if compile else _closed_loop_step
+        one_step = lambda k, state, cs: step_fn(plant, ctl, state, cs, times[k])  # noqa: E731
+    else:
+        step_fn = _compiled("open", _open_loop_step) if compile else _open_loop_step
+        one_step = lambda k, state, cs: step_fn(plant, controls[:, k], state, cs, times[k])  # noqa: E731
+
+    def run(k0: int, k1: int, state, cs):
+        obs_chunk, step_chunk = [], []
+        for k in range(k0, k1):
+            state, cs, obs, fields_k = one_step(k, state, cs)
+            obs_chunk.append(obs)
+            step_chunk.append(fields_k)
+        return state, cs, obs_chunk, step_chunk
 
     state = initial_state
     obs_list: list[Observation] = []
     steps: list[dict[str, torch.Tensor]] = []
-    h = plant.timestep
-    for k in range(int(n_steps)):
-        obs = plant.observe(state, start_time + k * h)
-        if ctl is not None:
-            ctrl, ctl_state = ctl(obs, ctl_state)
+    chunk = n_steps if checkpoint_every is None else int(checkpoint_every)
+    for k0 in range(0, n_steps, chunk):
+        k1 = min(n_steps, k0 + chunk)
+        if checkpoint_every is None or not torch.is_grad_enabled():
+            state, ctl_state, obs_chunk, step_chunk = run(k0, k1, state, ctl_state)
         else:
-            ctrl = controls[:, k]
-        res = plant.advance(state, ctrl, obs)
-        obs_list.append(obs)
-        steps.append({name: getattr(res, name) for name in _STEP_FIELDS})
-        state = res.next_state
+            state, ctl_state, obs_chunk, step_chunk = torch.utils.checkpoint.checkpoint(
+                run, k0, k1, state, ctl_state, use_reentrant=False)
+        obs_list += obs_chunk
+        steps += step_chunk
     record = stack_record(obs_list, steps, state, plant.q_range if plant.joint_limited else None)
     if ctl is not None:
         bad = ~torch.isfinite(record.ctrl.detach()).all(dim=-1)

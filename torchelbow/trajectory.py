@@ -90,20 +90,18 @@ class RampAndHold:
             if not (np.isfinite(val) and val >= 0):
                 raise TrajectoryError(f"{name} must be a finite number ≥ 0 s, got {val}")
         try:
-            np.broadcast_shapes(v.shape, s.shape, e.shape)
+            arrays = np.broadcast_arrays(s, e, v)
         except ValueError:
             raise TrajectoryError("start_deg, end_deg and velocity_deg_s must have equal lengths or be scalars") from None
+        object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
 
     def _arrays(self, dtype, device):
-        s, e, v = (_as_batch(x, n) for x, n in ((self.start_deg, "start_deg"), (self.end_deg, "end_deg"),
-                                                (self.velocity_deg_s, "velocity_deg_s")))
-        s, e, v = np.broadcast_arrays(s, e, v)
-        return tuple(torch.as_tensor(np.array(x), dtype=dtype, device=device) for x in (s, e, v))
+        # built from Python floats: a constant for torch.compile, no NumPy in the step
+        return tuple(torch.tensor(a, dtype=dtype, device=device) for a in self._values)
 
     @property
     def batch_size(self) -> int:
-        return int(np.broadcast_shapes(*(np.atleast_1d(np.asarray(x)).shape for x in (
-            self.start_deg, self.end_deg, self.velocity_deg_s)))[0])
+        return len(self._values[0])
 
     def ramp_duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         s, e, v = self._arrays(dtype, device)
@@ -137,16 +135,18 @@ class MinimumJerk:
         d = _as_batch(self.move_duration_s, "move_duration_s")
         if np.any(d <= 0):
             raise TrajectoryError(f"move_duration_s must be > 0 s, got {d[d <= 0].tolist()}")
-        _as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg")
+        try:
+            arrays = np.broadcast_arrays(_as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg"), d)
+        except ValueError:
+            raise TrajectoryError("start_deg, end_deg and move_duration_s must have equal lengths or be scalars") from None
+        object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
 
     def _arrays(self, dtype, device):
-        arrs = np.broadcast_arrays(_as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg"),
-                                   _as_batch(self.move_duration_s, "move_duration_s"))
-        return tuple(torch.as_tensor(np.array(x), dtype=dtype, device=device) for x in arrs)
+        return tuple(torch.tensor(a, dtype=dtype, device=device) for a in self._values)
 
     @property
     def batch_size(self) -> int:
-        return int(self._arrays(torch.float64, None)[0].shape[0])
+        return len(self._values[0])
 
     def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         return self.hold_before_s + self._arrays(dtype, device)[2] + self.hold_after_s

@@ -50,10 +50,22 @@ def _normalize(v: torch.Tensor) -> torch.Tensor:
     return torch.where(ok, v / _safe(n, ok), e0)
 
 
+# Segments closer to parallel than this (|sin| of the angle between them) count as not crossing.
+# MuJoCo's is_intersect only skips |det| < mjMINVAL; next to a wrap switch the two tangent segments
+# of the right solution become collinear, their crossing parameters a, b -> 1 are decided by
+# round-off (relative error ~eps/sin), and the right tangent solution was rejected at random in a
+# band of ~1e-8 rad of joint angle below the switch, giving 2.7 cm length jumps that MuJoCo's own
+# evaluation does not show (tests/test_paths.py). Nearly parallel tangent segments can only be the
+# near-tangent case, where "not crossing" is the right answer.
+PARALLEL_SIN = 1e-6
+
+
 def _segments_intersect(p1: torch.Tensor, p2: torch.Tensor, p3: torch.Tensor, p4: torch.Tensor) -> torch.Tensor:
-    """2-D segments p1–p2 and p3–p4 cross (MuJoCo's ``is_intersect``); shapes (..., 2) → (...) bool."""
+    """2-D segments p1–p2 and p3–p4 cross (MuJoCo's ``is_intersect``, nearly parallel segments
+    excepted, see :data:`PARALLEL_SIN`); shapes (..., 2) → (...) bool."""
     det = (p4[..., 1] - p3[..., 1]) * (p2[..., 0] - p1[..., 0]) - (p4[..., 0] - p3[..., 0]) * (p2[..., 1] - p1[..., 1])
-    ok = det.abs() >= MJ_MINVAL
+    scale = (p2 - p1).norm(dim=-1) * (p4 - p3).norm(dim=-1)
+    ok = (det.abs() >= MJ_MINVAL) & (det.abs() >= PARALLEL_SIN * scale)
     det = _safe(det, ok)
     a = ((p4[..., 0] - p3[..., 0]) * (p1[..., 1] - p3[..., 1]) - (p4[..., 1] - p3[..., 1]) * (p1[..., 0] - p3[..., 0])) / det
     b = ((p2[..., 0] - p1[..., 0]) * (p1[..., 1] - p3[..., 1]) - (p2[..., 1] - p1[..., 1]) * (p1[..., 0] - p3[..., 0])) / det

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from torchelbow.model import ElbowModel, load_model
+from torchelbow.plant import check_state
 from torchelbow.rollout import Controller, Record, as_controller, stack_record
 from torchelbow.state import Observation, PlantState
 
@@ -86,8 +87,15 @@ class MujocoElbow:
         """Same contract as :func:`torchelbow.rollout.rollout`."""
         if (controls is None) == (controller is None):
             raise ValueError("give exactly one of controls (B, T, U) or controller")
+        # the same checks as the torch plant (any float dtype: MuJoCo computes in float64)
+        q = getattr(initial_state, "q", None)
+        check_state(initial_state, n_muscles=self.n_muscles, dtype=getattr(q, "dtype", torch.float64),
+                    device=getattr(q, "device", self.device),
+                    q_range=self.q_range if self.model.joint.limited else None)
         B = initial_state.q.shape[0]
         if controls is not None:
+            if not isinstance(controls, torch.Tensor):
+                raise TypeError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
             if controls.ndim != 3 or controls.shape[0] != B or controls.shape[2] != self.n_actuators:
                 raise ValueError(f"controls must have shape (B={B}, T, U={self.n_actuators}), got {tuple(controls.shape)}")
             if not bool(torch.isfinite(controls).all()):
@@ -108,6 +116,13 @@ class MujocoElbow:
             if ctl is not None:
                 ctrl_t, ctl_state = ctl(obs, ctl_state)
                 ctrl_k = ctrl_t.detach().cpu().numpy().astype(np.float64)
+                if ctrl_k.shape != (B, self.n_actuators):
+                    raise ValueError(f"the controller returned shape {ctrl_k.shape} at step {k}; expected "
+                                     f"(B={B}, U={self.n_actuators})")
+                if not np.isfinite(ctrl_k).all():
+                    b = int(np.flatnonzero(~np.isfinite(ctrl_k).all(axis=1))[0])
+                    raise ValueError(f"the controller returned NaN/inf at step {k} "
+                                     f"(t = {start_time + k * self.timestep:.4f} s), batch {b}")
             else:
                 ctrl_k = ctrl_np[:, k]
             out = np.empty((B, 2 * self.n_actuators + 3))

@@ -1,0 +1,74 @@
+"""Shared, session-scoped fixtures: the project model, torch plants and MuJoCo references.
+
+Building a plant costs a pytorch-kinematics chain and a MuJoCo compile, so every test module
+shares these. Tests must not modify them; tests that replace plant buffers build their own plant.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+import torchelbow
+from torchelbow.model import ElbowModel
+
+PROJECT_XML = Path(__file__).resolve().parents[1] / "assets" / "myoelbow_1dof6muscles_1dofexo.xml"
+
+
+def myo_sim_elbow_xml() -> Path | None:
+    """The original MyoSuite model in the ``myo_sim`` package, or None if it is not installed."""
+    try:
+        import myo_sim
+    except ImportError:
+        return None
+    path = Path(myo_sim.__file__).resolve().parent / "models" / "legacy" / "elbow" / "myoelbow_1dof6muscles_1dofexo.xml"
+    return path if path.is_file() else None
+
+
+@pytest.fixture(scope="session")
+def myo_sim_xml() -> Path:
+    """Path of the original myo_sim elbow MJCF; skips the test when myo_sim is not installed."""
+    path = myo_sim_elbow_xml()
+    if path is None:
+        pytest.skip("myo_sim is not installed")
+    return path
+
+
+@pytest.fixture(scope="session")
+def project_xml() -> Path:
+    return PROJECT_XML
+
+
+@pytest.fixture(scope="session")
+def model() -> ElbowModel:
+    return torchelbow.load_model()
+
+
+@pytest.fixture(scope="session")
+def plants(model) -> dict[bool, torchelbow.ElbowPlant]:
+    """float64 torch plants keyed by gravity on (True) / off (False)."""
+    return {g: torchelbow.ElbowPlant(model, gravity=g, dtype=torch.float64) for g in (False, True)}
+
+
+@pytest.fixture(scope="session")
+def plant(plants) -> torchelbow.ElbowPlant:
+    """The float64 plant of the stretch experiments (gravity off)."""
+    return plants[False]
+
+
+@pytest.fixture(scope="session")
+def mujocos(model):
+    """MuJoCo reference paths keyed by gravity on (True) / off (False)."""
+    from validate import MujocoElbow
+
+    return {g: MujocoElbow(model, gravity=g) for g in (False, True)}
+
+
+@pytest.fixture(scope="session")
+def wrap_switches(model) -> list[dict]:
+    """Joint angles where MuJoCo's wrap status of some tendon changes (bisection to 1e-14 rad)."""
+    from validate.parity import wrap_switch_angles
+
+    return wrap_switch_angles(model)

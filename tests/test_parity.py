@@ -1,0 +1,275 @@
+"""The torch plant equals MuJoCo step for step (DESIGN.md §2), in float64, gravity on and off.
+
+Three kinds of check, each against ``validate.MujocoElbow`` (MuJoCo's own ``mj_step``):
+
+* one step from random states over the whole joint range with random controls (hypothesis):
+  muscle length, velocity, moment, actuator forces, joint torque, qacc and the next state;
+* open-loop rollouts of 1000 steps (2 s) under random smooth controls (sums of sinusoids:
+  muscles in [0, 0.9], exo ctrl within ±0.8, i.e. ±6.8 N·m); rollouts whose joint angle
+  leaves the joint range on the MuJoCo path are filtered out before the comparison (MuJoCo's
+  soft joint limit is not modelled by the torch plant);
+* a closed loop: the same torch PD controller ``f(obs) -> ctrl`` drives the exo on both backends
+  to track a sinusoid.
+
+Measured maxima (mujoco 4.0.1, torch 2.13, x86-64; 4000 random one-step states, ~200 rollouts of
+1000 steps, seeds 1-2) are in the comments; tolerances are 10-100x those. Errors are float64
+round-off (different operation order in kinematics and wrapping) amplified by the muscle force
+curves (|dF/dL| up to ~1e5 N/m) and accumulated over the steps. One caveat: within ~1e-6 rad of
+a wrap switch the tendon length itself differs by up to 3.8e-10 m (tests/test_paths.py); a
+rollout step landing there (probability ~1e-4 per crossing) would raise the force error to ~1e-5 N.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import torchelbow
+from validate.parity import PARITY_KEYS, VERSION_KEYS, run_parity, smooth_controls
+
+Q_MIN, Q_MAX = 0.0, 2.26893
+
+# one step (measured max over 4000 random states)
+TOL_STEP = {
+    "muscle_length": 5e-13,  # m, measured 1.7e-14
+    "muscle_velocity": 1e-13,  # m/s, measured 3.1e-15
+    "muscle_moment": 1e-14,  # m/rad, measured 3.1e-16
+    "actuator_force": 5e-10,  # N, measured 1.7e-11 (forces up to 1.1e3 N)
+    "joint_torque": 5e-11,  # N·m, measured 8.2e-13
+    "qacc": 5e-10,  # rad/s², measured 9.2e-12 (|qacc| up to 8e2)
+    "q": 1e-14,  # rad, measured 4.4e-16
+    "qdot": 1e-12,  # rad/s, measured 1.9e-14
+    "act": 1e-15,  # measured 0 (the same arithmetic)
+    "ctrl": 0.0,  # the clamp is exact
+}
+# rollouts of 1000 steps (measured max over ~200 rollouts)
+TOL_ROLLOUT = {
+    "q": 2e-11,  # rad, measured 6.0e-13
+    "qdot": 1e-10,  # rad/s, measured 1.8e-12
+    "act": 1e-14,  # measured 0
+    "muscle_length": 1e-12,  # m, measured 4.0e-14
+    "muscle_moment": 5e-13,  # m/rad, measured 1.9e-14
+    "muscle_force": 1e-8,  # N, measured 2.2e-10
+    "joint_torque": 5e-10,  # N·m, measured 7.1e-12
+    "qacc": 5e-9,  # rad/s², measured 7.5e-11
+}
+# closed loop (PD on the exo), 1000 steps, fixed inputs (measured max over both gravity settings)
+TOL_CLOSED = {
+    "q": 5e-13,  # rad, measured 3.3e-15
+    "qdot": 2e-12,  # rad/s, measured 1.5e-14
+    "ctrl": 2e-12,  # exo ctrl = PD torque / 8.5, measured 1.0e-14
+    "muscle_force": 1e-9,  # N, measured 7.2e-12
+    "joint_torque": 2e-11,  # N·m, measured 1.5e-13
+}
+
+
+def _max_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.detach().double() - b.detach().double()).abs().max())
+
+
+def _assert_within(errors: dict[str, float], tols: dict[str, float], what: str) -> None:
+    bad = {k: (errors[k], tols[k]) for k in tols if errors[k] > tols[k]}
+    assert not bad, f"{what}: errors above tolerance (err, tol): {bad}"
+
+
+# --------------------------------------------------------------------------- one step
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    gravity=st.booleans(),
+    q=st.floats(Q_MIN, Q_MAX, **finite),
+    qdot=st.floats(-10.0, 10.0, **finite),
+    act=st.lists(st.floats(0.0, 1.0, **finite), min_size=6, max_size=6),
+    excitation=st.lists(st.floats(-0.1, 1.1, **finite), min_size=6, max_size=6),
+    exo=st.floats(-3.0, 3.0, **finite),
+)
+def test_one_step(plants, mujocos, gravity, q, qdot, act, excitation, exo):
+    plant, mj = plants[gravity], mujocos[gravity]
+    T = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
+    state = torchelbow.PlantState(T([q]), T([qdot]), T([act]))
+    ctrl = plant.make_ctrl(T([excitation]), T([exo]))
+    with torch.no_grad():
+        res = plant.step(state, ctrl)
+    ref = mj.rollout(state, ctrl.unsqueeze(1))
+    obs = res.observation
+    errors = {
+        "muscle_length": _max_err(obs.muscle_length, ref.muscle_length[:, 0]),
+        "muscle_velocity": _max_err(obs.muscle_velocity, ref.muscle_velocity[:, 0]),
+        "muscle_moment": _max_err(obs.muscle_moment, ref.muscle_moment[:, 0]),
+        "actuator_force": _max_err(res.actuator_force, ref.actuator_force[:, 0]),
+        "joint_torque": _max_err(res.joint_torque, ref.joint_torque[:, 0]),
+        "qacc": _max_err(res.qacc, ref.qacc[:, 0]),
+        "q": _max_err(res.next_state.q, ref.final_state.q),
+        "qdot": _max_err(res.next_state.qdot, ref.final_state.qdot),
+        "act": _max_err(res.next_state.act, ref.final_state.act),
+        "ctrl": _max_err(res.ctrl, ref.ctrl[:, 0]),
+    }
+    _assert_within(errors, TOL_STEP, f"one step at q={q!r}, gravity={gravity}")
+
+
+def test_one_step_batch_matches_mujoco_with_gravity_difference(plants, mujocos):
+    """A fixed batch: the gravity setting matters (non-trivial check) and both settings agree."""
+    q = torch.linspace(0.05, 2.2, 9, dtype=torch.float64)
+    state = torchelbow.PlantState(q, torch.zeros(9, dtype=torch.float64), torch.full((9, 6), 0.2, dtype=torch.float64))
+    ctrl = plants[False].make_ctrl(torch.full((9, 6), 0.3, dtype=torch.float64), torch.zeros(9, dtype=torch.float64))
+    qacc = {}
+    for g in (False, True):
+        with torch.no_grad():
+            res = plants[g].step(state, ctrl)
+        ref = mujocos[g].rollout(state, ctrl.unsqueeze(1))
+        assert _max_err(res.qacc, ref.qacc[:, 0]) <= TOL_STEP["qacc"]
+        qacc[g] = res.qacc
+    assert _max_err(qacc[True], qacc[False]) > 1.0  # gravity changes qacc by rad/s² amounts
+
+
+# --------------------------------------------------------------------------- open loop
+def _rollout_errors(rec, ref, keep) -> dict[str, float]:
+    out = {}
+    for k in ("q", "qdot", "act", "muscle_length", "muscle_moment", "muscle_force", "joint_torque", "qacc"):
+        a, b = getattr(rec, k)[keep], getattr(ref, k)[keep]
+        if k in ("q", "qdot", "act"):  # include the state after the last step
+            a = torch.cat([a, getattr(rec.final_state, k)[keep].unsqueeze(1)], 1)
+            b = torch.cat([b, getattr(ref.final_state, k)[keep].unsqueeze(1)], 1)
+        out[k] = _max_err(a, b)
+    return out
+
+
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    gravity=st.booleans(),
+    muscle_max=st.floats(0.05, 0.45, **finite),
+    exo_amp=st.floats(0.0, 0.8, **finite),
+    n_sines=st.integers(1, 4),
+)
+def test_open_loop_smooth_controls(plants, mujocos, seed, gravity, muscle_max, exo_amp, n_sines):
+    plant, mj = plants[gravity], mujocos[gravity]
+    rng = np.random.default_rng(seed)
+    B, T = 4, 1000
+    ctrl = smooth_controls(plant, B, T, rng, muscle_max=muscle_max, exo_amp=exo_amp, n_sines=n_sines)
+    assert ctrl.shape == (B, T, plant.n_actuators)
+    muscles = ctrl[:, :, plant.muscle_ctrl_index]
+    assert float(muscles.min()) >= 0.0 and float(muscles.max()) <= 2 * muscle_max + 1e-12
+    q0 = torch.as_tensor(rng.uniform(0.25, 2.0, B), dtype=torch.float64)
+    state = torchelbow.PlantState(q0, torch.zeros(B, dtype=torch.float64), muscles[:, 0].clone())
+    ref = mj.rollout(state, ctrl)  # cheap: screen first, then run the torch plant on the survivors
+    keep = ~ref.left_joint_range
+    assume(bool(keep.any()))
+    idx = keep.nonzero()[:, 0]
+    sub = torchelbow.PlantState(*(x[idx] for x in state))
+    with torch.no_grad():
+        rec = torchelbow.rollout(plant, sub, ctrl[idx])
+    ref = mj.rollout(sub, ctrl[idx])
+    assert not bool(rec.left_joint_range.any())
+    errors = _rollout_errors(rec, ref, slice(None))
+    print(f"open loop (gravity={gravity}, {len(idx)} of {B} in range): " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    _assert_within(errors, TOL_ROLLOUT, "open-loop rollout")
+
+
+def test_open_loop_crosses_both_wrap_switches(plants, mujocos, wrap_switches):
+    """A fixed sweep between the joint ends through both wrap switches (BRA ~0.78, triceps ~1.24)."""
+    plant, mj = plants[False], mujocos[False]
+    T = 1000
+    t = torch.arange(T, dtype=torch.float64) * plant.timestep
+    exo = (0.3 * torch.sin(2 * math.pi * 1.0 * t)).expand(2, T)  # ±2.55 N·m at 1 Hz: q in ~[0.06, 1.52]
+    ctrl = plant.make_ctrl(torch.full((2 * T, 6), 0.02, dtype=torch.float64), exo.reshape(-1)).reshape(2, T, -1)
+    state = plant.initial_state(torch.tensor([1.0, 1.02], dtype=torch.float64), 0.0, 0.02)
+    with torch.no_grad():
+        rec = torchelbow.rollout(plant, state, ctrl)
+    ref = mj.rollout(state, ctrl)
+    assert not bool(rec.left_joint_range.any()) and not bool(ref.left_joint_range.any())
+    for s in wrap_switches:  # every switch is crossed, by each rollout
+        assert (rec.q.min(1).values < s["below"]).all() and (rec.q.max(1).values > s["above"]).all()
+    errors = _rollout_errors(rec, ref, slice(None))
+    print("switch-crossing rollout: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    _assert_within(errors, TOL_ROLLOUT, "switch-crossing rollout")
+
+
+# --------------------------------------------------------------------------- closed loop
+class SinePD:
+    """Exo PD tracking q_ref(t) = 1.1 + 0.6 sin(2π 0.5 t) with light co-contraction: a plain
+    ``f(obs) -> ctrl`` written with torch ops (the same callable drives both backends)."""
+
+    def __init__(self, plant, kp=60.0, kd=3.0, excitation=0.05):
+        self.plant, self.kp, self.kd, self.excitation = plant, kp, kd, excitation
+
+    def __call__(self, obs):
+        w = 2 * math.pi * 0.5
+        q_ref = 1.1 + 0.6 * torch.sin(w * obs.time)
+        qdot_ref = 0.6 * w * torch.cos(w * obs.time)
+        torque = self.kp * (q_ref - obs.q) + self.kd * (qdot_ref - obs.qdot)
+        gear = float(self.plant.motor_gear[0])
+        excitation = torch.full_like(obs.act, self.excitation)
+        return self.plant.make_ctrl(excitation, torque / gear)
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_closed_loop_pd(plants, mujocos, gravity):
+    plant, mj = plants[gravity], mujocos[gravity]
+    controller = SinePD(plant)
+    state = plant.initial_state(torch.tensor([0.9, 1.3], dtype=torch.float64), 0.0, 0.05)
+    with torch.no_grad():
+        rec = torchelbow.rollout(plant, state, controller=controller, n_steps=1000)
+    ref = mj.rollout(state, controller=controller, n_steps=1000)
+    assert not bool(rec.left_joint_range.any()) and not bool(ref.left_joint_range.any())
+    q_ref = 1.1 + 0.6 * torch.sin(2 * math.pi * 0.5 * rec.time)
+    assert float((rec.q - q_ref)[:, 250:].abs().max()) < 0.1  # it tracks (after the transient)
+    errors = {
+        "q": _max_err(torch.cat([rec.q, rec.final_state.q[:, None]], 1), torch.cat([ref.q, ref.final_state.q[:, None]], 1)),
+        "qdot": _max_err(rec.qdot, ref.qdot),
+        "ctrl": _max_err(rec.ctrl, ref.ctrl),
+        "muscle_force": _max_err(rec.muscle_force, ref.muscle_force),
+        "joint_torque": _max_err(rec.joint_torque, ref.joint_torque),
+    }
+    print(f"closed loop (gravity={gravity}): " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    _assert_within(errors, TOL_CLOSED, "closed-loop PD")
+
+
+# --------------------------------------------------------------------------- the sweep
+def test_parity_sweep_smoke():
+    details: dict = {}
+    out = run_parity(n_states=8, n_rollouts=2, n_steps=100, seed=3, details=details)
+    assert list(out) == list(PARITY_KEYS) + list(VERSION_KEYS)
+    for k in PARITY_KEYS:
+        assert isinstance(out[k], float) and math.isfinite(out[k]) and out[k] >= 0.0, k
+    assert isinstance(out["mujoco_version"], str) and isinstance(out["torch_version"], str)
+    assert out["tendon_length_m"] < 1e-12 and out["rollout_q_rad"] < 1e-11 and out["actuator_force_n"] < 1e-8
+    assert set(details) >= {"gravity_off", "gravity_on"}
+    # fixed and seeded: the same numbers again
+    assert run_parity(n_states=8, n_rollouts=2, n_steps=100, seed=3) == out
+
+
+def test_rollout_inputs_are_regenerated_not_dropped(plant, mujocos):
+    """Candidates leaving the joint range are replaced deterministically by later draws."""
+    from validate.parity import in_range_rollout_inputs
+
+    rng = np.random.default_rng(0)
+    # strong muscles and a big exo: many candidates leave the range
+    state, ctrl, rejected = in_range_rollout_inputs(plant, mujocos[False], 4, 300, rng, muscle_max=0.5, exo_amp=3.0)
+    assert state.q.shape == (4,) and ctrl.shape == (4, 300, plant.n_actuators)
+    assert rejected > 0
+    assert not bool(mujocos[False].rollout(state, ctrl).left_joint_range.any())
+    state2, ctrl2, rejected2 = in_range_rollout_inputs(plant, mujocos[False], 4, 300, np.random.default_rng(0),
+                                                       muscle_max=0.5, exo_amp=3.0)
+    assert torch.equal(ctrl, ctrl2) and torch.equal(state.q, state2.q) and rejected == rejected2
+
+
+def test_validate_cli_writes_exact_keys(tmp_path, capsys):
+    import json
+
+    from validate.__main__ import main
+
+    path = tmp_path / "out" / "parity.json"
+    assert main(["parity", "--states", "4", "--rollouts", "2", "--steps", "20", "--seed", "1", "--json", str(path)]) == 0
+    data = json.loads(path.read_text())
+    assert list(data) == list(PARITY_KEYS) + list(VERSION_KEYS)
+    assert all(isinstance(data[k], float) for k in PARITY_KEYS)
+    printed = capsys.readouterr().out
+    assert all(k in printed for k in PARITY_KEYS) and "max |torch - mujoco|" in printed

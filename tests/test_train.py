@@ -1,0 +1,342 @@
+"""Neural reflex, voluntary policy and their training (issue 5): tiny configurations, fast."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import pytest
+import torch
+
+from torchelbow import ElbowPlant
+from torchelbow.neural import (
+    CheckpointError,
+    ConcatLaw,
+    NeuralReflex,
+    NeuralReflexConfig,
+    VoluntaryPolicy,
+    VoluntaryPolicyConfig,
+    load_checkpoint,
+    load_policy_checkpoint,
+    load_reflex_checkpoint,
+    save_checkpoint,
+    stack_condition,
+)
+from torchelbow.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.reflex import ReflexConfig, derive_normalizers, spasticity_preset
+from train.common import ConfigError, load_config
+from train.reflex import (
+    ImitationData,
+    PlantLoss,
+    RecordingLaw,
+    ReflexTrainConfig,
+    equation_law,
+    imitation_loss,
+    make_trials,
+    record_imitation,
+    train_imitation,
+    train_through_plant,
+)
+from train.voluntary import VoluntaryTrainConfig, build_policy, episode_loss, policy_rollout
+
+# a short stretch: 80 -> 100 deg at 90 deg/s (0.22 s ramp) with tiny holds, ~135 steps
+TINY = StretchProtocol(start_deg=80.0, end_deg=100.0, hold_before_s=0.02, hold_after_s=0.03)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small ops: one intra-op thread is fastest (and much faster on a shared 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def plant() -> ElbowPlant:
+    return ElbowPlant(gravity=False)
+
+
+@pytest.fixture(scope="module")
+def norms(plant):
+    return derive_normalizers(plant)  # the default protocol's (80 -> 160 deg), as the trainer uses
+
+
+def _protocol(norms, base=TINY):
+    return StretchProtocol(start_deg=base.start_deg, end_deg=base.end_deg, hold_before_s=base.hold_before_s,
+                           hold_after_s=base.hold_after_s, normalizers=norms)
+
+
+def _net(norms, arch="mlp", seed=0, **kw):
+    torch.manual_seed(seed)
+    return NeuralReflex(NeuralReflexConfig(arch=arch, hidden=16, layers=2, gru_hidden=8, **kw), norms)
+
+
+@pytest.fixture(scope="module")
+def recorded(plant, norms):
+    """Equation run of length and velocity models (G = 1, 3) at 90 deg/s, law recorded."""
+    trials = make_trials(["length", "velocity"], [1.0, 3.0], [90.0], 0.1)
+    protocol = _protocol(norms)
+    recorder = RecordingLaw(equation_law(stack_condition(trials, 3), norms))
+    with torch.no_grad():
+        result = run_stretch(trials, protocol, plant=plant, law=recorder)
+    return trials, protocol, result, recorder
+
+
+# ----------------------------------------------------------------------------------- module
+@pytest.mark.parametrize("arch", ["mlp", "gru"])
+def test_output_is_in_unit_interval_and_zero_is_reachable(norms, arch):
+    net = _net(norms, arch)
+    law = net.bind([spasticity_preset("hybrid", 2.0)] * 5)
+    x = torch.randn(5, 3, dtype=torch.float64)
+    out = law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs())
+    assert out.shape == (5, 3) and bool(((out >= 0) & (out <= 1)).all())
+    with torch.no_grad():
+        net.head.bias.fill_(-100.0)
+    law.reset()
+    assert bool((law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs()) == 0).all())  # exactly no reflex
+    with torch.no_grad():
+        net.head.bias.fill_(100.0)
+    law.reset()
+    assert bool((law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs()) == 1).all())
+
+
+def test_gru_step_calls_equal_the_sequence_form(norms):
+    net = _net(norms, "gru")
+    trials = [Trial(spasticity_preset("velocity", g), 50.0) for g in (1.0, 2.0)]
+    law = net.bind(trials)
+    g = torch.Generator().manual_seed(1)
+    l, v, f = (torch.rand(2, 7, 3, generator=g, dtype=torch.float64) for _ in range(3))
+    steps = torch.stack([law(l[:, k], v[:, k], 500 * f[:, k]) for k in range(7)], dim=1)
+    seq, _ = net.sequence(l, v, 500 * f, law.condition)
+    assert torch.allclose(steps, seq, atol=1e-14, rtol=0)
+    law.reset()
+    assert law.hidden is None
+
+
+def test_bound_law_rejects_a_wrong_batch(norms):
+    law = _net(norms).bind([spasticity_preset("length", 1.0)] * 3)
+    x = torch.zeros(4, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="bound to 3 trials"):
+        law(x, x, x)
+
+
+# ----------------------------------------------------------------------------------- training
+def test_imitation_reduces_the_loss(recorded, norms):
+    trials, _, result, recorder = recorded
+    data = record_imitation(result, recorder, range(len(trials)))
+    for arch in ("mlp", "gru"):
+        net = _net(norms, arch)
+        before = imitation_loss(net, data)
+        losses = train_imitation(net, data, norms, steps=40, batch=256, lr=1e-2, jitter=0.02, augment_fraction=0.5, relabel_gains=(1.0, 3.0),
+                                 window=40, burn_in=5, generator=torch.Generator().manual_seed(0))
+        after = imitation_loss(net, data)
+        assert len(losses) == 40
+        assert after < 0.5 * before, f"{arch}: imitation MSE {before:.3g} -> {after:.3g}"
+
+
+def test_recorded_law_reproduces_the_equation_run(plant, recorded):
+    """Wrapping the equation law to record it does not change the rollout."""
+    trials, protocol, result, _ = recorded
+    plain = run_stretch(trials, protocol, plant=plant)
+    assert torch.equal(plain.resistance_torque_nm, result.resistance_torque_nm)
+
+
+def test_training_through_the_plant_reduces_the_loss(plant, recorded, norms):
+    trials, protocol, result, _ = recorded
+    idx = [0, 2]  # length G=1, velocity G=1
+    nets = {"length": _net(norms, seed=1), "velocity": _net(norms, seed=2)}
+    with torch.no_grad():  # start from an obviously wrong reflex: constant excitation 0.3
+        for n in nets.values():
+            n.head.bias.fill_(0.3)
+    loss = PlantLoss([trials[i] for i in idx], protocol, plant, norms, result, idx, ramp_s=0.06)
+    history = train_through_plant(nets, loss, iters=3, lr=3e-2, grad_clip=10.0)
+    assert len(history) == 4
+    assert min(history[1:]) < 0.8 * history[0], history
+    assert loss(nets).item() == pytest.approx(min(history), rel=1e-9)  # the best iterate is kept
+
+
+def test_concat_law_matches_separate_runs(plant, recorded, norms):
+    trials, protocol, _, _ = recorded
+    nets = {"length": _net(norms, seed=3), "velocity": _net(norms, seed=4)}
+    with torch.no_grad():
+        both = run_stretch(trials, protocol, plant=plant,
+                           law=ConcatLaw([nets["length"].bind(trials[:2]), nets["velocity"].bind(trials[2:])], [2, 2]))
+        alone = run_stretch(trials[2:], protocol, plant=plant, law=nets["velocity"].bind(trials[2:]))
+    assert (both.resistance_torque_nm[2:] - alone.resistance_torque_nm).abs().max() < 1e-9
+
+
+# ----------------------------------------------------------------------------------- backends
+@pytest.mark.parametrize("arch", ["mlp", "gru"])
+def test_neural_reflex_gives_the_same_torque_on_both_backends(plant, norms, arch):
+    net = _net(norms, arch, seed=5)
+    with torch.no_grad():
+        net.head.bias.add_(0.05)  # make sure the reflex is active (nonzero excitation)
+    trials = [Trial(spasticity_preset("hybrid", 2.0), 90.0), Trial(spasticity_preset("length", 1.0), 60.0)]
+    protocol = _protocol(norms)
+    with torch.no_grad():
+        a = run_stretch(trials, protocol, plant=plant, law=net.bind(trials))
+        b = run_stretch(trials, protocol, plant=plant, law=net.bind(trials), backend="mujoco")
+    assert float(a.excitation[..., 3:].max()) > 0.01
+    err = (a.resistance_torque_nm - b.resistance_torque_nm).abs().max().item()
+    # measured ≈ 1e-12 N·m (float64 round-off of the two plants through the closed loop)
+    assert err < 1e-8, f"{arch}: torch and MuJoCo torque traces differ by {err:.3g} N·m"
+    assert (a.record.q - b.record.q).abs().max().item() < 1e-10
+
+
+# ----------------------------------------------------------------------------------- checkpoints
+@pytest.mark.parametrize("arch", ["mlp", "gru"])
+def test_reflex_checkpoint_round_trip(tmp_path, norms, arch):
+    net = _net(norms, arch, seed=6, model="hybrid")
+    path = save_checkpoint(net, tmp_path / "net.pt", metadata={"note": "x"})
+    loaded, meta = load_checkpoint(path)
+    assert isinstance(loaded, NeuralReflex) and loaded.config == net.config and meta == {"note": "x"}
+    trials = [Trial(spasticity_preset("hybrid", g), 50.0) for g in (1.0, 2.5)]
+    g = torch.Generator().manual_seed(2)
+    la, lb = net.bind(trials), loaded.bind(trials)
+    for _ in range(3):
+        l, v, f = (torch.rand(2, 3, generator=g, dtype=torch.float64) for _ in range(3))
+        assert torch.equal(la(0.3 + 0.05 * l, v, 400 * f), lb(0.3 + 0.05 * l, v, 400 * f))
+    assert loaded.normalizers() == net.normalizers()
+
+
+def test_policy_checkpoint_round_trip_and_drive(tmp_path, plant):
+    policy = build_policy(VoluntaryTrainConfig(hidden=8, layers=1), plant)
+    loaded = load_policy_checkpoint(save_checkpoint(policy, tmp_path / "p.pt"))
+    state = plant.initial_state(torch.tensor([1.0, 1.5], dtype=torch.float64))
+    obs = plant.observe(state)
+    assert torch.equal(policy(torch.tensor(0.5), obs), loaded(torch.tensor(0.5), obs))
+    with torch.no_grad():  # usable as the supraspinal drive of the stretch protocol
+        r = run_stretch([Trial(spasticity_preset("none"), 90.0)], TINY, plant=plant, drive=loaded.as_drive(80.0, 0.5))
+    assert float(r.excitation.min()) > 0 and bool(torch.isfinite(r.resistance_torque_nm).all())
+
+
+# ----------------------------------------------------------------------------------- voluntary
+def test_voluntary_training_through_the_plant_reduces_the_loss(plant):
+    cfg = VoluntaryTrainConfig(hidden=16, layers=1, settle_s=0.05, horizon_start_s=0.12, horizon_s=0.12)
+    policy = build_policy(cfg, plant)
+    start = torch.tensor([100.0, 140.0, 80.0], dtype=torch.float64)
+    target = torch.tensor([120.0, 110.0, 90.0], dtype=torch.float64)
+    idx = torch.as_tensor(plant.model.muscles.actuator_ids)
+    opt = torch.optim.Adam(policy.parameters(), lr=2e-2)
+    losses = []
+    for _ in range(4):
+        rec, tq = policy_rollout(policy, plant, start, target, 0.12)
+        loss = episode_loss(rec, tq, cfg, idx)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    with torch.no_grad():
+        rec, tq = policy_rollout(policy, plant, start, target, 0.12)
+        final = episode_loss(rec, tq, cfg, idx).item()
+    assert final < losses[0], losses + [final]
+    assert rec.ctrl[..., 0].abs().max() == 0  # the robot is passive
+
+
+# ----------------------------------------------------------------------------------- bad input
+def _payload(path):
+    return torch.load(path, weights_only=True)
+
+
+def test_checkpoint_of_another_architecture_is_rejected(tmp_path, norms):
+    path = save_checkpoint(_net(norms), tmp_path / "a.pt")
+    p = _payload(path)
+    p["config"]["hidden"] = 32
+    torch.save(p, tmp_path / "b.pt")
+    with pytest.raises(CheckpointError, match=r"shapes do not match.*encoder\.0\.weight"):
+        load_reflex_checkpoint(tmp_path / "b.pt")
+    p["config"]["hidden"] = 16
+    p["config"]["arch"] = "gru"
+    torch.save(p, tmp_path / "c.pt")
+    with pytest.raises(CheckpointError, match=r"missing keys \['gru\."):
+        load_reflex_checkpoint(tmp_path / "c.pt")
+
+
+def test_checkpoint_with_missing_keys_is_rejected(tmp_path, norms):
+    p = _payload(save_checkpoint(_net(norms), tmp_path / "a.pt"))
+    del p["state_dict"]["head.weight"]
+    torch.save(p, tmp_path / "b.pt")
+    with pytest.raises(CheckpointError, match=r"missing keys \['head.weight'\]"):
+        load_reflex_checkpoint(tmp_path / "b.pt")
+    del p["state_dict"]["l_r"]
+    torch.save(p, tmp_path / "c.pt")
+    with pytest.raises(CheckpointError, match="normaliser buffer.*l_r"):
+        load_reflex_checkpoint(tmp_path / "c.pt")
+    del p["config"]
+    torch.save(p, tmp_path / "d.pt")
+    with pytest.raises(CheckpointError, match="missing the 'config' entry"):
+        load_reflex_checkpoint(tmp_path / "d.pt")
+
+
+def test_checkpoint_config_with_unknown_field_is_rejected(tmp_path, norms):
+    p = _payload(save_checkpoint(_net(norms), tmp_path / "a.pt"))
+    p["config"]["dropout"] = 0.1
+    torch.save(p, tmp_path / "b.pt")
+    with pytest.raises(CheckpointError, match=r"unknown field\(s\) \['dropout'\]"):
+        load_reflex_checkpoint(tmp_path / "b.pt")
+    p["config"].pop("dropout")
+    p["config"]["arch"] = "lstm"
+    torch.save(p, tmp_path / "c.pt")
+    with pytest.raises(CheckpointError, match="arch must be 'mlp' or 'gru'"):
+        load_reflex_checkpoint(tmp_path / "c.pt")
+
+
+def test_wrong_kind_or_file_is_rejected(tmp_path, plant, norms):
+    policy_path = save_checkpoint(build_policy(VoluntaryTrainConfig(hidden=8, layers=1), plant), tmp_path / "p.pt")
+    with pytest.raises(CheckpointError, match="holds a 'voluntary_policy', expected a 'neural_reflex'"):
+        load_reflex_checkpoint(policy_path)
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
+        load_reflex_checkpoint(tmp_path / "junk.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a torchelbow neural checkpoint"):
+        load_reflex_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not found"):
+        load_reflex_checkpoint(tmp_path / "missing.pt")
+    p = _payload(save_checkpoint(_net(norms), tmp_path / "a.pt"))
+    p["state_dict"]["head.bias"] = torch.tensor([float("nan")], dtype=torch.float64)
+    torch.save(p, tmp_path / "nan.pt")
+    with pytest.raises(CheckpointError, match=r"NaN/inf: \['head.bias'\]"):
+        load_reflex_checkpoint(tmp_path / "nan.pt")
+
+
+def test_training_configs_with_unknown_or_bad_fields_are_rejected(tmp_path):
+    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['learning_rate'\]"):
+        load_config(ReflexTrainConfig, {"learning_rate": 1e-3})
+    (tmp_path / "c.json").write_text(json.dumps({"plant_iters": 2, "typo_field": 1}))
+    with pytest.raises(ConfigError, match="typo_field"):
+        load_config(ReflexTrainConfig, tmp_path / "c.json")
+    with pytest.raises(ConfigError, match="not held out"):
+        load_config(ReflexTrainConfig, {"eval_velocities": [30.0]})
+    with pytest.raises(ConfigError, match="models must be"):
+        load_config(ReflexTrainConfig, {"models": ["spastic"]})
+    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['horizon'\]"):
+        load_config(VoluntaryTrainConfig, {"horizon": 1.0})
+    with pytest.raises(ConfigError, match="not held out"):
+        load_config(VoluntaryTrainConfig, {"eval_targets_deg": [60.0]})
+    cfg = load_config(ReflexTrainConfig, {"train_gains": [1, 3]}, {"plant_iters": 3})
+    assert cfg.train_gains == (1, 3) and cfg.plant_iters == 3
+
+
+def test_imitation_data_with_nan_is_rejected(recorded):
+    trials, _, result, recorder = recorded
+    data = record_imitation(result, recorder, range(len(trials)))
+    bad = data.velocity.clone()
+    bad[1, 7, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"imitation data 'velocity' contains 1 NaN/inf value\(s\) \(first at index \(1, 7, 2\)\)"):
+        ImitationData(data.length, bad, data.force, data.target, data.condition, data.mask, data.models)
+    bad_t = data.target.clone()
+    bad_t[0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="'target' contains"):
+        ImitationData(data.length, data.velocity, data.force, bad_t, data.condition, data.mask, data.models)
+
+
+def test_bad_module_configs_are_rejected(norms):
+    with pytest.raises(ValueError, match="hidden must be an integer"):
+        NeuralReflexConfig(hidden=0)
+    with pytest.raises(ValueError, match="per-trial normalisers"):
+        from torchelbow.reflex import ReflexNormalizers
+        NeuralReflex(NeuralReflexConfig(), ReflexNormalizers(norms.muscles, *(torch.ones(2, 3) for _ in range(4))))
+    with pytest.raises(ValueError, match="unknown field|VoluntaryPolicyConfig"):
+        VoluntaryPolicyConfig.from_dict({"hiden": 3})

@@ -1,0 +1,348 @@
+"""Figures of stretch experiments (matplotlib, PNG), from a :class:`~torchelbow.analysis.StretchAnalysis`.
+
+Figures are drawn on :class:`matplotlib.figure.Figure` objects (Agg canvas), never through
+``pyplot``'s global state, so importing this module does not change the user's backend.
+Angles are clinical (180° = extended); torques are positive when they oppose the extension.
+
+Paper figures (:func:`paper_figures`): ``torque_angle.png`` (resistance torque vs angle per model
+and gain), ``reflex_torque_angle.png`` (the same for the reflex torque ``T_s``),
+``torque_time_G3.png``, ``excitation_BIClong_90.png`` and ``hybrid_vs_mcpherson.png``.
+Single-parameter-set figures (:func:`stretch_figures`): ``torque_angle.png``, ``torque_time.png``,
+``excitation.png``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+
+from torchelbow.analysis import StretchAnalysis, load_mcpherson_reference, reference_rmse
+
+__all__ = [
+    "velocity_colors",
+    "plot_torque_angle_grid",
+    "plot_torque_time",
+    "plot_excitation",
+    "plot_hybrid_vs_reference",
+    "paper_figures",
+    "stretch_figures",
+]
+
+PAPER_MODELS = ("length", "velocity", "force", "hybrid")
+MODEL_COLORS = {"length": "tab:blue", "velocity": "tab:orange", "force": "tab:green", "hybrid": "tab:red",
+                "none": "black", "custom": "tab:purple"}
+DPI = 120
+
+
+def velocity_colors(velocities: Sequence[float]) -> dict[float, tuple]:
+    """A viridis colour per velocity (slowest dark, fastest yellow)."""
+    vs = sorted(set(float(v) for v in velocities))
+    cmap = colormaps["viridis"]
+    return {v: cmap(0.9 * i / max(1, len(vs) - 1)) for i, v in enumerate(vs)}
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().double().numpy()
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def _vlabel(v: float) -> str:
+    return f"{v:g} °/s"
+
+
+def _trial_series(an: StretchAnalysis, b: int) -> dict[str, np.ndarray]:
+    r = an.result
+    n = int(r.n_steps[b])
+    return dict(t=_np(r.time_s[b])[:n], torque=_np(r.resistance_torque_nm[b])[:n],
+                excitation=_np(r.excitation[b])[:n], activation=_np(r.record.act[b])[:n])
+
+
+def _torque_angle_panel(ax, an: StretchAnalysis, idx: Sequence[int], quantity: str, colors, baseline: bool):
+    for b in sorted(idx, key=lambda i: an.metrics[i].velocity_deg_s):
+        m = an.metrics[b]
+        y = an.ramp_total_torque_nm[b] if quantity == "total" else an.ramp_reflex_torque_nm[b]
+        label = _vlabel(m.velocity_deg_s) + (" (robot saturated)" if m.saturated else "")
+        ax.plot(an.ramp_angle_deg[b], y, color=colors[m.velocity_deg_s], lw=1.2, label=label)
+    if baseline and quantity == "total":
+        ax.plot(an.baseline.angle_deg, an.baseline.torque_nm, "k--", lw=1.0,
+                label=f"$T_e$ (reflexes off, {an.baseline.velocity_deg_s:g} °/s)")
+    ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
+    ax.grid(alpha=0.3)
+
+
+def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "total",
+                           models: Sequence[str] = PAPER_MODELS, gains: Sequence[float] = (1.0, 2.0, 3.0),
+                           threshold: float = 0.1) -> Path:
+    """Rows = models, columns = gains G (threshold λ), lines = velocities; ``quantity`` is
+    ``"total"`` (resistance torque, with the elastic baseline dashed) or ``"reflex"`` (``T_s``)."""
+    colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
+    fig = Figure(figsize=(4.0 * len(gains), 2.9 * len(models) + 0.6), layout="constrained")
+    axes = fig.subplots(len(models), len(gains), sharex=True, squeeze=False)
+    ylab = "resistance torque $T_{total}$ [N·m]" if quantity == "total" else "reflex torque $T_s$ [N·m]"
+    for i, model in enumerate(models):
+        for j, g in enumerate(gains):
+            ax = axes[i, j]
+            idx = an.find(model=model, gain=g, threshold=threshold)
+            if idx:
+                _torque_angle_panel(ax, an, idx, quantity, colors, baseline=True)
+                sat = sorted(an.metrics[b].velocity_deg_s for b in idx if an.metrics[b].saturated)
+                if sat:
+                    ax.text(0.02, 0.97, f"robot saturated at {_ranges(sat, colors)} °/s", transform=ax.transAxes,
+                            va="top", fontsize=7, color="tab:red",
+                            bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.0))
+            else:
+                ax.text(0.5, 0.5, "not simulated", ha="center", va="center", transform=ax.transAxes, color="0.5")
+            ax.set_title(f"{model}, G = {g:g}, λ = {threshold:g}", fontsize=10)
+            if j == 0:
+                ax.set_ylabel(ylab, fontsize=9)
+            if i == len(models) - 1:
+                ax.set_xlabel("elbow angle θ [deg] (180 = extended)", fontsize=9)
+    _ramp_xlim(axes.ravel(), an)
+    handles, labels = _velocity_legend(axes, colors, an, baseline=quantity == "total")
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
+    what = "Resistance" if quantity == "total" else "Reflex"
+    fig.suptitle(f"{what} torque vs elbow angle during the stretch ramp", fontsize=11)
+    return _save(fig, path)
+
+
+def _ranges(values: Sequence[float], all_values) -> str:
+    """'30–90' for consecutive runs of the sweep's velocities, joined by commas."""
+    order = sorted(all_values)
+    pos = [order.index(v) for v in values]
+    runs, start = [], 0
+    for i in range(1, len(pos) + 1):
+        if i == len(pos) or pos[i] != pos[i - 1] + 1:
+            a, b = values[start], values[i - 1]
+            runs.append(f"{a:g}" if a == b else f"{a:g}–{b:g}")
+            start = i
+    return ", ".join(runs)
+
+
+def _ramp_xlim(axes, an: StretchAnalysis) -> None:
+    """Show the protocol's angle range (± 4°): trials that overshoot it (robot saturated, joint range
+    left) are flagged in the summary, not drawn to the end."""
+    p = an.result.protocol
+    if abs(an.result.ramp_start_s - p.hold_before_s) < 1e-9:
+        for ax in axes:
+            ax.set_xlim(p.start_deg - 4.0, p.end_deg + 4.0)
+
+
+def _velocity_legend(axes, colors, an: StretchAnalysis, baseline: bool = True):
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=c, lw=1.5) for c in colors.values()]
+    labels = [_vlabel(v) for v in colors]
+    if baseline:
+        handles.append(Line2D([], [], color="k", ls="--", lw=1.0))
+        labels.append(f"$T_e$ (reflexes off, {an.baseline.velocity_deg_s:g} °/s)")
+    return handles, labels
+
+
+def plot_torque_time(an: StretchAnalysis, path: Path, *, gain: float = 3.0, threshold: float = 0.1,
+                     models: Sequence[str] = PAPER_MODELS) -> Path:
+    """Resistance torque vs time at one gain G, one panel per model, lines = velocities."""
+    colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
+    ncol = 2 if len(models) > 1 else 1
+    nrow = math.ceil(len(models) / ncol)
+    fig = Figure(figsize=(6.0 * ncol, 3.3 * nrow + 0.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).ravel()
+    limit = an.result.torque_limit_nm
+    for ax, model in zip(axes, models):
+        idx = an.find(model=model, gain=gain, threshold=threshold)
+        for b in sorted(idx, key=lambda i: an.metrics[i].velocity_deg_s):
+            s = _trial_series(an, b)
+            ax.plot(s["t"], s["torque"], color=colors[an.metrics[b].velocity_deg_s], lw=1.0)
+        ax.axhline(limit, color="tab:red", ls=":", lw=0.8)
+        ax.axhline(-limit, color="tab:red", ls=":", lw=0.8)
+        ax.set_title(f"{model}, G = {gain:g}, λ = {threshold:g}", fontsize=10)
+        ax.set_xlabel("time [s]", fontsize=9)
+        ax.set_ylabel("resistance torque [N·m]", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(models):]:
+        ax.set_visible(False)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=c, lw=1.5) for c in colors.values()]
+    labels = [_vlabel(v) for v in colors]
+    handles.append(Line2D([], [], color="tab:red", ls=":", lw=0.8))
+    labels.append(f"robot limit ±{limit:g} N·m")
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
+    fig.suptitle(f"Resistance torque vs time, G = {gain:g}", fontsize=11)
+    return _save(fig, path)
+
+
+def plot_excitation(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", velocity_deg_s: float = 90.0,
+                    gains: Sequence[float] = (2.0, 3.0), threshold: float = 0.1,
+                    models: Sequence[str] = PAPER_MODELS) -> Path:
+    """Excitation (solid) and activation (dotted) of one muscle vs time at one velocity, one panel
+    per gain G, lines = models."""
+    k = an.result.muscle_names.index(muscle)
+    fig = Figure(figsize=(6.0 * len(gains), 4.1), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(gains), squeeze=False)).ravel()
+    for ax, g in zip(axes, gains):
+        for model in models:
+            idx = an.find(model=model, gain=g, threshold=threshold, velocity_deg_s=velocity_deg_s)
+            if not idx:
+                continue
+            s = _trial_series(an, idx[0])
+            c = MODEL_COLORS.get(model, None)
+            ax.plot(s["t"], s["excitation"][:, k], color=c, lw=1.1, label=model)
+            ax.plot(s["t"], s["activation"][:, k], color=c, lw=0.9, ls=":")
+        r = an.result
+        ax.axvspan(r.ramp_start_s, float(r.ramp_end_s[idx[0]]) if idx else r.ramp_start_s, color="0.92", zorder=0)
+        ax.set_ylim(-0.03, 1.05)
+        ax.set_title(f"{muscle}, {velocity_deg_s:g} °/s, G = {g:g}, λ = {threshold:g}", fontsize=10)
+        ax.set_xlabel("time [s]", fontsize=9)
+        ax.set_ylabel("excitation / activation [0–1]", fontsize=9)
+        ax.grid(alpha=0.3)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Line2D([], [], color=MODEL_COLORS[m], lw=1.5) for m in models]
+    labels = list(models)
+    handles += [Line2D([], [], color="k", lw=1.1), Line2D([], [], color="k", lw=0.9, ls=":"), Patch(color="0.92")]
+    labels += ["excitation", "activation", "stretch ramp"]
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
+    return _save(fig, path)
+
+
+def plot_hybrid_vs_reference(an: StretchAnalysis, path: Path, trial: int, *, reference=None,
+                             reference_label: str = "McPherson et al. 2019 (patient)") -> tuple[Path, float, int]:
+    """Simulated reflex torque ``T_s`` of ``trial`` vs a reference curve; the legend shows the
+    RMSE at the reference angles (see :func:`~torchelbow.analysis.reference_rmse`).
+    Returns ``(path, rmse_nm, points used)``."""
+    ref_a, ref_t = load_mcpherson_reference() if reference is None else reference
+    a, ts = an.ramp_angle_deg[trial], an.ramp_reflex_torque_nm[trial]
+    rmse, n = reference_rmse(a, ts, ref_a, ref_t)
+    m = an.metrics[trial]
+    g, lam = m.gain_length, m.threshold_length
+    fig = Figure(figsize=(7.0, 4.6), layout="constrained")
+    ax = fig.subplots()
+    ax.plot(a, ts, color="tab:red", lw=1.6,
+            label=f"simulation: {m.model}, G = {g:g}, λ = {lam:g}, {m.velocity_deg_s:g} °/s")
+    ax.plot(ref_a, ref_t, "o-", color="k", ms=3.5, lw=0.8, label=reference_label)
+    ax.plot([], [], " ", label=f"RMSE = {rmse:.2f} N·m ({n} of {len(ref_a)} reference points, "
+                               f"{max(ref_a.min(), a.min()):.0f}–{min(ref_a.max(), a.max()):.0f}°)")
+    if math.isfinite(m.onset_angle_deg):
+        ax.axvline(m.onset_angle_deg, color="tab:red", ls=":", lw=0.8)
+        ax.text(m.onset_angle_deg, 0.3, f" onset {m.onset_angle_deg:.0f}°", va="center", fontsize=8,
+                color="tab:red", transform=ax.get_xaxis_transform())
+    ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
+    ax.set_xlabel("elbow angle θ [deg] (180 = extended)")
+    ax.set_ylabel("reflex torque $T_s$ [N·m]")
+    ax.set_title("Reflex torque: hybrid model vs patient data", fontsize=11)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return _save(fig, path), rmse, n
+
+
+def paper_figures(an: StretchAnalysis, out_dir: Path) -> dict[str, object]:
+    """All paper figures into ``out_dir``; returns ``{"files": [paths], "rmse_nm": float | None,
+    "rmse_points": int, "hybrid_trial": int | None}``. Figures whose trials are missing are skipped;
+    with no 90 °/s trial the fastest velocity is used (and named in the file)."""
+    out_dir = Path(out_dir)
+    files = [plot_torque_angle_grid(an, out_dir / "torque_angle.png", quantity="total"),
+             plot_torque_angle_grid(an, out_dir / "reflex_torque_angle.png", quantity="reflex")]
+    if an.find(gain=3.0, threshold=0.1):
+        files.append(plot_torque_time(an, out_dir / "torque_time_G3.png", gain=3.0))
+    vs = sorted({m.velocity_deg_s for m in an.metrics})
+    v_fig = 90.0 if 90.0 in vs else vs[-1]
+    muscle = "BIClong" if "BIClong" in an.result.muscle_names else an.result.muscle_names[0]
+    if an.find(velocity_deg_s=v_fig, gain=2.0) or an.find(velocity_deg_s=v_fig, gain=3.0):
+        files.append(plot_excitation(an, out_dir / f"excitation_{muscle}_{v_fig:g}.png", muscle=muscle,
+                                     velocity_deg_s=v_fig))
+    out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None}
+    idx = an.find(model="hybrid", gain=2.0, threshold=0.35, velocity_deg_s=v_fig)
+    if idx:
+        p, rmse, n = plot_hybrid_vs_reference(an, out_dir / "hybrid_vs_mcpherson.png", idx[0])
+        files.append(p)
+        out.update(rmse_nm=rmse, rmse_points=n, hybrid_trial=idx[0])
+    out["files"] = files
+    return out
+
+
+def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | None = None) -> list[Path]:
+    """Figures of one parameter set over velocities (``trials``: indices to draw, default all
+    trials with a reflex, or all if none has): ``torque_angle.png`` (resistance torque with the
+    elastic baseline, and reflex torque), ``torque_time.png``, ``excitation.png`` (reflex muscles)."""
+    out_dir = Path(out_dir)
+    if trials is None:
+        trials = [m.trial for m in an.metrics if not m.reflex_off] or [m.trial for m in an.metrics]
+    trials = sorted(trials, key=lambda i: an.metrics[i].velocity_deg_s)
+    colors = velocity_colors([an.metrics[b].velocity_deg_s for b in trials])
+    m0 = an.metrics[trials[0]]
+    title = (f"{m0.model}: G_l={_fmt(m0.gain_length)}, G_v={_fmt(m0.gain_velocity)}, G_f={_fmt(m0.gain_force)}, "
+             f"λ_l={_fmt(m0.threshold_length)}, λ_v={_fmt(m0.threshold_velocity)}, λ_f={_fmt(m0.threshold_force)}")
+    files = []
+
+    fig = Figure(figsize=(11.0, 4.3), layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2, sharex=True)
+    _torque_angle_panel(ax1, an, trials, "total", colors, baseline=True)
+    _torque_angle_panel(ax2, an, trials, "reflex", colors, baseline=False)
+    ax1.set_ylabel("resistance torque $T_{total}$ [N·m]")
+    ax2.set_ylabel("reflex torque $T_s$ [N·m]")
+    for ax in (ax1, ax2):
+        ax.set_xlabel("elbow angle θ [deg] (180 = extended)")
+    for b in trials:
+        m = an.metrics[b]
+        if math.isfinite(m.onset_angle_deg):
+            ts = an.ramp_reflex_torque_nm[b]
+            k = int(np.argmax(ts >= an.settings["onset_fraction"] * m.peak_reflex_torque_nm))
+            ax2.plot(an.ramp_angle_deg[b][k], ts[k], "v", color=colors[m.velocity_deg_s], ms=6)
+    ax1.legend(fontsize=7)
+    ax2.set_title("reflex torque $T_s$ (▼ onset)", fontsize=9)
+    ax1.set_title("resistance torque during the ramp", fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    files.append(_save(fig, out_dir / "torque_angle.png"))
+
+    fig = Figure(figsize=(8.0, 4.3), layout="constrained")
+    ax = fig.subplots()
+    for b in trials:
+        s = _trial_series(an, b)
+        ax.plot(s["t"], s["torque"], color=colors[an.metrics[b].velocity_deg_s], lw=1.0,
+                label=_vlabel(an.metrics[b].velocity_deg_s))
+    lim = an.result.torque_limit_nm
+    ax.axhline(lim, color="tab:red", ls=":", lw=0.8, label=f"robot limit ±{lim:g} N·m")
+    ax.axhline(-lim, color="tab:red", ls=":", lw=0.8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("resistance torque [N·m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    files.append(_save(fig, out_dir / "torque_time.png"))
+
+    reflex = list(an.result.reflex_muscles)
+    fig = Figure(figsize=(4.2 * len(reflex), 3.8), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(reflex), squeeze=False)).ravel()
+    for ax, name in zip(axes, reflex):
+        k = an.result.muscle_names.index(name)
+        for b in trials:
+            s = _trial_series(an, b)
+            ax.plot(s["t"], s["excitation"][:, k], color=colors[an.metrics[b].velocity_deg_s], lw=1.0,
+                    label=_vlabel(an.metrics[b].velocity_deg_s))
+        ax.set_ylim(-0.03, 1.05)
+        ax.set_title(f"{name} excitation", fontsize=10)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("excitation [0–1]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    files.append(_save(fig, out_dir / "excitation.png"))
+    return files
+
+
+def _fmt(v) -> str:
+    if isinstance(v, tuple):
+        return "/".join(f"{x:g}" for x in v)
+    return f"{v:g}"
