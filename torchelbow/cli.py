@@ -132,7 +132,7 @@ def _common(p: argparse.ArgumentParser, *, out_default: str, normalizers_default
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="torchelbow", description="Stretch a (spastic) MyoSuite elbow with a rehabilitation robot.")
     parser.add_argument("--version", action="version", version=f"torchelbow {_version()}")
-    sub = parser.add_subparsers(dest="command", metavar="{stretch,paper}", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="{stretch,paper,fit}", parser_class=_Parser)
     sub.required = True
 
     s = sub.add_parser("stretch", help="one model or parameter set over a list of velocities",
@@ -161,6 +161,44 @@ def build_parser() -> argparse.ArgumentParser:
                                    "reflexes off at every velocity; writes the paper's figures.")
     _common(p, out_default="torchelbow_paper", normalizers_default="paper")
     p.set_defaults(func=_cmd_paper)
+
+    f = sub.add_parser("fit", help="fit reflex parameters to measured torque-angle curves by gradient",
+                       description="Fit gains/thresholds (and optionally the delay) of a spasticity model to "
+                                   "reference reflex-torque curves (CSV angle_deg,torque_nm) by backprop through "
+                                   "the stretch rollouts. Writes DIR/fit.json and DIR/fit.png.")
+    f.add_argument("--reference", action="append", required=True, metavar="FILE.csv",
+                   help="reference curve (repeat for several; pair each with a --velocity)")
+    f.add_argument("--velocity", action="append", type=float, required=True, metavar="DEG_S",
+                   help="stretch velocity of each reference, deg/s")
+    f.add_argument("--model", choices=MODELS[1:], default="hybrid", help="spasticity model (default hybrid)")
+    f.add_argument("--params", default=None,
+                   help="comma-separated ReflexParams fields to fit each on its own (default: the model's "
+                        "gain and threshold; the hybrid ties length and velocity)")
+    f.add_argument("--per-muscle", action="store_true", help="one value per reflex muscle")
+    f.add_argument("--fit-delay", action="store_true", help="also fit the reflex delay")
+    f.add_argument("--initial", default=None, metavar="NAME=VALUE,...",
+                   help="initial values, e.g. gain=2,threshold=0.35 (default gain 1, threshold 0.2)")
+    f.add_argument("--optimizer", choices=("adam", "lbfgs"), default="lbfgs", help="default lbfgs")
+    f.add_argument("--iterations", type=int, default=30, help="maximum iterations (default 30)")
+    f.add_argument("--tolerance", type=float, default=1e-4, help="relative improvement to stop at (default 1e-4)")
+    f.add_argument("--learning-rate", type=float, default=0.1, help="Adam learning rate (default 0.1)")
+    f.add_argument("--restarts", type=int, default=4, help="random restarts run as one batch (default 4)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the restarts (default 0)")
+    f.add_argument("--start-angle", type=float, default=80.0, help="start elbow angle, deg (default 80)")
+    f.add_argument("--end-angle", type=float, default=160.0, help="end elbow angle, deg (default 160)")
+    f.add_argument("--normalizers", choices=("derived", "paper"), default="derived", help="default derived")
+    f.add_argument("--reflex-delay-ms", type=float, default=30.0, help="reflex delay, ms (default 30)")
+    f.add_argument("--reflex-period-ms", type=float, default=None, help="reflex update period, ms (default every step)")
+    f.add_argument("--hold-before-s", type=float, default=0.8, help="hold before the ramp, s (default 0.8)")
+    f.add_argument("--hold-after-s", type=float, default=0.5, help="hold after the ramp, s (default 0.5)")
+    f.add_argument("--dtype", choices=("float32", "float64"), default="float64", help="default float64")
+    f.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    f.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
+    f.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
+                   help="gradient checkpointing every STEPS plant steps (less memory, more compute)")
+    f.add_argument("--no-progress", action="store_true", help="no progress bar")
+    f.add_argument("--out", default="torchelbow_fit", help="output directory (default torchelbow_fit)")
+    f.set_defaults(func=_cmd_fit)
     return parser
 
 
@@ -437,6 +475,82 @@ def _cmd_paper(args) -> int:
         notes.append(f"hybrid (G=2, λ=0.35, {m.velocity_deg_s:g} °/s) reflex torque vs McPherson et al. 2019: "
                      f"RMSE = {info['rmse_nm']:.2f} N·m over {info['rmse_points']} reference points")
     return _finish(an, args, out, wall, caught, figs, {**_run_info(args), **extra}, compact=True, notes=tuple(notes))
+
+
+def _parse_initial(text: str | None) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in (text or "").split(","):
+        if not item.strip():
+            continue
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise CLIError(f"--initial expects NAME=VALUE pairs separated by commas, got {item!r}")
+    return out
+
+
+def _cmd_fit(args) -> int:
+    import json
+    import time as _time
+
+    import torch
+
+    from torchelbow import fitting
+    from torchelbow.figures import plot_fit
+    from torchelbow.protocol import StretchProtocol
+    from torchelbow.reflex import ReflexConfig, spasticity_preset
+
+    if len(args.reference) != len(args.velocity):
+        raise CLIError(f"give one --velocity per --reference (got {len(args.reference)} references and "
+                       f"{len(args.velocity)} velocities)")
+    dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
+    curves = [fitting.load_reference_csv(path, v) for path, v in zip(args.reference, args.velocity)]
+    fields = [f.strip() for f in args.params.split(",")] if args.params else None
+    period_s = None if args.reflex_period_ms is None else args.reflex_period_ms / 1000.0
+    protocol = StretchProtocol(start_deg=args.start_angle, end_deg=args.end_angle, hold_before_s=args.hold_before_s,
+                               hold_after_s=args.hold_after_s, normalizers=args.normalizers,
+                               reflex=ReflexConfig(delay_s=args.reflex_delay_ms / 1000.0, period_s=period_s))
+    initial = _parse_initial(args.initial)
+    params = fitting.default_fit_parameters(args.model, per_muscle=args.per_muscle, fit_delay=args.fit_delay,
+                                            fields=fields)
+    unknown = set(initial) - {p.name for p in params}
+    if unknown:
+        raise CLIError(f"--initial names unknown parameter(s) {sorted(unknown)}; fitted: {[p.name for p in params]}")
+    config = fitting.FitConfig(optimizer=args.optimizer, iterations=args.iterations, tolerance=args.tolerance,
+                               learning_rate=args.learning_rate, restarts=args.restarts, seed=args.seed,
+                               progress=not args.no_progress)
+    t0 = _time.perf_counter()
+    loss = fitting.StretchLoss(curves, params, spasticity_preset(args.model, 0.0), protocol, dtype=dtype,
+                               device=args.device, compile=not args.no_compile,
+                               checkpoint_every=args.checkpoint_every)
+    if loss.n_excluded:
+        print(f"note: {loss.n_excluded} of {loss.n_used + loss.n_excluded} reference points lie outside the "
+              f"stretch range [{protocol.start_deg:g}, {protocol.end_deg:g}] deg and are not fitted")
+    try:
+        result = fitting.fit_reflex(loss, config, initial)
+    except fitting.FitDivergedError as exc:
+        print(f"torchelbow: fit diverged: {exc}", file=sys.stderr)
+        return 1
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = result.to_json()
+    doc["wall_s"] = _time.perf_counter() - t0  # includes the passive baseline runs and compilation
+    doc.update(model=args.model, optimizer=args.optimizer, restarts=args.restarts,
+               references=[{"file": str(c.source), "velocity_deg_s": c.velocity_deg_s} for c in curves],
+               protocol=dict(start_deg=protocol.start_deg, end_deg=protocol.end_deg, normalizers=args.normalizers,
+                             reflex_delay_ms=args.reflex_delay_ms, reflex_period_ms=args.reflex_period_ms),
+               reflex_torque_definition="T_s = T_total - T_i - T_v - T_e(theta), see torchelbow.analysis")
+    (out / "fit.json").write_text(json.dumps(doc, indent=2))
+    best = torch.tensor([[result.params[p.name] for p in params]], dtype=dtype, device=args.device)
+    start = torch.tensor([[initial.get(p.name, p.initial) for p in params]], dtype=dtype, device=args.device)
+    plot_fit(curves, loss.reflex_curves(best), loss.reflex_curves(start), result, out / "fit.png")
+    print(f"fitted {', '.join(f'{k} = {v:.4g}' for k, v in result.params.items())}: RMSE {result.rmse_nm:.3f} N·m "
+          f"(initial {result.initial_rmse_nm:.3f}) in {result.iterations} iterations, {doc['wall_s']:.1f} s")
+    print(f"wrote {out / 'fit.json'} and {out / 'fit.png'}")
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------- main

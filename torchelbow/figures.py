@@ -346,3 +346,26 @@ def _fmt(v) -> str:
     if isinstance(v, tuple):
         return "/".join(f"{x:g}" for x in v)
     return f"{v:g}"
+
+
+def plot_fit(curves, fitted, initial, result, path: Path) -> Path:
+    """Fitted (and initial) simulated reflex torque ``T_s`` vs angle against the reference curves.
+
+    ``fitted``/``initial``: per reference curve, ``(angle_deg, T_s)`` arrays of the best parameter set
+    and of the starting point (from :meth:`torchelbow.fitting.StretchLoss.reflex_curves`)."""
+    fig = Figure(figsize=(7.0, 4.6), constrained_layout=True)
+    ax = fig.subplots()
+    colors = velocity_colors([c.velocity_deg_s for c in curves])
+    for c, (a_fit, t_fit), (a_init, t_init) in zip(curves, fitted, initial):
+        col = colors[c.velocity_deg_s]
+        ax.plot(c.angle_deg, c.torque_nm, "o", color=col, ms=4, label=f"reference {_vlabel(c.velocity_deg_s)}")
+        ax.plot(a_fit, t_fit, "-", color=col, lw=2, label=f"fitted {_vlabel(c.velocity_deg_s)}")
+        ax.plot(a_init, t_init, ":", color=col, lw=1.2, label=f"initial {_vlabel(c.velocity_deg_s)}")
+    params = ", ".join(f"{k} = {v:.3g}" for k, v in result.params.items())
+    ax.set_title(f"fit: {params}\nRMSE = {result.rmse_nm:.2f} N·m (initial {result.initial_rmse_nm:.2f} N·m)",
+                 fontsize=9)
+    ax.set_xlabel("elbow angle [deg] (180 = extended)")
+    ax.set_ylabel("reflex torque $T_s$ [N·m] (+ opposes extension)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    return _save(fig, path)

@@ -2,13 +2,16 @@
 
 Loss (what is fitted)
 ---------------------
-The *reflex torque* ``T_s = T_total - T_e(θ)`` (DESIGN.md §5) of the simulated stretch at each
-reference curve's velocity is compared with the reference torque at the reference angles:
-``T_total`` is the robot's resistance torque (positive opposes extension), linearly interpolated
-at each reference angle on the constant-velocity part of the stretch; ``T_e(θ)`` is the passive
-elastic baseline, the resistance torque of a reflexes-off stretch at
-``baseline_velocity_deg_s`` (default 10 °/s, the paper's lowest velocity), computed once with the
-same protocol and not differentiated. The loss is the RMSE over all points of all curves (N·m).
+The *reflex torque* ``T_s`` of the simulated stretch at each reference curve's velocity is compared
+with the reference torque at the reference angles. ``T_s`` is defined exactly as in
+:mod:`torchelbow.analysis` (one definition for analysis, figures and fitting):
+``T_s = T_total - T_i - T_v - T_e(θ)`` — resistance torque (positive opposes extension) minus the
+measured inertial torque ``I_eff θ̈``, minus the viscous torque ``b_v (θ̇ - v_0)`` and the passive
+elastic baseline ``T_e(θ)`` of a reflexes-off stretch at ``baseline_velocity_deg_s`` ``v_0``
+(default 10 °/s, the paper's lowest velocity). ``T_e``, ``b_v`` and ``I_eff`` come from reflexes-off
+runs with the same protocol, computed once and not differentiated; the per-step series is
+linearly interpolated at each reference angle on the constant-velocity part of the stretch and is
+differentiable in the reflex parameters. The loss is the RMSE over all points of all curves (N·m).
 Reference points outside the stretch's angle range cannot be simulated: they are excluded and
 counted (``FitResult.n_points_excluded``, printed by the CLI); fewer than 3 remaining points is an
 error.
@@ -220,11 +223,16 @@ class StretchLoss:
 
     ``__call__(values)`` with ``values`` (S, P) (S parameter sets, columns = ``parameters``) returns
     the per-set RMSE (S,) in N·m. Builds S × len(curves) trials and runs them as one batch.
+    ``compile``/``checkpoint_every`` are passed to the rollout (compile pays off after a few
+    iterations; checkpointing trades recomputation for memory in long or large fits).
     """
 
     def __init__(self, curves: Sequence[ReferenceCurve], parameters: Sequence[FitParameter], base: ReflexParams,
                  protocol: StretchProtocol | None = None, *, baseline_velocity_deg_s: float = 10.0,
-                 plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None):
+                 plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None,
+                 compile: bool = False, checkpoint_every: int | None = None):
+        self.compile = compile
+        self.checkpoint_every = checkpoint_every
         if not curves:
             raise ReferenceError_("at least one reference curve is needed")
         self.protocol = protocol or StretchProtocol()
@@ -253,21 +261,28 @@ class StretchLoss:
             n = int(m.sum())
             ang[i, :n], tor[i, :n], wts[i, :n] = c.angle_deg[m], c.torque_nm[m], 1.0
             ang[i, n:] = c.angle_deg[m][-1]
-        base_te = self._passive_baseline(baseline_velocity_deg_s, ang)
+        base_te = self._passive_terms(baseline_velocity_deg_s, ang)
         self.ref_angle = torch.as_tensor(ang, dtype=dt, device=dev)
         self.ref_reflex = torch.as_tensor(tor, dtype=dt, device=dev)
         self.weights = torch.as_tensor(wts, dtype=dt, device=dev)
         self.baseline = torch.as_tensor(base_te, dtype=dt, device=dev)  # T_e at the reference angles
 
-    def _passive_baseline(self, velocity: float, angles: np.ndarray) -> np.ndarray:
+    def _passive_terms(self, velocity: float, angles: np.ndarray) -> np.ndarray:
+        """``T_e`` at the reference angles; sets ``b_v``, ``I_eff`` and ``v_0`` (as the analysis does)."""
+        from torchelbow.analysis import analyze
+
         self.protocol.check_velocity(velocity)
+        velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})
         with torch.no_grad():
-            res = run_stretch([Trial(spasticity_preset("none"), velocity)], self.protocol, plant=self.plant)
-        ramp = res.on_ramp[0].cpu().numpy()
-        theta = res.angle_deg[0].cpu().numpy()[ramp]
-        torque = res.resistance_torque_nm[0].cpu().numpy()[ramp]
-        order = np.argsort(theta)
-        return np.interp(angles, theta[order], torque[order])
+            off = run_stretch([Trial(spasticity_preset("none"), v) for v in velocities], self.protocol,
+                              plant=self.plant)
+        passive = analyze(off, plant=self.plant)
+        b_v = passive.settings["viscous_damping_nm_s_per_rad"]
+        self.viscous_damping = float(b_v) if math.isfinite(b_v) else 0.0
+        self.effective_inertia = float(passive.settings["effective_inertia_kg_m2"])
+        self.baseline_speed_rad_s = math.radians(float(velocity))
+        self._baseline_fn = passive.baseline
+        return passive.baseline(angles)
 
     def reflex_params(self, values: torch.Tensor) -> tuple[ReflexParams, torch.Tensor | None]:
         """(S, P) values → batched ReflexParams with (S, R) tensors, and delay (S,) or None."""
@@ -299,22 +314,45 @@ class StretchLoss:
         protocol = self.protocol
         if delay is not None:
             protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(C)))
-        return run_stretch(trials, protocol, plant=self.plant, law=None)
+        return run_stretch(trials, protocol, plant=self.plant, compile=self.compile,
+                           checkpoint_every=self.checkpoint_every)
+
+    def _series(self, res) -> torch.Tensor:
+        """(B, T) ``T_total - T_i - T_v``; ``T_s`` is this minus ``T_e(θ)``."""
+        rec = res.record
+        inertial = -self.effective_inertia * rec.qacc  # T_i, resistance sign
+        viscous = self.viscous_damping * (-rec.qdot - self.baseline_speed_rad_s)  # T_v relative to v_0
+        return res.resistance_torque_nm - inertial - viscous
+
+    def reflex_curves(self, values: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Simulated ``T_s`` vs angle on the ramp, per trial (parameter set-major), for plotting."""
+        from torchelbow.analysis import PassiveBaseline  # noqa: F401  (same definition as the analysis)
+
+        with torch.no_grad():
+            res = self.simulate(values)
+            series = self._series(res)
+        out = []
+        for b in range(series.shape[0]):
+            m = res.on_ramp[b]
+            a = res.angle_deg[b][m].cpu().numpy()
+            out.append((a, series[b][m].cpu().numpy() - self._baseline_fn(a)))
+        return out
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         S, C = values.shape[0], len(self.curves)
         res = self.simulate(values)
-        sim = interpolate_on_ramp(res, self.ref_angle.repeat(S, 1))  # (S*C, J) T_total at ref angles
+        sim = interpolate_on_ramp(res, self.ref_angle.repeat(S, 1), self._series(res))  # (S*C, J) at ref angles
         err = (sim - self.baseline.repeat(S, 1) - self.ref_reflex.repeat(S, 1)) * self.weights.repeat(S, 1)
         sq = err.pow(2).reshape(S, C, -1).sum(dim=(1, 2))
         return torch.sqrt(sq / self.n_used)
 
 
-def interpolate_on_ramp(result, angles_deg: torch.Tensor) -> torch.Tensor:
-    """Resistance torque (B, J) at the given angles (B, J), linear in the simulated angle on each
-    trial's constant-velocity part; differentiable in the torques and the simulated angles."""
+def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor | None = None) -> torch.Tensor:
+    """A (B, T) series (default: the resistance torque) at the given angles (B, J), linear in the
+    simulated angle on each trial's constant-velocity part; differentiable in the series and the
+    simulated angles."""
     theta = result.angle_deg
-    torque = result.resistance_torque_nm
+    torque = result.resistance_torque_nm if series is None else series
     ramp = result.on_ramp
     t = result.time_s
     with torch.no_grad():

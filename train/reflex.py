@@ -106,17 +106,17 @@ class ReflexTrainConfig:
     activation: str = "relu"
     conditioning: str = "film"
     # imitation
-    imitation_steps: int = 3000
-    imitation_batch: int = 2048
+    imitation_steps: int = 1500
+    imitation_batch: int = 1024
     imitation_lr: float = 3e-3
     jitter: float = 0.02  # std of the jitter, in normalised input units (x_l, x_v, x_f)
     augment_fraction: float = 0.5  # share of each batch jittered and relabelled at a random *train* gain
     gru_window: int = 200
     gru_burn_in: int = 40
     # through the plant
-    plant_iters: int = 12
-    plant_lr: float = 3e-4
-    plant_ramp_s: float = 0.6
+    plant_iters: int = 8
+    plant_lr: float = 2e-5
+    plant_ramp_s: float = 0.5
     plant_velocities: tuple[float, ...] = ()  # empty: the train velocities
     plant_grad_clip: float = 1.0
     # misc
