@@ -197,7 +197,8 @@ class StretchResult:
     def on_ramp(self) -> torch.Tensor:
         """(B, T) the constant-velocity part of each trial's reference."""
         t = self.record.time
-        return (t >= self.ramp_start_s) & (t <= self.ramp_end_s.unsqueeze(1)) & self.valid
+        # the sample at ramp_end already has reference velocity 0: not part of the ramp
+        return (t >= self.ramp_start_s) & (t < self.ramp_end_s.unsqueeze(1)) & self.valid
 
     @property
     def excitation(self) -> torch.Tensor:
@@ -289,6 +290,9 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
         sim = plant
     elif backend == "mujoco":
         from validate.mujoco_path import MujocoElbow
+
+        if plant.dtype != torch.float64 or plant.device.type != "cpu":
+            raise ValueError(f"backend 'mujoco' runs in float64 on the CPU; got dtype {plant.dtype} on {plant.device}")
 
         sim = MujocoElbow(plant.model, gravity=protocol.gravity)
     else:
