@@ -112,6 +112,11 @@ def test_gru_step_calls_equal_the_sequence_form(norms):
     assert torch.allclose(steps, seq, atol=1e-14, rtol=0)
     law.reset()
     assert law.hidden is None
+    state = law.initial_state(2)  # functional form: same outputs, self.hidden untouched
+    for k in range(7):
+        out, state = law.step(l[:, k], v[:, k], 500 * f[:, k], state)
+        assert torch.allclose(out, steps[:, k], atol=1e-14, rtol=0)
+    assert law.hidden is None
 
 
 def test_bound_law_rejects_a_wrong_batch(norms):
@@ -171,7 +176,7 @@ def test_concat_law_matches_separate_runs(plant, recorded, norms):
 def test_neural_reflex_gives_the_same_torque_on_both_backends(plant, norms, arch):
     net = _net(norms, arch, seed=5)
     with torch.no_grad():
-        net.head.bias.add_(0.05)  # make sure the reflex is active (nonzero excitation)
+        net.head.bias.add_(0.2)  # make sure the reflex is active (nonzero excitation)
     trials = [Trial(spasticity_preset("hybrid", 2.0), 90.0), Trial(spasticity_preset("length", 1.0), 60.0)]
     protocol = _protocol(norms)
     with torch.no_grad():
@@ -179,7 +184,8 @@ def test_neural_reflex_gives_the_same_torque_on_both_backends(plant, norms, arch
         b = run_stretch(trials, protocol, plant=plant, law=net.bind(trials), backend="mujoco")
     assert float(a.excitation[..., 3:].max()) > 0.01
     err = (a.resistance_torque_nm - b.resistance_torque_nm).abs().max().item()
-    # measured ≈ 1e-12 N·m (float64 round-off of the two plants through the closed loop)
+    # measured 1.3e-13 (mlp) and 9.9e-14 (gru) N·m here, ≤ 1.0e-12 N·m for the trained default networks
+    # over full 80 -> 160 deg stretches (float64 round-off of the two plants through the closed loop)
     assert err < 1e-8, f"{arch}: torch and MuJoCo torque traces differ by {err:.3g} N·m"
     assert (a.record.q - b.record.q).abs().max().item() < 1e-10
 
@@ -340,3 +346,12 @@ def test_bad_module_configs_are_rejected(norms):
         NeuralReflex(NeuralReflexConfig(), ReflexNormalizers(norms.muscles, *(torch.ones(2, 3) for _ in range(4))))
     with pytest.raises(ValueError, match="unknown field|VoluntaryPolicyConfig"):
         VoluntaryPolicyConfig.from_dict({"hiden": 3})
+
+
+def test_binding_to_another_model_type_warns(norms):
+    net = _net(norms, model="length")
+    with pytest.warns(UserWarning, match="trained for the 'length' model is bound to \\['force'\\]"):
+        net.bind([Trial(spasticity_preset("force", 1.0), 50.0)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        net.bind([Trial(spasticity_preset("length", 2.0), 50.0)])

@@ -114,6 +114,8 @@ def _common(p: argparse.ArgumentParser, *, out_default: str, normalizers_default
                    help="comma-separated reflex muscles (default BIClong,BICshort,BRA, the paper's LHB, SHB, BRD)")
     g.add_argument("--hold-before-s", type=float, default=0.8, help="hold before the ramp, s (default 0.8)")
     g.add_argument("--hold-after-s", type=float, default=0.5, help="hold after the ramp, s (default 0.5)")
+    g.add_argument("--reflex-checkpoint", default=None, metavar="PATH",
+                   help="use a trained neural reflex (python -m train.reflex) instead of the equations")
     g.add_argument("--torque-limit-nm", type=float, default=30.0, help="robot torque limit, N·m (default 30)")
     a = p.add_argument_group("analysis and output")
     a.add_argument("--out", default=out_default, help=f"output directory (default {out_default})")
@@ -302,8 +304,13 @@ def _simulate(trials, protocol, args, plant, dtype, device, trajectory=None, n_s
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
+            law = None
+            if getattr(args, "reflex_checkpoint", None):
+                from torchelbow.neural import load_reflex_checkpoint
+
+                law = load_reflex_checkpoint(args.reflex_checkpoint, dtype=dtype, device=device)
             result = run_stretch(trials, protocol, backend=args.backend, plant=plant, trajectory=trajectory,
-                                 drive=drive, dtype=dtype, device=device)
+                                 law=law, drive=drive, dtype=dtype, device=device)
         finally:
             bar.close()
     return result, time.perf_counter() - t0, [str(w.message) for w in caught]

@@ -14,15 +14,18 @@ Inputs are normalised inside the module with the reflex normalisers (buffers ``l
 ``x_l = (l - l_0)/l_r`` (0 at the stretch's start, 1 at its end), ``x_v = v/v_max``, ``x_f = f/f_max``.
 
 Output: ``clip(raw, 0, 1)`` — exactly 0 (no reflex) and exactly 1 are reachable, as for the
-equations below threshold. The clip's gradient leaks (slope ``leak`` outside [0, 1]) so that a
-unit that starts below zero still learns; the *value* is the exact clip (straight-through leak).
+equations below threshold. ``forward(..., clip=False)`` gives ``raw`` for losses that need a
+gradient where the clip is flat (``train.reflex.clipped_target_loss``); an optional straight-through
+``leak`` gives the clip a small gradient outside [0, 1] (the value stays the exact clip).
 
 Two architectures (``NeuralReflexConfig.arch``):
 
 * ``"mlp"``: memoryless, ``features -> MLP -> (FiLM by the condition) -> linear -> clip``.
 * ``"gru"``: ``features -> MLP encoder -> GRU -> (FiLM) -> linear head -> clip`` (the head also
-  sees the encoder features). The GRU advances once per call, i.e. once per reflex update of
-  :class:`~torchelbow.reflex.ReflexLoop` (every plant step by default, every ``period_s`` with ZOH).
+  sees the encoder features). The GRU advances once per call of the law. The current
+  :class:`~torchelbow.reflex.ReflexLoop` calls the law at every plant step, also with a ZOH
+  ``period_s`` (it then uses the output only at the updates), so the GRU's time step is the plant
+  step; training data recorded through the same loop (``train.reflex.RecordingLaw``) matches.
 
 Using it as a reflex law
 ------------------------
@@ -37,8 +40,10 @@ parameters and without a state. So a network is *bound* to the trials first::
 EquationReflex signature. It holds the (B, R, 6) condition and, for the GRU, the hidden state,
 which starts at zero on the first call and is carried between calls: **use one bound law per
 rollout** (bind again, or call :meth:`BoundNeuralReflex.reset`, before the next rollout — reusing
-it would start the next rollout from the previous one's final hidden state). The MLP is stateless
-and a bound MLP law may be reused.
+it would start the next rollout from the previous one's final hidden state; and do not combine a
+GRU law with ``checkpoint_every``). The MLP is stateless and a bound MLP law may be reused, also
+with ``compile=True`` and ``checkpoint_every``. :meth:`BoundNeuralReflex.initial_state` /
+:meth:`BoundNeuralReflex.step` give the GRU in functional form for a loop that owns the state.
 
 Checkpoints
 -----------
@@ -57,6 +62,7 @@ the supraspinal drive ``C`` of the stretch experiment (``run_stretch(..., drive=
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -145,7 +151,10 @@ class NeuralReflexConfig:
     feedback, as in E5, and a gain between two trained gains is interpolated, not guessed.
     ``"concat"``: all six are plain trunk inputs (the network may use the gains non-linearly). activation: ``relu`` (default: the equations are
     piecewise linear), ``tanh``, ``silu``, ``elu``. leak: gradient slope of the output clip outside
-    [0, 1] (value unaffected). muscles: the reflex muscles, in the law's column order.
+    [0, 1] (value unaffected; default 0. Imitation trains on the pre-clip output with a loss that
+    keeps gradients, and in closed loop the ReflexLoop and the plant's ctrlrange clamp again, so a
+    leak only matters for custom losses on the module's own output). muscles: the reflex muscles,
+    in the law's column order.
     model: label of the spasticity model it stands in for (``"custom"`` if none).
     """
 
@@ -155,7 +164,7 @@ class NeuralReflexConfig:
     gru_hidden: int = 32
     activation: str = "relu"
     conditioning: str = "film"
-    leak: float = 0.01
+    leak: float = 0.0
     muscles: tuple[str, ...] = field(default=DEFAULT_REFLEX_MUSCLES)
     model: str = "custom"
 
@@ -356,41 +365,81 @@ class NeuralReflex(nn.Module):
         return self._head(torch.cat([out, e], dim=-1), condition, clip), hn.reshape(B, R, -1)
 
     def bind(self, params: ReflexParams | Sequence[Any]) -> BoundNeuralReflex:
-        """A reflex law with the EquationReflex signature for these trials (see the module docstring)."""
+        """A reflex law with the EquationReflex signature for these trials (see the module docstring).
+
+        ``params``: the trials (anything with ``.params``), ReflexParams per trial, or one
+        ReflexParams broadcastable to (B, R). Warns when the trials' spasticity model differs from
+        the one the network was trained for (``config.model``)."""
+        items = [params] if isinstance(params, ReflexParams) else list(params)
+        models = {getattr(getattr(p, "params", p), "model", "custom") for p in items}
+        foreign = sorted(models - {self.config.model, "custom", "batch"})
+        if self.config.model != "custom" and foreign:
+            warnings.warn(f"neural reflex trained for the {self.config.model!r} model is bound to {foreign} trials; "
+                          "it conditions on their parameters but never saw that model", UserWarning, stacklevel=2)
         return BoundNeuralReflex(self, stack_condition(params, self.n_muscles, self.dtype, self.l_0.device))
 
 
 class BoundNeuralReflex(nn.Module):
     """``law(length, velocity, tension) -> excitation`` (B, R) in [0, 1]: a :class:`NeuralReflex`
-    bound to a (B, R, 6) condition, carrying the GRU hidden state between calls (one bound law per
-    rollout, or :meth:`reset` in between). Its parameters are the network's (shared, not copied)."""
+    bound to a (B, R, 6) condition. Its parameters are the network's (shared, not copied).
+
+    GRU state, two ways:
+
+    * attribute (what :class:`~torchelbow.reflex.ReflexLoop` uses today): ``forward`` carries the
+      hidden state in ``self.hidden`` between calls — one bound law per rollout, or :meth:`reset`
+      in between. Not compatible with ``run_stretch(..., checkpoint_every=...)`` (the recomputation
+      would replay the steps from the already advanced state);
+    * functional: ``initial_state(batch_size, dtype, device)`` and
+      ``step(length, velocity, force, state) -> (excitation, state)``, for a loop that keeps the
+      law's state in its own state (proposed for ReflexLoop; compatible with checkpointing/compile).
+
+    The MLP is stateless: its bound law may be reused across rollouts.
+    """
 
     def __init__(self, net: NeuralReflex, condition: torch.Tensor):
         super().__init__()
         self.net = net
         self.condition = condition
         self.hidden: torch.Tensor | None = None
-        self.calls = 0
 
     @property
     def muscles(self) -> tuple[str, ...]:
         return self.net.muscles
 
+    @property
+    def stateful(self) -> bool:
+        return self.net.recurrent
+
     def reset(self) -> None:
         """Forget the hidden state (the next call starts from zero, as at a rollout's start)."""
         self.hidden = None
-        self.calls = 0
 
-    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
-        B = length.shape[0]
+    def _condition(self, B: int) -> torch.Tensor:
         cond = self.condition
         if cond.shape[0] not in (1, B):
             raise ValueError(f"the law is bound to {cond.shape[0]} trials but was called with a batch of {B}")
+        return cond.expand(B, -1, -1)
+
+    def initial_state(self, batch_size: int, dtype: torch.dtype | None = None, device=None) -> torch.Tensor | None:
+        """Zero hidden state (B, R, gru_hidden) for the GRU, ``None`` for the MLP."""
+        if not self.net.recurrent:
+            return None
+        return torch.zeros(batch_size, self.net.n_muscles, self.net.config.gru_hidden,
+                           dtype=dtype or self.net.dtype, device=device or self.net.l_0.device)
+
+    def step(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor,
+             state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Functional form: excitation and the next state; ``self.hidden`` is not touched."""
+        return self.net(length, velocity, force, self._condition(length.shape[0]), state)
+
+    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
+        B = length.shape[0]
         if self.hidden is not None and self.hidden.shape[0] != B:
             raise ValueError(f"batch size changed from {self.hidden.shape[0]} to {B} without reset(); "
                              "bind the network again for a new rollout")
-        out, self.hidden = self.net(length, velocity, force, cond.expand(B, -1, -1), self.hidden)
-        self.calls += 1
+        out, hidden = self.net(length, velocity, force, self._condition(B), self.hidden)
+        if self.net.recurrent:
+            self.hidden = hidden
         return out
 
 

@@ -228,6 +228,8 @@ def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], pro
         norms = derive_normalizers(ref_plant, cfg.muscles, protocol.start_deg, protocol.end_deg)
     else:
         raise ValueError(f"normalizers must be 'derived', 'paper' or ReflexNormalizers, got {protocol.normalizers!r}")
+    if law is not None and hasattr(law, "bind"):  # a conditioned neural reflex: bind it to these trials
+        law = law.bind([t.params for t in trials])
     if law is None:
         if all(t.params.model == "none" for t in trials) and drive is None:
             return StretchController(plant, robot, None)

@@ -92,11 +92,13 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 class Timer:
-    """Wall-clock sections: ``with timer("name"): ...``; ``timer.as_dict()`` in seconds."""
+    """Wall-clock sections: ``with timer("name"): ...``; ``timer.as_dict()`` in seconds, plus the
+    process CPU time (``cpu_s``: on a shared machine wall time overstates the work)."""
 
     def __init__(self):
         self.sections: dict[str, float] = {}
         self.start = time.perf_counter()
+        self.cpu_start = time.process_time()
 
     def __call__(self, name: str):
         timer = self
@@ -112,7 +114,8 @@ class Timer:
 
     def as_dict(self) -> dict[str, float]:
         return {**{k: round(v, 2) for k, v in self.sections.items()},
-                "total_s": round(time.perf_counter() - self.start, 2)}
+                "total_s": round(time.perf_counter() - self.start, 2),
+                "cpu_s": round(time.process_time() - self.cpu_start, 2)}
 
 
 class TruncatedTrajectory:

@@ -119,6 +119,7 @@ class ReflexTrainConfig:
     plant_ramp_s: float = 0.5
     plant_velocities: tuple[float, ...] = ()  # empty: the train velocities
     plant_grad_clip: float = 1.0
+    compile: bool = False  # run the through-the-plant rollouts with torch.compile (run_stretch(compile=True))
     # misc
     seed: int = 0
     threads: int = 1  # torch intra-op threads (0: torch's default). 1 is fastest for these small ops and
@@ -288,11 +289,16 @@ class ImitationData:
 def record_imitation(result: StretchResult, recorder: RecordingLaw, trial_index: Sequence[int],
                      period_steps: int = 1) -> ImitationData:
     """Imitation data of the trials ``trial_index`` of a recorded equation run (target = the
-    equation's excitation clipped to [0, 1], as the ReflexLoop applies it with C = 0)."""
+    equation's excitation clipped to [0, 1], as the ReflexLoop applies it with C = 0). With a ZOH
+    period the recorded pairs include the steps whose output the loop discards: they are valid
+    input → output pairs of the (memoryless) law all the same."""
     rec = recorder.stacked()
     idx = torch.as_tensor(list(trial_index))
     calls = rec["length"].shape[1]
-    step_of_call = torch.arange(calls) * period_steps
+    # the ReflexLoop calls the law every plant step (also with a ZOH period, whose output it then
+    # holds); an older loop called it once per update: map calls to steps either way
+    T = result.record.q.shape[1]
+    step_of_call = torch.arange(calls) * (1 if calls == T else period_steps)
     mask = step_of_call.unsqueeze(0) < result.n_steps[idx].unsqueeze(1)
     cond = stack_condition([result.trials[i] for i in trial_index], rec["length"].shape[2], rec["length"].dtype)
     return ImitationData(rec["length"][idx], rec["velocity"][idx], rec["force"][idx],
@@ -428,7 +434,9 @@ class PlantLoss:
     """
 
     def __init__(self, trials: Sequence[Trial], protocol: StretchProtocol, plant: ElbowPlant,
-                 norms: ReflexNormalizers, eq_result: StretchResult, eq_index: Sequence[int], ramp_s: float):
+                 norms: ReflexNormalizers, eq_result: StretchResult, eq_index: Sequence[int], ramp_s: float,
+                 compile: bool = False):
+        self.compile = compile
         self.trials = list(trials)
         self.protocol = protocol
         self.plant = plant
@@ -456,7 +464,8 @@ class PlantLoss:
         law = mixed_law(self.trials, keys, nets, self.norms, self.plant.dtype)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", LimitWarning)
-            result = run_stretch(self.trials, self.protocol, plant=self.plant, law=law, trajectory=self.trajectory)
+            result = run_stretch(self.trials, self.protocol, plant=self.plant, law=law, trajectory=self.trajectory,
+                                 **({"compile": True} if self.compile else {}))
         self.last_result = result
         T = min(result.record.q.shape[1], self.n_steps)
         err = ((result.resistance_torque_nm[:, :T] - self.eq_torque[:, :T]) / self.scale.unsqueeze(1)) ** 2
@@ -648,7 +657,8 @@ def run(cfg: ReflexTrainConfig, out: str | Path) -> dict[str, Any]:
     if cfg.plant_iters > 0:
         pvel = set(cfg.plant_velocities or cfg.train_velocities)
         pidx = [i for i in train_index if trials[i].velocity_deg_s in pvel]
-        ploss = PlantLoss([trials[i] for i in pidx], protocol, plant, norms, eq_result, pidx, cfg.plant_ramp_s)
+        ploss = PlantLoss([trials[i] for i in pidx], protocol, plant, norms, eq_result, pidx, cfg.plant_ramp_s,
+                          compile=cfg.compile)
         log(f"  through the plant: {len(pidx)} trials x {ploss.n_steps} steps, {cfg.plant_iters} iterations "
             f"({int(ploss.excluded.sum())} excluded: left the joint range)", flush=True)
         with timer("through_plant_s"):

@@ -16,8 +16,9 @@ and learns to move the elbow to a target angle and hold it there.
   ``horizon_s``, growing from ``horizon_start_s`` (curriculum) over the first ``curriculum`` share
   of the iterations.
 * **Loss** per episode: mean over all steps of the squared angle error (rad²) + ``hold_weight`` ×
-  the same plus ``(velocity_weight·qdot)²`` over the hold phase (t ≥ ``settle_s``) + ``effort`` ×
-  the mean squared excitation.
+  the mean over the hold phase (t ≥ ``settle_s``) of the smooth-L1 norm
+  ``sqrt(err² + (velocity_weight·qdot)² + 0.01²) - 0.01`` (rad) + ``effort`` × the mean squared
+  excitation.
 * **Evaluation** on held-out targets ``eval_targets_deg`` (none of them trained on) from several
   start angles, over a longer horizon (``eval_horizon_s``): RMS angle error over the hold phase
   (t ≥ ``settle_s``), in degrees.
@@ -61,17 +62,18 @@ class VoluntaryTrainConfig:
     train_targets_deg: tuple[float, ...] = (60.0, 70.0, 80.0, 90.0, 100.0, 110.0, 120.0, 130.0, 140.0, 150.0, 160.0)
     eval_targets_deg: tuple[float, ...] = (65.0, 85.0, 105.0, 125.0, 145.0, 155.0)
     eval_starts_deg: tuple[float, ...] = (70.0, 115.0, 160.0)
-    batch: int = 48
-    iters: int = 100
-    lr: float = 3e-3
+    batch: int = 32
+    iters: int = 60
+    lr: float = 5e-3
     horizon_start_s: float = 0.3
-    horizon_s: float = 0.7
-    curriculum: float = 0.5
+    horizon_s: float = 0.6
+    curriculum: float = 0.4
     settle_s: float = 0.3
-    hold_weight: float = 2.0
+    hold_weight: float = 1.0
     velocity_weight: float = 0.1
     effort: float = 0.01
     grad_clip: float = 1.0
+    compile: bool = False  # training rollouts through torch.compile (torchelbow.rollout(compile=True))
     eval_horizon_s: float = 1.2
     hidden: int = 64
     layers: int = 2
@@ -131,7 +133,7 @@ def build_policy(cfg: VoluntaryTrainConfig, plant: ElbowPlant) -> VoluntaryPolic
 
 
 def policy_rollout(policy: VoluntaryPolicy, plant: ElbowPlant, start_deg: torch.Tensor, target_deg: torch.Tensor,
-                   horizon_s: float) -> tuple[Record, torch.Tensor]:
+                   horizon_s: float, compile: bool = False) -> tuple[Record, torch.Tensor]:
     """Closed loop of the policy with the robot passive (motor ctrl 0). Returns the record and
     the target joint angle (B,)."""
     target_q = _deg_to_q(target_deg.to(plant.dtype))
@@ -143,7 +145,7 @@ def policy_rollout(policy: VoluntaryPolicy, plant: ElbowPlant, start_deg: torch.
     n = int(round(horizon_s / plant.timestep))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", LimitWarning)
-        rec = rollout(plant, state, controller=controller, n_steps=n)
+        rec = rollout(plant, state, controller=controller, n_steps=n, **({"compile": True} if compile else {}))
     return rec, target_q
 
 
@@ -152,7 +154,10 @@ def episode_loss(rec: Record, target_q: torch.Tensor, cfg: VoluntaryTrainConfig,
     hold = (rec.time >= cfg.settle_s).to(err.dtype)
     n_hold = hold.sum(1).clamp(min=1)
     track = (err ** 2).mean(1)
-    hold_term = ((err ** 2 + (cfg.velocity_weight * rec.qdot) ** 2) * hold).sum(1) / n_hold
+    # hold phase: smooth L1 (its gradient does not vanish for small errors, which fixes the steady
+    # state offsets a squared error leaves) of the angle error and of velocity_weight * qdot
+    smooth = torch.sqrt(err ** 2 + (cfg.velocity_weight * rec.qdot) ** 2 + 1e-4) - 1e-2
+    hold_term = (smooth * hold).sum(1) / n_hold
     effort = (rec.ctrl[..., muscle_index] ** 2).mean((1, 2))
     return (track + cfg.hold_weight * hold_term + cfg.effort * effort).mean()
 
@@ -174,7 +179,7 @@ def train_policy(policy: VoluntaryPolicy, plant: ElbowPlant, cfg: VoluntaryTrain
         horizon = cfg.horizon_start_s + frac * (cfg.horizon_s - cfg.horizon_start_s)
         tgt = targets[torch.randint(len(targets), (cfg.batch,), generator=generator)]
         start = lo_deg + (hi_deg - lo_deg) * torch.rand(cfg.batch, generator=generator, dtype=plant.dtype)
-        rec, tq = policy_rollout(policy, plant, start, tgt, horizon)
+        rec, tq = policy_rollout(policy, plant, start, tgt, horizon, cfg.compile)
         loss = episode_loss(rec, tq, cfg, idx)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -183,7 +188,8 @@ def train_policy(policy: VoluntaryPolicy, plant: ElbowPlant, cfg: VoluntaryTrain
         sched.step()
         with torch.no_grad():
             hold = rec.time >= cfg.settle_s
-            rms = float(torch.rad2deg(torch.sqrt(((rec.q - tq.unsqueeze(1)) ** 2)[hold].mean())))
+            rms = float(torch.rad2deg(torch.sqrt(((rec.q - tq.unsqueeze(1)) ** 2)[hold].mean()))) if bool(
+                hold.any()) else float("nan")
         history.append({"iter": it, "horizon_s": horizon, "loss": float(loss.detach()), "hold_rms_deg": rms,
                         "grad_norm": gnorm})
         bar.set_postfix(loss=f"{float(loss.detach()):.3e}", hold_rms=f"{rms:.2f}deg", T=f"{horizon:.2f}s")
