@@ -20,9 +20,8 @@ import mujoco
 import numpy as np
 import torch
 
-from torchelbow.kinematics import ElbowKinematics
 from torchelbow.model import ElbowModel, ModelError
-from torchelbow.wrapping import wrap
+from torchelbow.wrapping import MJ_MINVAL, _dot, _norm, _sub, wrap_local
 
 __all__ = ["MusclePaths", "check_paths_against_mujoco"]
 
@@ -44,6 +43,15 @@ class MusclePaths(torch.nn.Module):
 
     ``forward(q)``: ``q`` (batch,) rad → ``(length, moment)``, each (batch, n_tendons), in m and
     m/rad, tendons in muscle order (``model.tendons``).
+
+    Closed-form kinematics: the chain has one hinge, so every point of one rigid group (static, or
+    moving with the hinge body) seen from the other group's frame is ``a + b cos θ + c sin θ``,
+    ``θ = q - qpos0`` (Rodrigues' formula about the hinge axis), with constant vectors ``a, b, c``
+    computed once in float64 from MuJoCo's own poses at ``qpos0``. Straight spans are evaluated in
+    the world frame, wrap spans in their geom's frame (where a tangent point is fixed); the moment
+    of each straight piece is its unit vector dotted with the relative point velocity
+    ``d/dq (a + b cos θ + c sin θ) = c cos θ - b sin θ`` (frame-independent: MuJoCo's tendon
+    Jacobian with tangent points moving with their geom).
     """
 
     def __init__(self, model: ElbowModel, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
@@ -59,59 +67,91 @@ class MusclePaths(torch.nn.Module):
 
         const = [(t, sp) for t, sp in spans if len(group(sp)) == 1]
         varying = [(t, sp) for t, sp in spans if len(group(sp)) > 1]
-        bodies = sorted({int(model.site_body[sp.site0]) for _, sp in varying}
-                        | {int(model.site_body[sp.site1]) for _, sp in varying}
-                        | {int(model.geom_body[sp.wrap_geom]) for _, sp in varying if sp.wrap_geom >= 0}
-                        | {int(model.site_body[sp.side_site]) for _, sp in varying if sp.side_site >= 0}
-                        | {model.joint.body_id})
-        row = {b: i for i, b in enumerate(bodies)}
-        self.kinematics = ElbowKinematics(model, bodies, dtype=dtype, device=device)
         self.n_tendons = len(model.tendons)
-
-        def t64(x) -> torch.Tensor:
-            return torch.as_tensor(x, dtype=torch.float64)
 
         # constant spans: evaluate once with MuJoCo itself at the reference configuration
         self.register_buffer("const_length", self._constant_lengths(model, const).to(dtype=dtype, device=device))
 
-        # hinge axis and anchor (in the hinge body's frame) for point velocities ∂p/∂q = a × (p - o)
-        self.joint_row = row[model.joint.body_id]
-        self.register_buffer("axis_local", t64(model.joint.axis_local / (model.joint.axis_local ** 2).sum() ** 0.5).to(dtype=dtype, device=device))
-        self.register_buffer("anchor_local", t64(model.joint.anchor_local).to(dtype=dtype, device=device))
+        # MuJoCo's poses at qpos0 (hinge angle 0 of its axis-angle rotation), world hinge axis and anchor
+        m = model.mj_model
+        d = mujoco.MjData(m)
+        d.qpos[:] = m.qpos0
+        mujoco.mj_kinematics(m, d)
+        self.qpos0 = float(m.qpos0[0])
+        k = np.array(d.xaxis[0], dtype=np.float64)
+        k = k / np.sqrt(k @ k)
+        o = np.array(d.xanchor[0], dtype=np.float64)
 
+        def world_coeffs(p0: np.ndarray, is_moving: bool) -> np.ndarray:
+            """(3, 3) rows a, b, c of a world point p(θ) = a + b cos θ + c sin θ."""
+            if not is_moving:
+                return np.stack([p0, np.zeros(3), np.zeros(3)])
+            r = p0 - o
+            axial = k * (k @ r)
+            return np.stack([o + axial, r - axial, np.cross(k, r)])
+
+        def local_coeffs(p0: np.ndarray, p_moving: bool, geom: int) -> np.ndarray:
+            """(3, 3) rows a, b, c of a point in the frame of wrap geom ``geom`` (centre, local axes)."""
+            g0 = np.array(d.geom_xpos[geom], dtype=np.float64)
+            G0 = np.array(d.geom_xmat[geom], dtype=np.float64).reshape(3, 3)
+            g_moving = bool(moving[model.geom_body[geom]])
+            if p_moving == g_moving:
+                return np.stack([G0.T @ (p0 - g0), np.zeros(3), np.zeros(3)])
+            if not g_moving:  # moving point, static geom
+                a, b, c = world_coeffs(p0, True)
+                return np.stack([G0.T @ (a - g0), G0.T @ b, G0.T @ c])
+            # static point, moving geom: R(θ)^T (p0 - o) = axial + radial cos θ - (k × r) sin θ
+            r = p0 - o
+            axial = k * (k @ r)
+            return np.stack([G0.T @ (axial - (g0 - o)), G0.T @ (r - axial), -(G0.T @ np.cross(k, r))])
+
+        def site(s: int) -> tuple[np.ndarray, bool]:
+            return np.array(d.site_xpos[s], dtype=np.float64), bool(moving[model.site_body[s]])
+
+        def buf(name: str, x) -> None:
+            self.register_buffer(name, torch.as_tensor(np.asarray(x, dtype=np.float64)).to(dtype=dtype, device=device))
+
+        parts: list[tuple[str, list[int]]] = []  # (kind, tendon of each span), in evaluation order
         self.kinds: dict[str, dict] = {}
         for kind in _KINDS:
             group_spans = [(t, sp) for t, sp in varying if sp.wrap_type == kind]
             if not group_spans:
                 continue
-            name = kind
-            site0 = [sp.site0 for _, sp in group_spans]
-            site1 = [sp.site1 for _, sp in group_spans]
-            self.register_buffer(f"{name}_tendon", torch.tensor([t for t, _ in group_spans], device=device), persistent=False)
-            self.register_buffer(f"{name}_row0", torch.tensor([row[int(model.site_body[s])] for s in site0], device=device), persistent=False)
-            self.register_buffer(f"{name}_row1", torch.tensor([row[int(model.site_body[s])] for s in site1], device=device), persistent=False)
-            self.register_buffer(f"{name}_pos0", t64(model.site_pos[site0]).to(dtype=dtype, device=device))
-            self.register_buffer(f"{name}_pos1", t64(model.site_pos[site1]).to(dtype=dtype, device=device))
-            self.register_buffer(f"{name}_moving0", torch.tensor([bool(moving[model.site_body[s]]) for s in site0], device=device), persistent=False)
-            self.register_buffer(f"{name}_moving1", torch.tensor([bool(moving[model.site_body[s]]) for s in site1], device=device), persistent=False)
-            if kind != "none":
-                geoms = [sp.wrap_geom for _, sp in group_spans]
-                sides = [sp.side_site for _, sp in group_spans]
-                if any(s >= 0 for s in sides) and not all(s >= 0 for s in sides):
-                    # keep one code path per kind: split by presence of a side site
-                    raise NotImplementedError("mixing wrap spans with and without side sites of one geom type")
-                self.register_buffer(f"{name}_grow", torch.tensor([row[int(model.geom_body[g])] for g in geoms], device=device), persistent=False)
-                self.register_buffer(f"{name}_gpos", t64(model.geom_pos[geoms]).to(dtype=dtype, device=device))
-                self.register_buffer(f"{name}_gmat", _quat_to_mat(t64(model.geom_quat[geoms])).to(dtype=dtype, device=device))
-                self.register_buffer(f"{name}_radius", t64(model.geom_size[geoms, 0]).to(dtype=dtype, device=device))
-                self.register_buffer(f"{name}_gmoving", torch.tensor([bool(moving[model.geom_body[g]]) for g in geoms], device=device), persistent=False)
-                has_side = sides[0] >= 0
-                if has_side:
-                    self.register_buffer(f"{name}_srow", torch.tensor([row[int(model.site_body[s])] for s in sides], device=device), persistent=False)
-                    self.register_buffer(f"{name}_spos", t64(model.site_pos[sides]).to(dtype=dtype, device=device))
-                self.kinds[kind] = {"side": has_side}
-            else:
+            parts.append((kind, [t for t, _ in group_spans]))
+            if kind == "none":  # the span's vector site1 - site0 in the world frame
+                buf("none_coef", [world_coeffs(*site(sp.site1)) - world_coeffs(*site(sp.site0)) for _, sp in group_spans])
                 self.kinds[kind] = {}
+                continue
+            geoms = [sp.wrap_geom for _, sp in group_spans]
+            sides = [sp.side_site for _, sp in group_spans]
+            if any(s >= 0 for s in sides) and not all(s >= 0 for s in sides):
+                # keep one code path per kind: split by presence of a side site
+                raise NotImplementedError("mixing wrap spans with and without side sites of one geom type")
+            buf(f"{kind}_coef0", [local_coeffs(*site(sp.site0), sp.wrap_geom) for _, sp in group_spans])
+            buf(f"{kind}_coef1", [local_coeffs(*site(sp.site1), sp.wrap_geom) for _, sp in group_spans])
+            radius = np.array(m.geom_size[geoms, 0], dtype=np.float64)
+            buf(f"{kind}_radius", radius)
+            has_side = sides[0] >= 0
+            if has_side:
+                # the side site is on its geom's body (checked when parsing): constant in the geom frame
+                side_local = np.stack([local_coeffs(*site(s), g)[0] for s, g in zip(sides, geoms)])
+                buf(f"{kind}_side", side_local)
+                if kind == "cylinder":  # projected onto the circle once (MuJoCo does it every step)
+                    planar = side_local[:, :2]
+                    norm = np.sqrt((planar ** 2).sum(-1, keepdims=True))
+                    ok = norm >= MJ_MINVAL
+                    e0 = np.broadcast_to(np.array([1.0, 0.0]), planar.shape)
+                    planar = np.where(ok, planar / np.where(ok, norm, 1.0), e0) * radius[:, None]
+                    buf(f"{kind}_side_planar", planar)
+            self.kinds[kind] = {"side": has_side}
+        # tendon t = const_length[t] + sum_j spans[:, slots[t, j]]; slot n_spans is a zero column
+        n_spans = sum(len(ts) for _, ts in parts)
+        span_tendon = [t for _, ts in parts for t in ts]
+        per_tendon = [[i for i, t in enumerate(span_tendon) if t == tt] for tt in range(self.n_tendons)]
+        width = max(1, max(len(x) for x in per_tendon))
+        slots = [x + [n_spans] * (width - len(x)) for x in per_tendon]
+        self.register_buffer("slots", torch.tensor(slots, dtype=torch.long, device=device), persistent=False)
+        self.n_spans = n_spans
 
     @staticmethod
     def _constant_lengths(model: ElbowModel, const) -> torch.Tensor:
@@ -140,51 +180,59 @@ class MusclePaths(torch.nn.Module):
         return out
 
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        rot, pos = self.kinematics(q)  # (B, nb, 3, 3), (B, nb, 3)
-        axis = rot[:, self.joint_row] @ self.axis_local  # (B, 3) world hinge axis
-        anchor = rot[:, self.joint_row] @ self.anchor_local + pos[:, self.joint_row]
+        length, moment = self.forward_t(q)
+        return length.T, moment.T
 
-        def place(rows: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
-            return torch.einsum("bsij,sj->bsi", rot[:, rows], local) + pos[:, rows]
+    def forward_t(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Batch-last :meth:`forward`: ``q`` (B,) → ``(length, moment)``, each (n_tendons, B).
 
-        def velocity(p: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:
-            v = torch.linalg.cross(axis.unsqueeze(1).expand_as(p), p - anchor.unsqueeze(1))
-            return v * moving.unsqueeze(-1).to(p.dtype)
+        Every intermediate is a component tensor (n_spans, B) with the batch innermost, so that a
+        compiled step fuses and vectorises the whole geometry along the batch.
+        """
+        theta = q - self.qpos0
+        cos, sin = torch.cos(theta), torch.sin(theta)  # (B,)
 
-        def piece(pa, va, pb, vb):
-            delta = pb - pa
-            dist = delta.norm(dim=-1)
-            unit = delta / torch.where(dist > 1e-15, dist, torch.ones_like(dist)).unsqueeze(-1)
-            return dist, (unit * (vb - va)).sum(-1)
+        def point(coef: torch.Tensor):
+            """(S, 3, 3) coefficients → position and d/dq as component vectors of (S, B) tensors."""
+            a, b, c = (coef[:, i, :, None] for i in range(3))  # (S, 3, 1)
+            pos = (a + b * cos + c * sin).unbind(1)
+            rate = (c * cos - b * sin).unbind(1)
+            return pos, rate
 
-        batch = q.shape[0]
-        length = self.const_length.expand(batch, -1).clone()
-        moment = torch.zeros_like(length)
+        def piece(delta, ddelta) -> tuple[torch.Tensor, torch.Tensor]:
+            """Length of a straight piece and its rate, from the vector between its ends and its rate."""
+            dist = _norm(delta)
+            return dist, _dot(delta, ddelta) / torch.where(dist > 1e-15, dist, torch.ones_like(dist))
+
+        lengths, moments = [], []
         for kind, info in self.kinds.items():
-            tendon = getattr(self, f"{kind}_tendon")
-            x0 = place(getattr(self, f"{kind}_row0"), getattr(self, f"{kind}_pos0"))
-            x1 = place(getattr(self, f"{kind}_row1"), getattr(self, f"{kind}_pos1"))
-            v0 = velocity(x0, getattr(self, f"{kind}_moving0"))
-            v1 = velocity(x1, getattr(self, f"{kind}_moving1"))
-            straight_len, straight_mom = piece(x0, v0, x1, v1)
             if kind == "none":
-                span_len, span_mom = straight_len, straight_mom
+                delta, ddelta = point(self.none_coef)
+                span_len, span_mom = piece(delta, ddelta)
             else:
-                grow = getattr(self, f"{kind}_grow")
-                gmat = rot[:, grow] @ getattr(self, f"{kind}_gmat")
-                gpos = place(grow, getattr(self, f"{kind}_gpos"))
-                side = place(getattr(self, f"{kind}_srow"), getattr(self, f"{kind}_spos")) if info["side"] else None
-                radius = getattr(self, f"{kind}_radius").expand(batch, -1)
-                res = wrap(x0, x1, gpos, gmat, radius, kind, side)
-                gmoving = getattr(self, f"{kind}_gmoving")
-                w0v, w1v = velocity(res.point0, gmoving), velocity(res.point1, gmoving)
-                in_len, in_mom = piece(x0, v0, res.point0, w0v)
-                out_len, out_mom = piece(res.point1, w1v, x1, v1)
-                span_len = torch.where(res.wrapped, in_len + res.length + out_len, straight_len)
-                span_mom = torch.where(res.wrapped, in_mom + out_mom, straight_mom)
-            length = length.index_add(1, tendon, span_len)
-            moment = moment.index_add(1, tendon, span_mom)
-        return length, moment
+                rel0, drel0 = point(getattr(self, f"{kind}_coef0"))
+                rel1, drel1 = point(getattr(self, f"{kind}_coef1"))
+                radius = getattr(self, f"{kind}_radius").unsqueeze(-1)
+                side = planar = None
+                if info["side"]:
+                    side = getattr(self, f"{kind}_side").unsqueeze(-1).unbind(1)
+                    if kind == "cylinder":
+                        planar = self.cylinder_side_planar.unsqueeze(-1).unbind(1)
+                arc, t0, t1, wrapped = wrap_local(rel0, rel1, radius, kind, side, planar)
+                straight_len, straight_mom = piece(_sub(rel1, rel0), _sub(drel1, drel0))
+                in_len, in_mom = piece(_sub(t0, rel0), tuple(-v for v in drel0))  # tangent points are fixed in the geom frame
+                out_len, out_mom = piece(_sub(rel1, t1), drel1)
+                span_len = torch.where(wrapped, in_len + arc + out_len, straight_len)
+                span_mom = torch.where(wrapped, in_mom + out_mom, straight_mom)
+            lengths.append(span_len)
+            moments.append(span_mom)
+        zero = torch.zeros_like(cos).unsqueeze(0)
+        span_len = torch.cat(lengths + [zero], 0)  # (n_spans + 1, B)
+        span_mom = torch.cat(moments + [zero], 0)
+        const = self.const_length.unsqueeze(-1)
+        if self.slots.shape[1] == 1:
+            return const + span_len[self.slots[:, 0]], span_mom[self.slots[:, 0]]
+        return const + span_len[self.slots].sum(1), span_mom[self.slots].sum(1)
 
 
 def check_paths_against_mujoco(model: ElbowModel, n_grid: int = 1441, tol_length: float = 1e-8,

@@ -138,6 +138,11 @@ class ElbowPlant(torch.nn.Module):
         self.register_buffer("muscle_ctrl_index", torch.as_tensor(mus.actuator_ids, device=device), persistent=False)
         self.register_buffer("motor_ctrl_index", torch.as_tensor(mot.actuator_ids, device=device), persistent=False)
         self.register_buffer("muscle_tendon", torch.as_tensor(mus.tendon_ids, device=device), persistent=False)
+        self._tendon_identity = list(np.asarray(mus.tendon_ids).tolist()) == list(range(len(model.tendons)))
+        rows = np.full(self.n_actuators, len(mus.actuator_ids) + len(mot.actuator_ids), dtype=np.int64)
+        rows[np.asarray(mus.actuator_ids, dtype=np.int64)] = np.arange(len(mus.actuator_ids))
+        rows[np.asarray(mot.actuator_ids, dtype=np.int64)] = len(mus.actuator_ids) + np.arange(len(mot.actuator_ids))
+        self.register_buffer("actuator_rows", torch.as_tensor(rows, device=device), persistent=False)
         self.inertia = jnt.inertia
         self.damping = jnt.damping
         self.stiffness = jnt.stiffness
@@ -232,19 +237,31 @@ class ElbowPlant(torch.nn.Module):
         return ctrl
 
     # ------------------------------------------------------------------ dynamics
+    # The step computes batch-last: per-muscle quantities are (M, B) tensors (batch innermost, so
+    # that a compiled step vectorises along the batch), parameters (M, 1) columns. The public
+    # Observation/StepResult fields are batch-first (B, M) views of them (``.T``, no copy).
+    def _col(self, x: torch.Tensor) -> torch.Tensor:
+        return x.unsqueeze(-1)
+
     def observe(self, state: PlantState, time: torch.Tensor | float = 0.0) -> Observation:
         """Position- and velocity-stage quantities at ``state`` (no control needed)."""
         q, qdot, act = state
-        tendon_length, tendon_moment = self.paths(q)  # E1, (B, T)
-        length = tendon_length[:, self.muscle_tendon] * self.muscle_gear
-        moment = tendon_moment[:, self.muscle_tendon] * self.muscle_gear
-        velocity = moment * qdot.unsqueeze(-1)
-        force = muscle_force(length, velocity, act, lengthrange=self.lengthrange, range_=self.range_,
-                             optimal_length=self.optimal_length, force=self.force, lmin=self.lmin, lmax=self.lmax,
-                             vmax=self.vmax, fpmax=self.fpmax, fvmax=self.fvmax)  # E2
-        passive = -self.stiffness * (q - self.spring_ref) + self._gravity_torque(q)
+        tendon_length, tendon_moment = self.paths.forward_t(q)  # E1, (n_tendons, B)
+        if not self._tendon_identity:
+            tendon_length, tendon_moment = tendon_length[self.muscle_tendon], tendon_moment[self.muscle_tendon]
+        c = self._col
+        length = tendon_length * c(self.muscle_gear)  # (M, B)
+        moment = tendon_moment * c(self.muscle_gear)
+        velocity = moment * qdot
+        force = muscle_force(length, velocity, act.T, lengthrange=self.lengthrange.unsqueeze(1),
+                             range_=self.range_.unsqueeze(1), optimal_length=c(self.optimal_length),
+                             force=c(self.force), lmin=c(self.lmin), lmax=c(self.lmax), vmax=c(self.vmax),
+                             fpmax=c(self.fpmax), fvmax=c(self.fvmax))  # E2
+        passive = self._gravity_torque(q)
+        if self.stiffness != 0:
+            passive = passive - self.stiffness * (q - self.spring_ref)
         time = torch.as_tensor(time, dtype=self.dtype, device=self.device).expand(q.shape[0])
-        return Observation(time, q, qdot, act, length, velocity, moment, force, moment * force, passive)
+        return Observation(time, q, qdot, act, length.T, velocity.T, moment.T, force.T, (moment * force).T, passive)
 
     def _gravity_torque(self, q: torch.Tensor) -> torch.Tensor:
         if self.gravity_kinematics is None:
@@ -260,12 +277,16 @@ class ElbowPlant(torch.nn.Module):
         """Euler step from ``state`` with control ``ctrl`` (B, U), reusing ``obs = observe(state)``."""
         q, qdot, act = state
         h = self.timestep
-        ctrl = torch.where(self.ctrl_limited, torch.minimum(torch.maximum(ctrl, self.ctrl_low), self.ctrl_high), ctrl)
-        excitation = ctrl[:, self.muscle_ctrl_index]
-        act_dot = activation_rate(excitation, act, self.tau_act, self.tau_deact, self.tau_smooth)  # E3
-        motor_force = self.motor_gain * ctrl[:, self.motor_ctrl_index]  # (B, K)
-        motor_torque = (self.motor_gear * motor_force).sum(-1)
-        joint_torque = obs.muscle_torque.sum(-1) + motor_torque + obs.passive_torque  # E4 tau_other
+        c = self._col
+        ctrl = ctrl.T  # (U, B)
+        ctrl = torch.where(c(self.ctrl_limited), torch.minimum(torch.maximum(ctrl, c(self.ctrl_low)), c(self.ctrl_high)),
+                           ctrl)
+        excitation = ctrl[self.muscle_ctrl_index]  # (M, B)
+        act = act.T
+        act_dot = activation_rate(excitation, act, c(self.tau_act), c(self.tau_deact), c(self.tau_smooth))  # E3
+        motor_force = c(self.motor_gain) * ctrl[self.motor_ctrl_index]  # (K, B)
+        motor_torque = (c(self.motor_gear) * motor_force).sum(0)
+        joint_torque = obs.muscle_torque.T.sum(0) + motor_torque + obs.passive_torque  # E4 tau_other
         damping = self.damping
         if self.eulerdamp:  # E4: damping implicit in the Euler step
             qacc = (joint_torque - damping * qdot) / (self.inertia + h * damping)
@@ -275,11 +296,12 @@ class ElbowPlant(torch.nn.Module):
         q_next = q + h * qdot_next
         act_next = act + h * act_dot
         if self.any_act_limited:
-            act_next = torch.where(self.act_limited, torch.minimum(torch.maximum(act_next, self.act_low), self.act_high),
-                                   act_next)
-        actuator_force = torch.zeros_like(ctrl).index_copy(1, self.muscle_ctrl_index, obs.muscle_force)
-        actuator_force = actuator_force.index_copy(1, self.motor_ctrl_index, motor_force)
-        return StepResult(PlantState(q_next, qdot_next, act_next), obs, ctrl, actuator_force, motor_torque,
+            act_next = torch.where(c(self.act_limited), torch.minimum(torch.maximum(act_next, c(self.act_low)),
+                                                                       c(self.act_high)), act_next)
+        # actuator order: rows of [muscle forces; motor forces; 0] picked by actuator_rows (a gather, no scatter)
+        parts = torch.cat([obs.muscle_force.T, motor_force, torch.zeros_like(motor_torque).unsqueeze(0)], 0)
+        actuator_force = parts[self.actuator_rows]
+        return StepResult(PlantState(q_next, qdot_next, act_next.T), obs, ctrl.T, actuator_force.T, motor_torque,
                           joint_torque, qacc)
 
     def step(self, state: PlantState, ctrl: torch.Tensor, time: torch.Tensor | float = 0.0) -> StepResult:

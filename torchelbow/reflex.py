@@ -147,6 +147,11 @@ def spasticity_preset(model: Literal["none", "length", "velocity", "force", "hyb
     raise ValueError(f"unknown spasticity model {model!r}; choose one of {SPASTICITY_MODELS}")
 
 
+def _batch_last(x: torch.Tensor) -> torch.Tensor:
+    """A (B, R) tensor as a (differentiable) copy whose storage is (R, B); other shapes unchanged."""
+    return x.T.contiguous().T if x.ndim == 2 else x
+
+
 class EquationReflex(torch.nn.Module):
     """The equation reflex law E5–E9 (without the drive ``C``, added by :class:`ReflexLoop`).
 
@@ -158,10 +163,12 @@ class EquationReflex(torch.nn.Module):
         super().__init__()
         self.params = params
         self.muscles = normalizers.muscles
-        p = params.tensors(dtype, device)
+        # per-trial (B, R) values are kept as views of (R, B) storage: the loop calls the law with
+        # batch-last-backed inputs, and a compiled step then vectorises the law along the batch
+        p = {k: _batch_last(v) for k, v in params.tensors(dtype, device).items()}
         self.gains = {k: p[k] for k in ReflexParams.GAINS}
         self.thresholds = {k: p[k] for k in ReflexParams.THRESHOLDS}
-        self.l_0, self.l_r, self.v_max, self.f_max = normalizers.tensors(dtype, device)
+        self.l_0, self.l_r, self.v_max, self.f_max = (_batch_last(x) for x in normalizers.tensors(dtype, device))
 
     def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
         l_0, l_r, v_max, f_max = self.l_0, self.l_r, self.v_max, self.f_max
@@ -201,9 +208,19 @@ class ReflexConfig:
 
 
 class ReflexLoopState(NamedTuple):
-    history: torch.Tensor  # (B, H, 3, R) last H samples of (length, velocity, tension), newest last
-    held: torch.Tensor  # (B, R) excitation held between updates
-    step: torch.Tensor  # () long, steps taken (a tensor, so compiled steps do not specialise on it)
+    """Batch-last (the batch innermost, so that a compiled step vectorises along it).
+
+    ``history`` (H, 3, R, B): a ring buffer of the last H samples of (length, velocity, tension),
+    the sample of step k in slot ``k % H`` (one slot written per step, nothing shifted);
+    ``first`` (3, R, B): the sample of step 0, which stands for every sample before t0;
+    ``held`` (R, B): the reflex excitation held between updates; ``step`` () long, steps taken (a
+    tensor, so that compiled steps do not specialise on it).
+    """
+
+    history: torch.Tensor
+    first: torch.Tensor
+    held: torch.Tensor
+    step: torch.Tensor
 
 
 class ReflexLoop:
@@ -223,7 +240,12 @@ class ReflexLoop:
         self.law = law
         self.drive = drive
         self.n_muscles = plant.n_muscles
-        self.index = torch.tensor([plant.model.muscles.index(m) for m in self.config.muscles], device=plant.device)
+        ids = [plant.model.muscles.index(m) for m in self.config.muscles]
+        self.index = torch.tensor(ids, device=plant.device)
+        # muscle row m of the excitation takes reflex row rows[m] (R = a zero row), a gather
+        self._unique = len(set(ids)) == len(ids)
+        self._rows = torch.tensor([ids.index(m) if m in ids else len(ids) for m in range(self.n_muscles)],
+                                  device=plant.device)
         h = plant.timestep
         self.timestep = h
         self.delay_steps = torch.as_tensor(self.config.delay_s, dtype=plant.dtype, device=plant.device) / h
@@ -238,39 +260,56 @@ class ReflexLoop:
                 raise ValueError(f"reflex period_s={self.config.period_s} must be a positive multiple of the "
                                  f"plant timestep {h} s")
 
+    def _feedback_t(self, obs: Observation) -> torch.Tensor:
+        i = self.index
+        return torch.stack([obs.muscle_length.T[i], obs.muscle_velocity.T[i], -obs.muscle_force.T[i]], dim=0)
+
     def feedback(self, obs: Observation) -> torch.Tensor:
         """(B, 3, R): length (m), lengthening velocity (m/s), tension = -actuator_force (N)."""
-        i = self.index
-        return torch.stack([obs.muscle_length[:, i], obs.muscle_velocity[:, i], -obs.muscle_force[:, i]], dim=1)
+        return self._feedback_t(obs).permute(2, 0, 1)
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> ReflexLoopState:
         R = len(self.index)
-        return ReflexLoopState(torch.zeros(batch_size, self.history_len, 3, R, dtype=dtype, device=device),
-                               torch.zeros(batch_size, R, dtype=dtype, device=device),
+        return ReflexLoopState(torch.zeros(self.history_len, 3, R, batch_size, dtype=dtype, device=device),
+                               torch.zeros(3, R, batch_size, dtype=dtype, device=device),
+                               torch.zeros(R, batch_size, dtype=dtype, device=device),
                                torch.zeros((), dtype=torch.long, device=device))
 
-    def delayed(self, history: torch.Tensor) -> torch.Tensor:
-        """Feedback ``delay_steps`` ago, linearly interpolated between samples: (B, 3, R)."""
-        H = history.shape[1]
-        d = self.delay_steps.expand(history.shape[0]) if self.delay_steps.ndim == 0 else self.delay_steps
+    def delayed(self, state: ReflexLoopState) -> torch.Tensor:
+        """Feedback ``delay_steps`` before the newest sample of ``state`` (whose ``step`` counts the
+        samples written, newest included), linearly interpolated between samples: (3, R, B)."""
+        history, first = state.history, state.first
+        H = history.shape[0]
+        d = self.delay_steps
         whole = torch.floor(d.detach() + 1e-9).clamp(max=H - 2)
         frac = (d - whole).clamp(min=0.0)
-        newest = H - 1 - whole.long()
-        b = torch.arange(history.shape[0], device=history.device)
-        return history[b, newest] * (1 - frac)[:, None, None] + history[b, newest - 1] * frac[:, None, None]
+        newest = state.step - 1 - whole.long()  # step index of the sample `whole` steps back
+        if d.ndim == 0:  # index_select, not history[k]: no data-dependent indexing for torch.compile
+            def sample(k):
+                picked = history.index_select(0, (k % H).reshape(1))[0]
+                return torch.where(k >= 0, picked, first)
+        else:
+            def sample(k):
+                idx = (k % H).reshape(1, 1, 1, -1).expand(1, *history.shape[1:])
+                return torch.where(k >= 0, history.gather(0, idx)[0], first)
+        return sample(newest) * (1 - frac) + sample(newest - 1) * frac
 
     def __call__(self, obs: Observation, state: ReflexLoopState) -> tuple[torch.Tensor, ReflexLoopState]:
-        fb = self.feedback(obs).unsqueeze(1)
-        first = state.step == 0  # before the first sample the plant is taken as it was at t0
-        history = torch.where(first, fb.expand(-1, self.history_len, -1, -1),
-                              torch.cat([state.history[:, 1:], fb], dim=1))
-        if self.period_steps == 1:
-            delayed = self.delayed(history)
-            reflex = self.law(delayed[:, 0], delayed[:, 1], delayed[:, 2])
-        else:  # zero-order hold: the law is evaluated every step, its output used every period
-            delayed = self.delayed(history)
+        fb = self._feedback_t(obs)  # (3, R, B)
+        step = state.step
+        first = torch.where(step == 0, fb, state.first)  # before the first sample the plant is taken as at t0
+        history = state.history.index_copy(0, (step % self.history_len).reshape(1), fb.unsqueeze(0))
+        written = ReflexLoopState(history, first, state.held, step + 1)
+        delayed = self.delayed(written)
+        reflex = self.law(delayed[0].T, delayed[1].T, delayed[2].T).T  # the law is batch-first: (B, R)
+        reflex = reflex.expand(len(self.index), obs.q.shape[0])
+        if self.period_steps != 1:  # zero-order hold: the law is evaluated every step, its output used every period
             update = (state.step % self.period_steps) == 0
-            reflex = torch.where(update, self.law(delayed[:, 0], delayed[:, 1], delayed[:, 2]), state.held)
-        drive = self.drive(obs) if self.drive is not None else torch.zeros_like(obs.act)
-        excitation = drive.index_add(1, self.index, reflex).clamp(0.0, 1.0)  # E5 clip to [0, 1]
-        return excitation, ReflexLoopState(history, reflex, state.step + 1)
+            reflex = torch.where(update, reflex, state.held)
+        if self._unique:
+            placed = torch.cat([reflex, torch.zeros_like(reflex[:1])], dim=0)[self._rows]  # (M, B)
+        else:
+            placed = torch.zeros(self.n_muscles, reflex.shape[1], dtype=reflex.dtype,
+                                 device=reflex.device).index_add(0, self.index, reflex)
+        excitation = placed if self.drive is None else self.drive(obs).T + placed
+        return excitation.clamp(0.0, 1.0).T, ReflexLoopState(history, first, reflex, step + 1)  # E5 clip to [0, 1]

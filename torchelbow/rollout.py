@@ -7,8 +7,9 @@ the plant's buffers made to require grad, and any controller parameters. The MuJ
 
 from __future__ import annotations
 
+import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
@@ -17,7 +18,7 @@ import torch.utils.checkpoint
 
 from torchelbow.state import Observation, PlantState
 
-__all__ = ["Controller", "Record", "rollout", "as_controller", "LimitWarning"]
+__all__ = ["Controller", "Record", "RECORD_FIELDS", "rollout", "as_controller", "LimitWarning"]
 
 
 class LimitWarning(UserWarning):
@@ -67,32 +68,35 @@ class Record:
     the robot applies to the joint. ``final_state`` is the state after the last step.
     ``left_joint_range`` (B,) marks rollouts whose ``q`` left the joint range at some step (the
     torch plant does not model MuJoCo's soft joint limit; such rollouts are not MuJoCo-exact).
+    A rollout asked to record only some fields (``rollout(..., record=...)``) has ``None`` in the
+    others.
     """
 
-    time: torch.Tensor  # (B, T)
-    q: torch.Tensor  # (B, T)
-    qdot: torch.Tensor  # (B, T)
-    act: torch.Tensor  # (B, T, M)
-    muscle_length: torch.Tensor  # (B, T, M)
-    muscle_velocity: torch.Tensor  # (B, T, M)
-    muscle_moment: torch.Tensor  # (B, T, M)
-    muscle_force: torch.Tensor  # (B, T, M) MuJoCo actuator_force (negative = pulling)
-    muscle_torque: torch.Tensor  # (B, T, M)
-    ctrl: torch.Tensor  # (B, T, U) after the ctrlrange clamp
-    actuator_force: torch.Tensor  # (B, T, U)
-    motor_torque: torch.Tensor  # (B, T)
-    joint_torque: torch.Tensor  # (B, T) everything but damping
-    qacc: torch.Tensor  # (B, T)
+    time: torch.Tensor | None  # (B, T)
+    q: torch.Tensor | None  # (B, T)
+    qdot: torch.Tensor | None  # (B, T)
+    act: torch.Tensor | None  # (B, T, M)
+    muscle_length: torch.Tensor | None  # (B, T, M)
+    muscle_velocity: torch.Tensor | None  # (B, T, M)
+    muscle_moment: torch.Tensor | None  # (B, T, M)
+    muscle_force: torch.Tensor | None  # (B, T, M) MuJoCo actuator_force (negative = pulling)
+    muscle_torque: torch.Tensor | None  # (B, T, M)
+    ctrl: torch.Tensor | None  # (B, T, U) after the ctrlrange clamp
+    actuator_force: torch.Tensor | None  # (B, T, U)
+    motor_torque: torch.Tensor | None  # (B, T)
+    joint_torque: torch.Tensor | None  # (B, T) everything but damping
+    qacc: torch.Tensor | None  # (B, T)
     final_state: PlantState
     left_joint_range: torch.Tensor  # (B,) bool
 
     def series(self) -> dict[str, torch.Tensor]:
-        """The (B, T, ...) fields by name."""
+        """The recorded (B, T, ...) fields by name."""
         return {f.name: getattr(self, f.name) for f in fields(self)
-                if f.name not in ("final_state", "left_joint_range")}
+                if f.name not in ("final_state", "left_joint_range") and getattr(self, f.name) is not None}
 
     def detach(self) -> Record:
-        out = {k: v.detach() for k, v in self.series().items()}
+        out = {f: None for f in RECORD_FIELDS}
+        out.update({k: v.detach() for k, v in self.series().items()})
         return Record(**out, final_state=PlantState(*(x.detach() for x in self.final_state)),
                       left_joint_range=self.left_joint_range)
 
@@ -100,16 +104,22 @@ class Record:
 _STEP_FIELDS = ("ctrl", "actuator_force", "motor_torque", "joint_torque", "qacc")
 _OBS_FIELDS = ("time", "q", "qdot", "act", "muscle_length", "muscle_velocity", "muscle_moment", "muscle_force",
                "muscle_torque")
+#: The time-series fields of a :class:`Record`, the names ``rollout(..., record=...)`` accepts.
+RECORD_FIELDS = _OBS_FIELDS + _STEP_FIELDS
 
 
 def stack_record(obs_list: list[Observation], steps: list[dict[str, torch.Tensor]], final_state: PlantState,
-                 q_range: tuple[float, float] | None) -> Record:
-    """Assemble per-step values into a :class:`Record` (shared by the torch and MuJoCo paths)."""
-    series = {name: torch.stack([getattr(o, name) for o in obs_list], dim=1) for name in _OBS_FIELDS}
-    series.update({name: torch.stack([s[name] for s in steps], dim=1) for name in _STEP_FIELDS})
+                 q_range: tuple[float, float] | None, record: Sequence[str] | None = None) -> Record:
+    """Assemble per-step values into a :class:`Record` (shared by the torch and MuJoCo paths);
+    ``record``: the fields to keep (default all)."""
+    keep = set(RECORD_FIELDS if record is None else record)
+    series: dict[str, torch.Tensor | None] = {name: None for name in RECORD_FIELDS}
+    series.update({name: torch.stack([getattr(o, name) for o in obs_list], dim=1) for name in _OBS_FIELDS
+                   if name in keep})
+    series.update({name: torch.stack([s[name] for s in steps], dim=1) for name in _STEP_FIELDS if name in keep})
     if q_range is not None:
         lo, hi = q_range
-        all_q = torch.cat([series["q"], final_state.q.unsqueeze(1)], dim=1).detach()
+        all_q = torch.stack([o.q.detach() for o in obs_list] + [final_state.q.detach()], dim=1)
         left = ((all_q < lo) | (all_q > hi)).any(dim=1)
     else:
         left = torch.zeros(final_state.q.shape[0], dtype=torch.bool, device=final_state.q.device)
@@ -130,22 +140,145 @@ def _open_loop_step(plant, ctrl: torch.Tensor, state: PlantState, ctl_state, tim
 
 
 _COMPILED: dict[str, Callable] = {}
+_MIN_RECOMPILE_LIMIT = 64
 
 
 def _compiled(name: str, fn: Callable) -> Callable:
     """One ``torch.compile`` wrapper per step kind, shared by all rollouts: new plants/controllers
     of the same structure and batch size reuse its graphs (tensors are graph inputs, not constants)."""
     if name not in _COMPILED:
-        # Inductor's vectorised CPU code for the float64 backward of this step corrupts the heap in
-        # torch 2.13 ("free(): invalid next size", tests/test_compiled.py); scalar C++ code is correct.
+        # every (batch size, dtype, grad mode, recorded fields, chunk length) is a graph of its own:
+        # let dynamo keep more than its default 8 before it falls back to eager
+        for key in ("recompile_limit", "cache_size_limit"):
+            if hasattr(torch._dynamo.config, key) and getattr(torch._dynamo.config, key) < _MIN_RECOMPILE_LIMIT:
+                setattr(torch._dynamo.config, key, _MIN_RECOMPILE_LIMIT)
+        # Inductor's vectorised CPU code for the float64 backward of the step corrupted the heap in
+        # torch 2.13 ("free(): invalid next size") with the batch-first step; the per-step fallback
+        # keeps scalar code. The scan path vectorises (see _scan_options).
         _COMPILED[name] = torch.compile(fn, dynamic=False, options={"cpp.vec_isa_ok": False})
     return _COMPILED[name]
+
+
+# ----------------------------------------------------------------------------- compiled scan
+# compile=True runs the whole rollout (or each checkpointed chunk) as one torch.compile'd
+# ``scan`` over the steps: the step is traced and compiled once, the loop over the steps runs in
+# the generated code (no per-step Python, guards or dispatch), the records are preallocated
+# outputs of the scan, and autograd goes through scan's own backward (a reverse scan).
+
+def _encode(leaves: list[torch.Tensor], dtype: torch.dtype) -> list[torch.Tensor]:
+    """scan's autograd wants floating carries: integer/bool controller state travels as ``dtype``
+    (exact: step counters stay far below 2**24)."""
+    return [x if x.is_floating_point() else x.to(dtype) for x in leaves]
+
+
+def _decode(leaves: list[torch.Tensor], dtypes: list[torch.dtype]) -> list[torch.Tensor]:
+    return [x if d.is_floating_point else (x > 0.5 if d == torch.bool else x.round().to(d))
+            for x, d in zip(leaves, dtypes)]
+
+
+def _scan_chunk(plant, ctl, state: PlantState, ctl_state, times: torch.Tensor, controls: torch.Tensor | None,
+                monitor: tuple[torch.Tensor, torch.Tensor], fields: tuple[str, ...]):
+    """Run ``times.shape[0]`` steps as one ``scan`` (traced by torch.compile).
+
+    Returns ``(state, ctl_state, monitor, ys)``: ``ys`` the recorded fields (T, B, ...) in the order
+    of ``fields``; ``monitor`` = (first time a control was NaN/inf, +inf if none; 1 where ``q`` left
+    the joint range), both (B,).
+    """
+    from torch._higher_order_ops.scan import scan
+    from torch.utils._pytree import tree_flatten, tree_unflatten
+
+    all_leaves, spec = tree_flatten((state, ctl_state))
+    tensor_at = [i for i, x in enumerate(all_leaves) if isinstance(x, torch.Tensor)]
+    others = {i: x for i, x in enumerate(all_leaves) if not isinstance(x, torch.Tensor)}  # e.g. None
+    leaves = [all_leaves[i] for i in tensor_at]
+    dtypes = [x.dtype for x in leaves]
+    n_leaves = len(leaves)
+
+    def unflatten(tensors):
+        full = dict(others)
+        full.update(zip(tensor_at, tensors))
+        return tree_unflatten([full[i] for i in range(len(all_leaves))], spec)
+
+    def flatten(tree):
+        flat = tree_flatten(tree)[0]
+        return [flat[i] for i in tensor_at]
+    lo, hi = plant.q_range if plant.joint_limited else (-math.inf, math.inf)
+    obs_fields = [f for f in fields if f in _OBS_FIELDS]
+
+    def body(carry, xs):
+        state, ctl_state = unflatten(_decode(list(carry[:n_leaves]), dtypes))
+        bad_time, left = carry[n_leaves:]
+        t = xs[0]
+        if controls is None:
+            obs = plant.observe(state, t)
+            ctrl, ctl_state = ctl(obs, ctl_state)
+            res = plant.advance(state, ctrl, obs)
+            finite = torch.isfinite(res.ctrl).all(dim=-1)
+            bad_time = torch.where(finite | torch.isfinite(bad_time), bad_time, t.expand_as(bad_time))
+        else:
+            res = plant.step(state, xs[1], t)
+            obs = res.observation
+        q_next = res.next_state.q
+        left = torch.maximum(left, ((q_next < lo) | (q_next > hi)).to(left.dtype))
+        out = [getattr(obs, f) for f in obs_fields] + [getattr(res, f) for f in fields if f in _STEP_FIELDS]
+        new = _encode(flatten((res.next_state, ctl_state)), times.dtype) + [bad_time, left]
+        # scan outputs must not alias its inputs or each other
+        return [x.clone() for x in new], [x.clone() for x in out]
+
+    xs = [times] if controls is None else [times, controls.movedim(1, 0)]
+    init = [x.clone() for x in _encode(leaves, times.dtype)] + [m.clone() for m in monitor]
+    carry, ys = scan(body, init, xs)
+    state, ctl_state = unflatten(_decode(list(carry[:n_leaves]), dtypes))
+    return state, ctl_state, tuple(carry[n_leaves:]), ys
+
+
+def _scan_options(dtype: torch.dtype) -> dict:
+    return {"cpp.vec_isa_ok": True}
+
+
+def _compiled_scan(dtype: torch.dtype) -> Callable:
+    key = f"scan-{dtype}"
+    if key not in _COMPILED:
+        _compiled("closed", _closed_loop_step)  # raise dynamo's recompile limit once
+        _COMPILED[key] = torch.compile(_scan_chunk, dynamic=False, options=_scan_options(dtype))
+    return _COMPILED[key]
+
+
+def _scan_rollout(plant, ctl, initial_state: PlantState, ctl_state, times: torch.Tensor,
+                  controls: torch.Tensor | None, fields: tuple[str, ...], checkpoint_every: int | None):
+    """The compiled rollout: one scan, or a scan per ``checkpoint_every`` steps under gradient
+    checkpointing. Returns (final_state, {field: (T, B, ...)}, bad_time (B,), left (B,) bool)."""
+    fn = _compiled_scan(plant.dtype)
+    B = initial_state.q.shape[0]
+    T = times.shape[0]
+    # the step computes batch-last: start from an activation stored (M, B), as the step returns it
+    state = PlantState(initial_state.q.clone(), initial_state.qdot.clone(), initial_state.act.T.contiguous().T)
+    monitor = (torch.full((B,), math.inf, dtype=plant.dtype, device=plant.device),
+               torch.zeros(B, dtype=plant.dtype, device=plant.device))
+    if plant.joint_limited:
+        lo, hi = plant.q_range
+        monitor = (monitor[0], ((state.q < lo) | (state.q > hi)).to(plant.dtype))
+    chunk = T if checkpoint_every is None else int(checkpoint_every)
+    pieces: list[tuple[torch.Tensor, ...]] = []
+    with torch._dynamo.config.patch(capture_scalar_outputs=True):
+        for k0 in range(0, T, chunk):
+            k1 = min(T, k0 + chunk)
+            ctrl_k = None if controls is None else controls[:, k0:k1]
+            if checkpoint_every is None or not torch.is_grad_enabled():
+                state, ctl_state, monitor, ys = fn(plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields)
+            else:
+                state, ctl_state, monitor, ys = torch.utils.checkpoint.checkpoint(
+                    fn, plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields, use_reentrant=False)
+            pieces.append(tuple(ys))
+    ys = [p[0] if len(pieces) == 1 else torch.cat(p, 0) for p in zip(*pieces)] if pieces and pieces[0] else []
+    final = PlantState(state.q, state.qdot, state.act.contiguous())
+    return final, dict(zip(fields, ys)), monitor[0], monitor[1] > 0.5
 
 
 def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = None, *,
             controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
             n_steps: int | None = None, start_time: float = 0.0, compile: bool = False,
-            checkpoint_every: int | None = None) -> Record:
+            checkpoint_every: int | None = None, record: Sequence[str] | None = None) -> Record:
     """Run the torch plant for ``T`` steps.
 
     Args:
@@ -154,11 +287,17 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         controls: (B, T, U) open-loop controls in actuator order, or ``None`` with ``controller``.
         controller: closed loop: a :class:`Controller` or ``f(obs) -> ctrl (B, U)``; needs ``n_steps``.
         start_time: time of the first step, s.
-        compile: run each step through ``torch.compile`` (one fused graph per step, forward and
-            backward). The first call for a new batch size/dtype/structure compiles (tens of seconds
-            on CPU); it pays off for repeated rollouts (fitting, training, sweeps), not for one.
+        compile: run the rollout through ``torch.compile`` as one ``scan`` over the steps (the step
+            is compiled once, fused and vectorised along the batch; the loop runs in generated code;
+            forward and backward). The first call for a new batch size/dtype/structure/recorded
+            fields compiles (tens of seconds on CPU, about twice that with gradients); it pays off
+            for repeated rollouts (fitting, training, sweeps) and long ones, not for one short one.
+            The controller must be traceable without side effects (a pure function of ``obs`` and
+            its state); otherwise the rollout falls back to compiling each step separately.
         checkpoint_every: gradient checkpointing: keep only every ``checkpoint_every``-th state for
             backward and recompute the steps in between (memory ∝ T / checkpoint_every instead of T).
+        record: the :data:`RECORD_FIELDS` to record (default all); the others are ``None`` in the
+            :class:`Record`. Recording less saves memory and time at large batch.
 
     Returns:
         A :class:`Record` with ``T`` entries per series.
@@ -182,12 +321,66 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         raise ValueError(f"n_steps must be a positive integer with a controller, got {n_steps}")
     if checkpoint_every is not None and int(checkpoint_every) < 1:
         raise ValueError(f"checkpoint_every must be a positive number of steps or None, got {checkpoint_every}")
+    if record is not None:
+        if isinstance(record, str):
+            record = (record,)
+        unknown = [f for f in record if f not in RECORD_FIELDS]
+        if unknown:
+            raise ValueError(f"record: unknown field(s) {unknown}; choose from {list(RECORD_FIELDS)}")
+    fields = tuple(f for f in RECORD_FIELDS if record is None or f in record)
     n_steps = int(n_steps)
     ctl = as_controller(controller) if controller is not None else None
     ctl_state = ctl.initial_state(B, plant.dtype, plant.device) if ctl is not None else None
     h = plant.timestep
     times = start_time + h * torch.arange(n_steps, dtype=plant.dtype, device=plant.device)
 
+    record_out = None
+    if compile:
+        try:
+            record_out = _compiled_record(plant, ctl, initial_state, ctl_state, times, controls, fields,
+                                          checkpoint_every, start_time)
+        except torch._dynamo.exc.TorchDynamoException as exc:
+            warnings.warn(f"compile=True: the rollout could not be compiled as one scan ({type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0] if str(exc) else ''}); compiling each step instead",
+                          stacklevel=2)
+    if record_out is None:
+        record_out = _stepwise_record(plant, ctl, initial_state, ctl_state, times, controls, fields,
+                                      checkpoint_every, compile)
+    if ctl is not None and record_out[1] is not None:
+        bad_time = record_out[1]
+        b = int(torch.argmin(bad_time))
+        k = int(round((float(bad_time[b]) - start_time) / h))
+        raise ValueError(f"the controller returned NaN/inf at step {k} (t = {start_time + k * h:.4f} s), batch {b}")
+    record_ = record_out[0]
+    if bool(record_.left_joint_range.any()):
+        n = int(record_.left_joint_range.sum())
+        warnings.warn(f"{n} of {B} rollouts left the joint range {plant.q_range} rad; MuJoCo's soft joint "
+                      "limit is not modelled, so those rollouts are not MuJoCo-exact (see Record.left_joint_range)",
+                      LimitWarning, stacklevel=2)
+    return record_
+
+
+def _compiled_record(plant, ctl, initial_state, ctl_state, times, controls, fields, checkpoint_every,
+                     start_time) -> tuple[Record, torch.Tensor | None]:
+    scan_fields = tuple(f for f in fields if f != "time")
+    final, ys, bad_time, left = _scan_rollout(plant, ctl, initial_state, ctl_state, times, controls, scan_fields,
+                                              checkpoint_every)
+    B = initial_state.q.shape[0]
+    series: dict[str, torch.Tensor | None] = {name: None for name in RECORD_FIELDS}
+    for name, y in ys.items():
+        series[name] = y.movedim(0, 1).contiguous()  # (T, B, ...) -> (B, T, ...)
+    if "time" in fields:
+        series["time"] = times.unsqueeze(0).expand(B, -1).contiguous()
+    record_ = Record(**series, final_state=final, left_joint_range=left)
+    bad = None
+    if ctl is not None and bool(torch.isfinite(bad_time).any()):
+        bad = bad_time
+    return record_, bad
+
+
+def _stepwise_record(plant, ctl, initial_state, ctl_state, times, controls, fields, checkpoint_every,
+                     compile) -> tuple[Record, torch.Tensor | None]:
+    n_steps = times.shape[0]
     if ctl is not None:
         step_fn = _compiled("closed", _closed_loop_step) if compile else _closed_loop_step
         one_step = lambda k, state, cs: step_fn(plant, ctl, state, cs, times[k])  # noqa: E731
@@ -216,15 +409,14 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
                 run, k0, k1, state, ctl_state, use_reentrant=False)
         obs_list += obs_chunk
         steps += step_chunk
-    record = stack_record(obs_list, steps, state, plant.q_range if plant.joint_limited else None)
+    state = PlantState(state.q, state.qdot, state.act.contiguous())
+    record_ = stack_record(obs_list, steps, state, plant.q_range if plant.joint_limited else None, fields)
+    bad = None
     if ctl is not None:
-        bad = ~torch.isfinite(record.ctrl.detach()).all(dim=-1)
-        if bool(bad.any()):
-            b, k = (int(i) for i in bad.nonzero()[0])
-            raise ValueError(f"the controller returned NaN/inf at step {k} (t = {start_time + k * h:.4f} s), batch {b}")
-    if bool(record.left_joint_range.any()):
-        n = int(record.left_joint_range.sum())
-        warnings.warn(f"{n} of {B} rollouts left the joint range {plant.q_range} rad; MuJoCo's soft joint "
-                      "limit is not modelled, so those rollouts are not MuJoCo-exact (see Record.left_joint_range)",
-                      LimitWarning, stacklevel=2)
-    return record
+        ctrl = torch.stack([s["ctrl"].detach() for s in steps], dim=1)
+        nonfinite = ~torch.isfinite(ctrl).all(dim=-1)
+        if bool(nonfinite.any()):
+            b, k = (int(i) for i in nonfinite.nonzero()[0])
+            bad = torch.full((ctrl.shape[0],), math.inf, dtype=times.dtype, device=times.device)
+            bad[b] = times[k]
+    return record_, bad

@@ -94,10 +94,13 @@ class RampAndHold:
         except ValueError:
             raise TrajectoryError("start_deg, end_deg and velocity_deg_s must have equal lengths or be scalars") from None
         object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
+        object.__setattr__(self, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in self._values))
 
     def _arrays(self, dtype, device):
-        # built from Python floats: a constant for torch.compile, no NumPy in the step
-        return tuple(torch.tensor(a, dtype=dtype, device=device) for a in self._values)
+        # float64 tensors made once and converted: no tensor built from Python floats in every step
+        # (eager: ~1.5 ms per step at batch 4096), and graph inputs rather than constants for
+        # torch.compile (torch 2.13's Inductor leaves large constants of a scan body unmaterialised)
+        return tuple(x.to(dtype=dtype, device=device) for x in self._tensors)
 
     @property
     def batch_size(self) -> int:
@@ -140,9 +143,10 @@ class MinimumJerk:
         except ValueError:
             raise TrajectoryError("start_deg, end_deg and move_duration_s must have equal lengths or be scalars") from None
         object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
+        object.__setattr__(self, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in self._values))
 
     def _arrays(self, dtype, device):
-        return tuple(torch.tensor(a, dtype=dtype, device=device) for a in self._values)
+        return tuple(x.to(dtype=dtype, device=device) for x in self._tensors)  # see RampAndHold._arrays
 
     @property
     def batch_size(self) -> int:
@@ -185,6 +189,7 @@ class RecordedTrajectory:
             raise TrajectoryError(f"time_s must start at ≥ 0 s, got {t[0]}")
         if self.batch < 1:
             raise TrajectoryError(f"batch must be ≥ 1, got {self.batch}")
+        object.__setattr__(self, "_tensors", (torch.tensor(t, dtype=torch.float64), torch.tensor(a, dtype=torch.float64)))
 
     @classmethod
     def from_csv(cls, path: str | Path, batch: int = 1) -> RecordedTrajectory:
@@ -221,8 +226,8 @@ class RecordedTrajectory:
         return torch.full((self.batch,), float(self.time_s[-1]), dtype=dtype, device=device)
 
     def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        ts = torch.as_tensor(self.time_s, dtype=t.dtype, device=t.device)
-        ang = torch.as_tensor(self.angle_deg, dtype=t.dtype, device=t.device)
+        ts = self._tensors[0].to(dtype=t.dtype, device=t.device)  # see RampAndHold._arrays
+        ang = self._tensors[1].to(dtype=t.dtype, device=t.device)
         idx = torch.searchsorted(ts, t.contiguous(), right=True).clamp(1, len(ts) - 1)
         t0, t1, a0, a1 = ts[idx - 1], ts[idx], ang[idx - 1], ang[idx]
         slope = (a1 - a0) / (t1 - t0)
