@@ -7,6 +7,7 @@ the plant's buffers made to require grad, and any controller parameters. The MuJ
 
 from __future__ import annotations
 
+import gc
 import math
 import warnings
 from collections.abc import Callable, Sequence
@@ -187,26 +188,31 @@ def _scan_chunk(plant, ctl, state: PlantState, ctl_state, times: torch.Tensor, c
     from torch._higher_order_ops.scan import scan
     from torch.utils._pytree import tree_flatten, tree_unflatten
 
-    all_leaves, spec = tree_flatten((state, ctl_state))
+    # carries are contiguous (scan's backward wants its gradient carries laid out like the primal
+    # ones): the plant state as q, qdot and act (M, B) (the step's batch-last layout), then the
+    # controller state's tensors
+    all_leaves, spec = tree_flatten(ctl_state)
     tensor_at = [i for i, x in enumerate(all_leaves) if isinstance(x, torch.Tensor)]
     others = {i: x for i, x in enumerate(all_leaves) if not isinstance(x, torch.Tensor)}  # e.g. None
-    leaves = [all_leaves[i] for i in tensor_at]
-    dtypes = [x.dtype for x in leaves]
-    n_leaves = len(leaves)
+    dtypes = [all_leaves[i].dtype for i in tensor_at]
+    n_ctl = len(tensor_at)
 
-    def unflatten(tensors):
+    def to_carry(state: PlantState, ctl_state) -> list[torch.Tensor]:
+        flat = tree_flatten(ctl_state)[0]
+        return [state.q, state.qdot, state.act.T] + _encode([flat[i] for i in tensor_at], times.dtype)
+
+    def from_carry(carry) -> tuple[PlantState, object]:
         full = dict(others)
-        full.update(zip(tensor_at, tensors))
-        return tree_unflatten([full[i] for i in range(len(all_leaves))], spec)
+        full.update(zip(tensor_at, _decode(list(carry[3:3 + n_ctl]), dtypes)))
+        ctl_state = tree_unflatten([full[i] for i in range(len(all_leaves))], spec)
+        return PlantState(carry[0], carry[1], carry[2].T), ctl_state
 
-    def flatten(tree):
-        flat = tree_flatten(tree)[0]
-        return [flat[i] for i in tensor_at]
+    n_leaves = 3 + n_ctl
     lo, hi = plant.q_range if plant.joint_limited else (-math.inf, math.inf)
     obs_fields = [f for f in fields if f in _OBS_FIELDS]
 
     def body(carry, xs):
-        state, ctl_state = unflatten(_decode(list(carry[:n_leaves]), dtypes))
+        state, ctl_state = from_carry(carry)
         bad_time, left = carry[n_leaves:]
         t = xs[0]
         if controls is None:
@@ -221,26 +227,52 @@ def _scan_chunk(plant, ctl, state: PlantState, ctl_state, times: torch.Tensor, c
         q_next = res.next_state.q
         left = torch.maximum(left, ((q_next < lo) | (q_next > hi)).to(left.dtype))
         out = [getattr(obs, f) for f in obs_fields] + [getattr(res, f) for f in fields if f in _STEP_FIELDS]
-        new = _encode(flatten((res.next_state, ctl_state)), times.dtype) + [bad_time, left]
-        # scan outputs must not alias its inputs or each other
-        return [x.clone() for x in new], [x.clone() for x in out]
+        new = to_carry(res.next_state, ctl_state) + [bad_time, left]
+        # scan outputs must not alias its inputs or each other, and a carry keeps its input's
+        # strides exactly (they can differ in size-1 dims, e.g. at batch 1)
+        new = [torch.empty_strided(x.shape, c.stride(), dtype=c.dtype, device=c.device).copy_(x)
+               for x, c in zip(new, carry)]
+        return new, [x.clone() for x in out]
 
     xs = [times] if controls is None else [times, controls.movedim(1, 0)]
-    init = [x.clone() for x in _encode(leaves, times.dtype)] + [m.clone() for m in monitor]
+    init = [x.contiguous().clone() for x in to_carry(state, ctl_state)] + [m.clone() for m in monitor]
     carry, ys = scan(body, init, xs)
-    state, ctl_state = unflatten(_decode(list(carry[:n_leaves]), dtypes))
+    state, ctl_state = from_carry(carry)
     return state, ctl_state, tuple(carry[n_leaves:]), ys
 
 
-def _scan_options(dtype: torch.dtype) -> dict:
-    return {"cpp.vec_isa_ok": True}
+def _register_view_copy_decompositions() -> None:
+    """Inductor (torch 2.13) has no lowering for ``select_copy``/``slice_copy``, which the
+    functionalised forward and backward graphs of scan's autograd use for every view of a module
+    buffer: each became an eager aten call in every step of the generated loop. Decompose them,
+    as Inductor does ``narrow_copy``, into the view and a (fusible) copy."""
+    from torch._inductor import decomposition as dec
+
+    aten = torch.ops.aten
+
+    def select_copy(x, dim, index):
+        return aten.select.int(x, dim, index).clone(memory_format=torch.contiguous_format)
+
+    def slice_copy(x, dim=0, start=None, end=None, step=1):
+        return aten.slice.Tensor(x, dim, start, end, step).clone(memory_format=torch.contiguous_format)
+
+    for op, fn in ((aten.select_copy.int, select_copy), (aten.slice_copy.Tensor, slice_copy)):
+        dec.decompositions.setdefault(op, fn)
 
 
-def _compiled_scan(dtype: torch.dtype) -> Callable:
-    key = f"scan-{dtype}"
+def _scan_options(grad: bool) -> dict:
+    # vectorised C++ (the step is batch-last: one vector lane per batch element); without autograd
+    # also a C++ wrapper, which runs the scan's loop without Python (~2x faster per step at small
+    # batch) but compiles ~4x slower with the backward graphs, so those keep the Python wrapper
+    return {"cpp.vec_isa_ok": True, "cpp_wrapper": not grad}
+
+
+def _compiled_scan(dtype: torch.dtype, grad: bool) -> Callable:
+    key = f"scan-{dtype}-{'grad' if grad else 'nograd'}"
     if key not in _COMPILED:
         _compiled("closed", _closed_loop_step)  # raise dynamo's recompile limit once
-        _COMPILED[key] = torch.compile(_scan_chunk, dynamic=False, options=_scan_options(dtype))
+        _register_view_copy_decompositions()
+        _COMPILED[key] = torch.compile(_scan_chunk, dynamic=False, options=_scan_options(grad))
     return _COMPILED[key]
 
 
@@ -248,31 +280,44 @@ def _scan_rollout(plant, ctl, initial_state: PlantState, ctl_state, times: torch
                   controls: torch.Tensor | None, fields: tuple[str, ...], checkpoint_every: int | None):
     """The compiled rollout: one scan, or a scan per ``checkpoint_every`` steps under gradient
     checkpointing. Returns (final_state, {field: (T, B, ...)}, bad_time (B,), left (B,) bool)."""
-    fn = _compiled_scan(plant.dtype)
+    fn = _compiled_scan(plant.dtype, torch.is_grad_enabled())
     B = initial_state.q.shape[0]
     T = times.shape[0]
-    # the step computes batch-last: start from an activation stored (M, B), as the step returns it
-    state = PlantState(initial_state.q.clone(), initial_state.qdot.clone(), initial_state.act.T.contiguous().T)
+    state = initial_state
     monitor = (torch.full((B,), math.inf, dtype=plant.dtype, device=plant.device),
                torch.zeros(B, dtype=plant.dtype, device=plant.device))
     if plant.joint_limited:
         lo, hi = plant.q_range
         monitor = (monitor[0], ((state.q < lo) | (state.q > hi)).to(plant.dtype))
     chunk = T if checkpoint_every is None else int(checkpoint_every)
-    pieces: list[tuple[torch.Tensor, ...]] = []
-    with torch._dynamo.config.patch(capture_scalar_outputs=True):
-        for k0 in range(0, T, chunk):
-            k1 = min(T, k0 + chunk)
-            ctrl_k = None if controls is None else controls[:, k0:k1]
-            if checkpoint_every is None or not torch.is_grad_enabled():
-                state, ctl_state, monitor, ys = fn(plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields)
-            else:
-                state, ctl_state, monitor, ys = torch.utils.checkpoint.checkpoint(
-                    fn, plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields, use_reentrant=False)
-            pieces.append(tuple(ys))
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # the generated loop allocates per step; cyclic GC passes cost ~10 % at large batch
+    try:
+        with torch._dynamo.config.patch(capture_scalar_outputs=True):
+            pieces = _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk,
+                                 checkpoint_every)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    state, monitor, pieces = pieces
     ys = [p[0] if len(pieces) == 1 else torch.cat(p, 0) for p in zip(*pieces)] if pieces and pieces[0] else []
     final = PlantState(state.q, state.qdot, state.act.contiguous())
     return final, dict(zip(fields, ys)), monitor[0], monitor[1] > 0.5
+
+
+def _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk, checkpoint_every):
+    T = times.shape[0]
+    pieces: list[tuple[torch.Tensor, ...]] = []
+    for k0 in range(0, T, chunk):
+        k1 = min(T, k0 + chunk)
+        ctrl_k = None if controls is None else controls[:, k0:k1]
+        if checkpoint_every is None or not torch.is_grad_enabled():
+            state, ctl_state, monitor, ys = fn(plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields)
+        else:
+            state, ctl_state, monitor, ys = torch.utils.checkpoint.checkpoint(
+                fn, plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields, use_reentrant=False)
+        pieces.append(tuple(ys))
+    return state, monitor, pieces
 
 
 def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = None, *,

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 #: Modules that provide a subcommand, in the order shown by ``--help``.
-COMMAND_MODULES: tuple[str, ...] = ("validate.parity",)
+COMMAND_MODULES: tuple[str, ...] = ("validate.parity", "validate.bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
