@@ -1,0 +1,900 @@
+"""Benchmark: the torch simulator against MuJoCo on the paper sweep, throughput, gradients, memory.
+
+``python -m validate bench --json PATH`` measures, in one process and in a fixed order (every
+figure is the median of ``--repeats`` runs; the variants of one figure are run interleaved, so that
+their ratios see the same machine load):
+
+* ``paper_sweep``: the paper's 108 closed-loop stretches (4 spasticity models x G = 1, 2, 3 x 9
+  velocities, reflex + robot controller every 2 ms step, all trials as one batch on the torch
+  path) on
+
+  (a) ``mujoco_s``: MuJoCo as the published code runs it: one trial after another, an ``MjData``
+      per trial, ``mj_step1``/``mj_step2`` with the reflex and robot controllers evaluated per
+      step in plain Python (written here, checked against the torch controller's torque trace);
+  (b) ``mujoco_batch_s``: MuJoCo's fastest CPU path: all trials advanced together by
+      ``mujoco.batch.Batch`` on ``--threads`` threads, the controllers vectorised in numpy;
+  (c) torch: eager and compiled (``rollout(compile=True)``), float64 and float32; ``torch_s`` is the
+      fastest, ``speedup`` = (a) / torch, ``speedup_vs_batch`` = (b) / torch;
+* ``throughput``: rollout-steps per second (batch x steps / s) of the 90 deg/s stretch versus batch
+  size, torch (compiled float32, recording the motor torque only) and MuJoCo path (b);
+* ``backward_ratio``: forward+backward time over forward time of a 90 deg/s stretch batch (loss on
+  the robot torque, gradient to the reflex gains);
+* ``memory``: peak resident memory of that backward pass with and without gradient
+  checkpointing (``checkpoint_every``), each measured in its own subprocess (Linux ``VmHWM``,
+  reset after the warm-up).
+
+Compile times (first calls) are reported separately and excluded from the timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import gc
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+
+from torchelbow.model import load_model
+from torchelbow.plant import ElbowPlant
+from torchelbow.protocol import (
+    PAPER_VELOCITIES_DEG_S,
+    StretchController,
+    StretchProtocol,
+    Trial,
+    grid_trials,
+    run_stretch,
+)
+from torchelbow.reflex import EquationReflex, ReflexLoop, ReflexParams, derive_normalizers, spasticity_preset
+from torchelbow.robot import PositionController
+from torchelbow.rollout import LimitWarning, rollout
+from torchelbow.trajectory import RampAndHold
+from validate.mujoco_path import MujocoElbow
+
+__all__ = ["BenchConfig", "DEFAULT", "QUICK", "run_bench", "sweep_trials", "format_table", "register"]
+
+PAPER_MODELS = ("length", "velocity", "force", "hybrid")
+PAPER_GAINS = (1.0, 2.0, 3.0)
+TORCH_VARIANTS = ("eager_float64", "eager_float32", "compiled_float64", "compiled_float32")
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """Sizes of one benchmark run (see ``--help`` for the flags that set them)."""
+
+    velocities: tuple[float, ...] = PAPER_VELOCITIES_DEG_S
+    models: tuple[str, ...] = PAPER_MODELS
+    gains: tuple[float, ...] = PAPER_GAINS
+    repeats: int = 3
+    threads: int = field(default_factory=lambda: os.cpu_count() or 1)
+    variants: tuple[str, ...] = TORCH_VARIANTS
+    mujoco_sequential: bool = True
+    throughput_batches: tuple[int, ...] = (1, 32, 512, 4096, 16384)
+    throughput_steps: int = 2000  # torch steps at batch 1 (fewer at large batch, at least 200)
+    mujoco_throughput_sim_steps: int = 300_000  # batch x steps per MuJoCo throughput measurement
+    backward_batch: int = 12  # the 12 parameter sets of the sweep at 90 deg/s
+    backward_steps: int = 1100  # 2.2 s: the 90 deg/s stretch with its holds
+    backward_variants: tuple[str, ...] = ("compiled_float64", "compiled_float32", "eager_float64")
+    memory_batch: int = 108
+    memory_steps: int = 1100
+    checkpoint_every: int = 100
+    memory_mode: str = "compiled"  # or "eager"
+    quick: bool = False
+
+
+DEFAULT = BenchConfig()
+QUICK = BenchConfig(velocities=(90.0, 60.0), models=("hybrid",), gains=(2.0,), repeats=1,
+                    variants=("eager_float64", "eager_float32", "compiled_float64"),
+                    throughput_batches=(1, 4), throughput_steps=60, mujoco_throughput_sim_steps=200,
+                    backward_batch=2, backward_steps=60, backward_variants=("eager_float64",),
+                    memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager", quick=True)
+
+
+def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
+    """The paper sweep without the hybrid λ = 0.35 case and the reflexes-off rows (108 trials)."""
+    return grid_trials([spasticity_preset(m, g) for m in cfg.models for g in cfg.gains], cfg.velocities)
+
+
+# ----------------------------------------------------------------------------- controllers (numpy)
+@dataclass
+class _Setup:
+    """Everything the MuJoCo paths need, as plain numbers (derived once, outside the timings)."""
+
+    trials: list[Trial]
+    protocol: StretchProtocol
+    h: float
+    n_steps: np.ndarray  # (B,) steps of each trial
+    T: int  # steps of the batch (the longest trial)
+    q0: float
+    velocity: np.ndarray  # (B,) deg/s
+    gains: np.ndarray  # (B, 3, R): length, velocity, force gains
+    lam: np.ndarray  # (B, 3, R): thresholds
+    l_0: np.ndarray  # (R,) normalisers
+    l_r: np.ndarray
+    v_max: np.ndarray
+    f_max: np.ndarray
+    reflex_ids: np.ndarray  # (R,) muscle indices of the reflex muscles
+    muscle_act: np.ndarray  # (M,) actuator ids of the muscles
+    motor_id: int
+    motor_scale: float
+    delay_whole: int
+    delay_frac: float
+    history_len: int
+    n_act: int
+
+
+def _setup(trials: Sequence[Trial], plant: ElbowPlant, protocol: StretchProtocol | None = None) -> _Setup:
+    protocol = protocol or StretchProtocol()
+    model = plant.model
+    h = plant.timestep
+    traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(t.velocity_deg_s for t in trials),
+                       protocol.hold_before_s, protocol.hold_after_s)
+    duration = traj.duration_s(torch.float64).numpy()
+    n_steps = (np.ceil(duration / h - 1e-9) + 1).astype(np.int64)
+    norms = derive_normalizers(plant, protocol.reflex.muscles, protocol.start_deg, protocol.end_deg)
+    R = len(protocol.reflex.muscles)
+
+    def per_trial(names):
+        return np.array([[np.broadcast_to(np.asarray(getattr(t.params, n), dtype=np.float64), (R,)) for n in names]
+                         for t in trials])
+
+    d = float(torch.as_tensor(protocol.reflex.delay_s, dtype=torch.float64) / h)
+    history_len = int(math.floor(d + 1e-9)) + 2
+    whole = min(math.floor(d + 1e-9), history_len - 2)
+    return _Setup(
+        trials=list(trials), protocol=protocol, h=h, n_steps=n_steps, T=int(n_steps.max()),
+        q0=math.radians(180.0 - protocol.start_deg),
+        velocity=np.array([t.velocity_deg_s for t in trials], dtype=np.float64),
+        gains=per_trial(ReflexParams.GAINS), lam=per_trial(ReflexParams.THRESHOLDS),
+        l_0=np.array(norms.l_0), l_r=np.array(norms.l_r), v_max=np.array(norms.v_max), f_max=np.array(norms.f_max),
+        reflex_ids=np.array([model.muscles.index(m) for m in protocol.reflex.muscles]),
+        muscle_act=np.asarray(model.muscles.actuator_ids), motor_id=int(model.motors.actuator_ids[0]),
+        motor_scale=float(model.motors.gear[0] * model.motors.gain[0]),
+        delay_whole=int(whole), delay_frac=max(d - whole, 0.0), history_len=history_len, n_act=model.n_actuators)
+
+
+class _PythonController:
+    """Reflex + robot controller of one trial in plain Python floats (the published code's loop):
+    the same equations, constants and operation order as torchelbow's PositionController,
+    ReflexLoop and EquationReflex."""
+
+    def __init__(self, s: _Setup, b: int):
+        p = s.protocol
+        g = p.robot
+        self.h = s.h
+        self.s0, self.e0, self.v = p.start_deg, p.end_deg, float(s.velocity[b])
+        self.hold = p.hold_before_s
+        self.direction = math.copysign(1.0, self.e0 - self.s0)
+        self.ramp_end = abs(self.e0 - self.s0) / self.v
+        self.g = g
+        self.alpha = s.h / (g.derivative_filter_s + s.h)
+        self.iq = self.iv = self.eq = self.ev = self.dq = self.dv = 0.0
+        self.started = False
+        R = len(s.reflex_ids)
+        self.R = R
+        gl, gv, gf = (s.gains[b, i].tolist() for i in range(3))
+        ll, lv, lf = (s.lam[b, i].tolist() for i in range(3))
+        self.law = []
+        for r in range(R):
+            l0, lr, vm, fm = float(s.l_0[r]), float(s.l_r[r]), float(s.v_max[r]), float(s.f_max[r])
+            self.law.append((gl[r], gv[r], gf[r], 3 * lr / (l0 + lr), l0 + ll[r] * lr, lv[r] * vm, lf[r] * fm,
+                             l0 + lr, vm, fm))
+        self.whole, self.frac = s.delay_whole, s.delay_frac
+        self.history: collections.deque = collections.deque(maxlen=s.history_len)
+        self.first: tuple[float, ...] = ()
+        self.k = 0
+        self.reflex_ids = s.reflex_ids.tolist()
+
+    @staticmethod
+    def _sign(x: float) -> float:
+        return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+    def __call__(self, t: float, q: float, qdot: float, length, velocity, force) -> tuple[float, list[float]]:
+        # robot: cascaded PI with velocity feed-forward and anti-windup (torchelbow.robot)
+        g, h = self.g, self.h
+        tr = max(t - self.hold, 0.0)
+        theta = self.s0 + self.direction * self.v * tr if tr < self.ramp_end else self.e0
+        theta_dot = self.direction * self.v if (t >= self.hold and tr < self.ramp_end) else 0.0
+        q_ref, qdot_ref = math.radians(180.0 - theta), -math.radians(theta_dot)
+        e_q = q_ref - q
+        d_raw = (e_q - self.eq) / h if self.started else 0.0
+        d_q = self.dq + self.alpha * (d_raw - self.dq)
+        i_q = self.iq + h * e_q
+        v_set = g.outer_kp * e_q + g.outer_ki * i_q + g.outer_kd * d_q
+        if g.velocity_feedforward:
+            v_set = v_set + qdot_ref
+        e_v = v_set - qdot
+        d_raw_v = (e_v - self.ev) / h if self.started else 0.0
+        d_v = self.dv + self.alpha * (d_raw_v - self.dv)
+        i_v_try = self.iv + h * e_v
+        raw = g.inner_kp * e_v + g.inner_ki * i_v_try + g.inner_kd * d_v
+        lim = g.torque_limit_nm
+        winding = abs(raw) > lim and self._sign(e_v) == self._sign(raw)
+        i_v = self.iv if winding else i_v_try
+        raw = g.inner_kp * e_v + g.inner_ki * i_v + g.inner_kd * d_v
+        torque = min(max(raw, -lim), lim)
+        self.iq, self.iv, self.eq, self.ev, self.dq, self.dv, self.started = i_q, i_v, e_q, e_v, d_q, d_v, True
+        # reflex: delay line (samples before t0 = the plant at t0), equations E5-E9, clip
+        ids = self.reflex_ids
+        sample = (tuple(length[i] for i in ids) + tuple(velocity[i] for i in ids)
+                  + tuple(-force[i] for i in ids))
+        k = self.k
+        if k == 0:
+            self.first = sample
+        self.history.append(sample)  # history[-1] is step k, history[j - k - 1] step j
+        ka = k - self.whole
+        a = self.history[ka - k - 1] if ka >= 0 else self.first
+        b = self.history[ka - k - 2] if ka >= 1 else self.first
+        self.k = k + 1
+        exc = []
+        R, fr = self.R, self.frac
+        for r in range(R):
+            gl, gv, gf, scale, lt, vt, ft, lsum, vm, fm = self.law[r]
+            ln = a[r] * (1 - fr) + b[r] * fr
+            vn = a[R + r] * (1 - fr) + b[R + r] * fr
+            fn = a[2 * R + r] * (1 - fr) + b[2 * R + r] * fr
+            r_l = max(ln - lt, 0.0) / lsum
+            r_v = scale * max(vn - vt, 0.0) / vm
+            r_f = scale * max(fn - ft, 0.0) / fm
+            exc.append(min(max(gl * r_l + gv * r_v + gf * r_f, 0.0), 1.0))
+        return torque, exc
+
+
+class _NumpyController:
+    """The same controller vectorised over the trials in numpy (MuJoCo path (b))."""
+
+    def __init__(self, s: _Setup):
+        p = s.protocol
+        self.s, self.g, self.h = s, p.robot, s.h
+        B = len(s.trials)
+        self.v = s.velocity
+        self.direction = math.copysign(1.0, p.end_deg - p.start_deg)
+        self.ramp_end = abs(p.end_deg - p.start_deg) / self.v
+        self.alpha = s.h / (p.robot.derivative_filter_s + s.h)
+        z = np.zeros(B)
+        self.iq, self.iv, self.eq, self.ev, self.dq, self.dv = (z.copy() for _ in range(6))
+        self.started = False
+        gl, gv, gf = s.gains[:, 0], s.gains[:, 1], s.gains[:, 2]
+        ll, lv, lf = s.lam[:, 0], s.lam[:, 1], s.lam[:, 2]
+        self.gl, self.gv, self.gf = gl, gv, gf
+        self.scale = 3 * s.l_r / (s.l_0 + s.l_r)
+        self.lt = s.l_0 + ll * s.l_r
+        self.vt = lv * s.v_max
+        self.ft = lf * s.f_max
+        self.lsum = s.l_0 + s.l_r
+        R = len(s.reflex_ids)
+        self.H = s.history_len
+        self.history = np.zeros((self.H, 3, B, R))
+        self.first = np.zeros((3, B, R))
+        self.k = 0
+
+    def __call__(self, t: float, q, qdot, length, velocity, force):
+        g, h, s = self.g, self.h, self.s
+        tr = max(t - s.protocol.hold_before_s, 0.0)
+        moving = tr < self.ramp_end
+        theta = np.where(moving, s.protocol.start_deg + self.direction * self.v * tr, s.protocol.end_deg)
+        theta_dot = np.where(moving & (t >= s.protocol.hold_before_s), self.direction * self.v, 0.0)
+        q_ref, qdot_ref = np.radians(180.0 - theta), -np.radians(theta_dot)
+        e_q = q_ref - q
+        d_raw = (e_q - self.eq) / h if self.started else np.zeros_like(e_q)
+        d_q = self.dq + self.alpha * (d_raw - self.dq)
+        i_q = self.iq + h * e_q
+        v_set = g.outer_kp * e_q + g.outer_ki * i_q + g.outer_kd * d_q
+        if g.velocity_feedforward:
+            v_set = v_set + qdot_ref
+        e_v = v_set - qdot
+        d_raw_v = (e_v - self.ev) / h if self.started else np.zeros_like(e_v)
+        d_v = self.dv + self.alpha * (d_raw_v - self.dv)
+        i_v_try = self.iv + h * e_v
+        raw = g.inner_kp * e_v + g.inner_ki * i_v_try + g.inner_kd * d_v
+        lim = g.torque_limit_nm
+        winding = (np.abs(raw) > lim) & (np.sign(e_v) == np.sign(raw))
+        i_v = np.where(winding, self.iv, i_v_try)
+        raw = g.inner_kp * e_v + g.inner_ki * i_v + g.inner_kd * d_v
+        torque = np.clip(raw, -lim, lim)
+        self.iq, self.iv, self.eq, self.ev, self.dq, self.dv, self.started = i_q, i_v, e_q, e_v, d_q, d_v, True
+        ids = s.reflex_ids
+        k, H = self.k, self.H
+        fb = self.history[k % H]
+        fb[0], fb[1], fb[2] = length[:, ids], velocity[:, ids], -force[:, ids]
+        if k == 0:
+            self.first[:] = fb
+        ka = k - s.delay_whole
+        a = self.history[ka % H] if ka >= 0 else self.first
+        b = self.history[(ka - 1) % H] if ka - 1 >= 0 else self.first
+        fr = s.delay_frac
+        d = a * (1 - fr) + b * fr
+        r_l = np.maximum(d[0] - self.lt, 0.0) / self.lsum
+        r_v = self.scale * np.maximum(d[1] - self.vt, 0.0) / s.v_max
+        r_f = self.scale * np.maximum(d[2] - self.ft, 0.0) / s.f_max
+        self.k = k + 1
+        return torque, np.clip(self.gl * r_l + self.gv * r_v + self.gf * r_f, 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- MuJoCo paths
+def mujoco_sequential(s: _Setup, mj_model: mujoco.MjModel, steps: np.ndarray | None = None) -> dict:
+    """Path (a): each trial alone with its own MjData, controller in plain Python per step.
+    Returns the per-trial robot torque and joint angle traces."""
+    steps = s.n_steps if steps is None else steps
+    torques, qs = [], []
+    ids = s.muscle_act.tolist()
+    reflex_act = [ids[i] for i in s.reflex_ids]  # noqa: F841  (documentation: the reflex muscles' actuators)
+    h = s.h
+    for b in range(len(s.trials)):
+        d = mujoco.MjData(mj_model)
+        d.qpos[0] = s.q0
+        ctl = _PythonController(s, b)
+        n = int(steps[b])
+        tq = np.empty(n)
+        qq = np.empty(n)
+        length, velocity, force = d.actuator_length, d.actuator_velocity, d.actuator_force
+        ctrl = d.ctrl
+        for k in range(n):
+            mujoco.mj_step1(mj_model, d)
+            mujoco.mj_fwdActuation(mj_model, d)
+            q = float(d.qpos[0])
+            torque, exc = ctl(k * h, q, float(d.qvel[0]), [length[i] for i in ids], [velocity[i] for i in ids],
+                              [force[i] for i in ids])
+            ctrl[s.motor_id] = torque / s.motor_scale
+            for r, m in enumerate(s.reflex_ids):
+                ctrl[ids[m]] = exc[r]
+            tq[k] = torque
+            qq[k] = q
+            mujoco.mj_step2(mj_model, d)
+        torques.append(tq)
+        qs.append(qq)
+    return {"motor_torque": torques, "q": qs}
+
+
+class _MuscleForce:
+    """MuJoCo's muscle ``actuator_force`` (E2, ``mju_muscleGain``/``mju_muscleBias``) in numpy, for
+    path (b) with ``stage="vel"``: the batch then stops after the velocity stage, whose results the
+    next ``mj_step`` reuses, and the reflex's force feedback is computed here from length, velocity
+    and activation (the same numbers MuJoCo computes in its actuation stage)."""
+
+    def __init__(self, plant: ElbowPlant, muscles: np.ndarray):
+        f = lambda x: x.detach().double().numpy()[muscles]  # noqa: E731
+        self.lr0, self.lr1 = f(plant.lengthrange)[:, 0], f(plant.lengthrange)[:, 1]
+        self.r0, self.r1 = f(plant.range_)[:, 0], f(plant.range_)[:, 1]
+        self.F0, self.lmin, self.lmax, self.vmax = f(plant.force), f(plant.lmin), f(plant.lmax), f(plant.vmax)
+        self.fpmax, self.fvmax = f(plant.fpmax), f(plant.fvmax)
+        mv = 1e-15
+        self.L0 = (self.lr1 - self.lr0) / np.maximum(mv, self.r1 - self.r0)
+
+    def __call__(self, length: np.ndarray, velocity: np.ndarray, act: np.ndarray) -> np.ndarray:
+        mv = 1e-15
+        L = self.r0 + (length - self.lr0) / self.L0
+        V = velocity / np.maximum(mv, self.L0 * self.vmax)
+        lmin, lmax = self.lmin, self.lmax
+        a, b = 0.5 * (lmin + 1), 0.5 * (1 + lmax)
+        x1 = (L - lmin) / np.maximum(mv, a - lmin)
+        x2 = (1 - L) / np.maximum(mv, 1 - a)
+        x3 = (L - 1) / np.maximum(mv, b - 1)
+        x4 = (lmax - L) / np.maximum(mv, lmax - b)
+        fl = np.where(L <= a, 0.5 * x1 * x1, np.where(L <= 1, 1 - 0.5 * x2 * x2,
+                      np.where(L <= b, 1 - 0.5 * x3 * x3, 0.5 * x4 * x4)))
+        fl = np.where((L >= lmin) & (L <= lmax), fl, 0.0)
+        y = self.fvmax - 1
+        fv = np.where(V <= 0, (V + 1) ** 2, self.fvmax - (y - V) ** 2 / np.maximum(mv, y))
+        fv = np.where(V <= -1, 0.0, fv)
+        fv = np.where(V > y, self.fvmax, fv)
+        width = np.maximum(mv, b - 1)
+        fp = np.where(L <= b, 0.5 * ((L - 1) / width) ** 2, 0.5 + (L - b) / width)
+        fp = np.where(L <= 1, 0.0, fp)
+        return -self.F0 * fl * fv * act - self.F0 * self.fpmax * fp
+
+
+def mujoco_batch(s: _Setup, mj_model: mujoco.MjModel, nthread: int, steps: int | None = None,
+                 stage: str = "acc", muscle_force: _MuscleForce | None = None) -> dict:
+    """Path (b): all trials in one ``mujoco.batch.Batch`` (persistent, ``nthread`` threads), the
+    controller vectorised in numpy; every simulation runs ``steps`` (default: the longest trial).
+
+    ``stage="acc"`` (default): each ``step`` ends with the forward stages at the new state (the
+    persistent batch continues the next step from them), and the forces are MuJoCo's own
+    ``actuator_force``; ``stage="vel"``: it ends after the velocity stage and the reflex muscles'
+    forces are computed in numpy (:class:`_MuscleForce`). Both give the same trajectories (to
+    5e-14 N·m) in the same time on this model.
+    """
+    import mujoco.batch as mjb
+
+    T = s.T if steps is None else int(steps)
+    B = len(s.trials)
+    sim = mjb.Batch(mj_model, nsim=B, nthread=nthread, persistent=True)
+    qpos, qvel, act, ctrl = sim.bind("qpos"), sim.bind("qvel"), sim.bind("act"), sim.bind("ctrl")
+    length, velocity = sim.bind("actuator_length"), sim.bind("actuator_velocity")
+    force = sim.bind("actuator_force") if stage == "acc" else None
+    qpos[:, 0] = s.q0
+    qvel[:] = 0.0
+    act[:] = 0.0
+    mus = s.muscle_act
+    reflex_cols = mus[s.reflex_ids]
+    M = len(mus)
+    if stage == "vel":
+        sim.forward(stage=int(mujoco.mjtStage.mjSTAGE_VEL))
+        if muscle_force is None:
+            raise ValueError("stage='vel' needs muscle_force")
+        stage_id = int(mujoco.mjtStage.mjSTAGE_VEL)
+        ids = s.reflex_ids
+    elif stage == "acc":
+        sim.forward()
+        stage_id = int(mujoco.mjtStage.mjSTAGE_ACC)
+    else:
+        raise ValueError(f"stage must be 'vel' or 'acc', got {stage!r}")
+    ctl = _NumpyController(s)
+    torque_out = np.empty((T, B))
+    q_out = np.empty((T, B))
+    for k in range(T):
+        q = qpos[:, 0].copy()
+        L, V = length[:, mus], velocity[:, mus]
+        if stage == "vel":
+            F = np.zeros((B, M))
+            F[:, ids] = muscle_force(L[:, ids], V[:, ids], act[:, ids])
+        else:
+            F = force[:, mus]
+        torque, exc = ctl(k * s.h, q, qvel[:, 0], L, V, F)
+        ctrl[:, s.motor_id] = torque / s.motor_scale
+        ctrl[:, reflex_cols] = exc
+        torque_out[k] = torque
+        q_out[k] = q
+        sim.step(stage=stage_id)  # mj_step, then the forward stages at the new state (the next observation)
+    return {"motor_torque": torque_out.T, "q": q_out.T}
+
+
+# ----------------------------------------------------------------------------- helpers
+def _median(xs: Sequence[float]) -> float:
+    return float(np.median(np.asarray(xs, dtype=np.float64)))
+
+
+def _load() -> dict:
+    try:
+        return dict(zip(("load_1m", "load_5m", "load_15m"), os.getloadavg()))
+    except OSError:  # pragma: no cover
+        return {}
+
+
+def _environment(cfg: BenchConfig) -> dict:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:  # pragma: no cover
+        pass
+    return {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__,
+            "numpy": np.__version__, "cpu": cpu, "cpu_count": os.cpu_count(), "threads": cfg.threads,
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(), "platform": platform.platform()}
+
+
+def _dtype(variant: str) -> torch.dtype:
+    return torch.float64 if variant.endswith("float64") else torch.float32
+
+
+def _timed(fn: Callable[[], object]) -> tuple[float, object]:
+    gc.collect()
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def _log(msg: str) -> None:
+    print(f"[bench {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- paper sweep
+def bench_paper_sweep(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
+    trials = sweep_trials(cfg)
+    protocol = StretchProtocol()
+    s = _setup(trials, plants[torch.float64], protocol)
+    mj_model = MujocoElbow(plants[torch.float64].model, gravity=protocol.gravity).mj_model
+
+    def torch_run(variant: str):
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", LimitWarning)
+            return run_stretch(trials, protocol, plant=plants[_dtype(variant)], compile=variant.startswith("compiled"))
+
+    first: dict[str, float] = {}
+    for v in cfg.variants:  # first calls: compile (reported, not timed)
+        if v.startswith("compiled"):
+            _log(f"paper sweep: compiling {v}")
+            first[v], _ = _timed(lambda: torch_run(v))
+    batch_threads = sorted({cfg.threads, 1}, reverse=True)  # all cores, and 1 (faster on a loaded machine)
+    times: dict[str, list[float]] = {k: [] for k in ("mujoco", *(f"mujoco_batch_{n}" for n in batch_threads),
+                                                     *cfg.variants)}
+    outputs: dict[str, object] = {}
+    for rep in range(cfg.repeats):
+        _log(f"paper sweep: repeat {rep + 1}/{cfg.repeats}")
+        if cfg.mujoco_sequential:
+            dt, outputs["mujoco"] = _timed(lambda: mujoco_sequential(s, mj_model))
+            times["mujoco"].append(dt)
+        for nth in batch_threads:
+            dt, outputs["mujoco_batch"] = _timed(lambda: mujoco_batch(s, mj_model, nth))
+            times[f"mujoco_batch_{nth}"].append(dt)
+        for v in cfg.variants:
+            dt, outputs[v] = _timed(lambda: torch_run(v))
+            times[v].append(dt)
+    med = {k: _median(v) for k, v in times.items() if v}
+    best_nth = min(batch_threads, key=lambda n: med[f"mujoco_batch_{n}"])
+    med["mujoco_batch"] = med[f"mujoco_batch_{best_nth}"]
+    best = min(cfg.variants, key=lambda v: med[v])
+    out = {"n_trials": len(trials), "steps": s.T, "trial_steps_total": int(s.n_steps.sum()),
+           "mujoco_s": med.get("mujoco"), "mujoco_batch_s": med["mujoco_batch"], "mujoco_batch_threads": best_nth,
+           "mujoco_batch_s_by_threads": {n: med[f"mujoco_batch_{n}"] for n in batch_threads},
+           "torch_s": med[best], "torch_variant": best,
+           "speedup": med["mujoco"] / med[best] if "mujoco" in med else None,
+           "speedup_vs_batch": med["mujoco_batch"] / med[best],
+           "torch_variants_s": {v: med[v] for v in cfg.variants},
+           "compile_s": first, "runs_s": times}
+    out["checks"] = _controller_checks(s, outputs, cfg)
+    return out
+
+
+def _controller_checks(s: _Setup, outputs: dict, cfg: BenchConfig) -> dict:
+    """The MuJoCo paths' controllers against the torch path: robot-torque traces (float64)."""
+    ref_key = "eager_float64" if "eager_float64" in outputs else next(v for v in cfg.variants if v.endswith("64"))
+    ref = outputs[ref_key]
+    tq = ref.record.motor_torque.detach().numpy()
+    inside = ~ref.record.left_joint_range.numpy()
+    checks: dict[str, object] = {"reference": ref_key, "trials_in_joint_range": int(inside.sum())}
+    # the check trial: the paper's best match if present (hybrid, G = 2, 90 deg/s), else the first in range
+    pick = next((b for b, t in enumerate(s.trials) if t.params.model == "hybrid" and t.velocity_deg_s == 90.0
+                 and float(np.asarray(t.params.gain_length)) == 2.0 and inside[b]), int(np.argmax(inside)))
+    checks["trial"] = {"index": pick, "model": s.trials[pick].params.model,
+                       "gain": float(np.max(s.gains[pick])), "velocity_deg_s": s.trials[pick].velocity_deg_s}
+    n = int(s.n_steps[pick])
+    checks["torque_peak_nm"] = float(np.abs(tq[pick, :n]).max())
+    if "mujoco" in outputs:
+        a = outputs["mujoco"]["motor_torque"]
+        checks["mujoco_vs_torch_trial_max_abs_nm"] = float(np.abs(a[pick] - tq[pick, :n]).max())
+        errs = [np.abs(a[b] - tq[b, :len(a[b])]).max() for b in range(len(a)) if inside[b]]
+        checks["mujoco_vs_torch_all_in_range_max_abs_nm"] = float(max(errs)) if errs else None
+    bt = outputs["mujoco_batch"]["motor_torque"]
+    errs = [np.abs(bt[b, :s.n_steps[b]] - tq[b, :s.n_steps[b]]).max() for b in range(len(s.trials)) if inside[b]]
+    checks["mujoco_batch_vs_torch_all_in_range_max_abs_nm"] = float(max(errs)) if errs else None
+    for v in cfg.variants:
+        if v != ref_key and v in outputs:
+            other = outputs[v].record.motor_torque.detach().double().numpy()
+            diff = np.abs(other - tq)[inside]
+            checks[f"{v}_vs_{ref_key}_max_abs_nm"] = float(diff.max()) if diff.size else None
+            checks[f"{v}_vs_{ref_key}_p99_abs_nm"] = float(np.quantile(diff, 0.99)) if diff.size else None
+    return checks
+
+
+# ----------------------------------------------------------------------------- throughput
+def _stretch_controller(plant: ElbowPlant, trials: Sequence[Trial], protocol: StretchProtocol,
+                        gains: torch.Tensor | None = None) -> StretchController:
+    """Robot + equation reflex of ``trials`` (as run_stretch builds it); ``gains`` (B, R), if given,
+    replaces the length and velocity gains (for gradients)."""
+    traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(t.velocity_deg_s for t in trials),
+                       protocol.hold_before_s, protocol.hold_after_s)
+    robot = PositionController(traj, plant.timestep, protocol.robot)
+    R = len(protocol.reflex.muscles)
+    dt = plant.dtype
+    stacked = {n: torch.stack([torch.as_tensor(getattr(t.params, n), dtype=dt).expand(R) for t in trials])
+               for n in ReflexParams.GAINS + ReflexParams.THRESHOLDS}
+    if gains is not None:
+        stacked["gain_length"] = gains
+        stacked["gain_velocity"] = gains
+    params = ReflexParams(**stacked, model="batch")
+    norms = derive_normalizers(plant, protocol.reflex.muscles, protocol.start_deg, protocol.end_deg)
+    law = EquationReflex(params, norms, dtype=dt, device=plant.device)
+    return StretchController(plant, robot, ReflexLoop(plant, law, protocol.reflex))
+
+
+def _batch_trials(n: int) -> list[Trial]:
+    """n stretches at 90 deg/s cycling through the sweep's 12 parameter sets."""
+    sets = [spasticity_preset(m, g) for m in PAPER_MODELS for g in PAPER_GAINS]
+    return [Trial(sets[i % len(sets)], 90.0, sets[i % len(sets)].model) for i in range(n)]
+
+
+def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
+    protocol = StretchProtocol()
+    plant = plants[torch.float32]
+    rows, compile_s = [], {}
+    mj_model = MujocoElbow(plants[torch.float64].model, gravity=protocol.gravity).mj_model
+    for B in cfg.throughput_batches:
+        trials = _batch_trials(B)
+        T = int(min(cfg.throughput_steps, max(200 if not cfg.quick else 10, 2_000_000 // B)))
+        ctl = _stretch_controller(plant, trials, protocol)
+        state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
+
+        def torch_run():
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", LimitWarning)
+                return rollout(plant, state0, controller=ctl, n_steps=T, compile=not cfg.quick,
+                               record=("motor_torque",))
+
+        _log(f"throughput: batch {B} (torch {T} steps)")
+        compile_s[B], _ = _timed(torch_run)
+        s = _setup(trials, plants[torch.float64], protocol)
+        Tm = int(max(5, min(2000, cfg.mujoco_throughput_sim_steps // B)))
+        batch_threads = sorted({cfg.threads, 1}, reverse=True)
+        tt, tm = [], {n: [] for n in batch_threads}
+        for _ in range(cfg.repeats):
+            dt, _ = _timed(torch_run)
+            tt.append(dt)
+            for nth in batch_threads:
+                dt, _ = _timed(lambda: mujoco_batch(s, mj_model, nth, steps=Tm))
+                tm[nth].append(dt)
+        best_nth = min(batch_threads, key=lambda n: _median(tm[n]))
+        torch_rate, mj_rate = B * T / _median(tt), B * Tm / _median(tm[best_nth])
+        rows.append({"batch": B, "torch_steps": T, "mujoco_steps": Tm, "torch_steps_per_s": torch_rate,
+                     "mujoco_steps_per_s": mj_rate, "mujoco_threads": best_nth, "ratio": torch_rate / mj_rate,
+                     "mujoco_steps_per_s_by_threads": {n: B * Tm / _median(tm[n]) for n in batch_threads}})
+    return {"rows": rows, "torch_variant": "compiled_float32" if not cfg.quick else "eager_float32",
+            "record": ["motor_torque"], "compile_s": compile_s}
+
+
+# ----------------------------------------------------------------------------- gradients
+def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoint_every: int | None):
+    protocol = StretchProtocol()
+    trials = _batch_trials(B)
+    state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
+    init = torch.full((B, len(protocol.reflex.muscles)), 2.0, dtype=plant.dtype)
+
+    def forward(grad: bool):
+        gains = init.clone().requires_grad_(grad)
+        ctl = _stretch_controller(plant, trials, protocol, gains)
+        with torch.set_grad_enabled(grad), warnings.catch_warnings():
+            warnings.simplefilter("ignore", LimitWarning)
+            rec = rollout(plant, state0, controller=ctl, n_steps=T, compile=compile,
+                          checkpoint_every=checkpoint_every if grad else None, record=("motor_torque",))
+            loss = (rec.motor_torque ** 2).mean()
+        if grad:
+            loss.backward()
+            return gains.grad
+        return loss
+
+    return forward
+
+
+def bench_backward(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
+    out: dict[str, dict] = {}
+    for v in cfg.backward_variants:
+        compiled = v.startswith("compiled") and not cfg.quick
+        fn = _backward_problem(plants[_dtype(v)], cfg.backward_batch, cfg.backward_steps, compiled, None)
+        _log(f"backward: first calls {v}")
+        c_fwd, _ = _timed(lambda: fn(False))
+        c_bwd, _ = _timed(lambda: fn(True))
+        tf, tb = [], []
+        for _ in range(cfg.repeats):
+            dt, _ = _timed(lambda: fn(False))
+            tf.append(dt)
+            dt, grad = _timed(lambda: fn(True))
+            tb.append(dt)
+        out[v] = {"forward_s": _median(tf), "forward_backward_s": _median(tb), "ratio": _median(tb) / _median(tf),
+                  "first_call_forward_s": c_fwd, "first_call_backward_s": c_bwd,
+                  "grad_norm": float(grad.norm())}
+    head = next((v for v in ("compiled_float64", "compiled_float32", "eager_float64") if v in out), next(iter(out)))
+    return {"ratio": out[head]["ratio"], "variant": head, "batch": cfg.backward_batch, "steps": cfg.backward_steps,
+            "loss": "mean squared robot torque", "wrt": "reflex length and velocity gains (B, R)", "variants": out}
+
+
+# ----------------------------------------------------------------------------- memory
+def _peak_rss_child(spec: dict) -> dict:
+    """Run in a subprocess: warm up, reset the peak RSS, run one forward+backward, report the peak."""
+    torch.set_num_threads(spec["threads"])
+    plant = ElbowPlant(gravity=False, dtype=getattr(torch, spec["dtype"]))
+    fn = _backward_problem(plant, spec["batch"], spec["steps"], spec["compile"], spec["checkpoint_every"])
+    fn(True)  # warm-up (compiles)
+    gc.collect()
+
+    def status(key: str) -> int:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1])  # kB
+        raise KeyError(key)
+
+    method = "VmHWM after reset"
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        method = "VmHWM (not reset: includes the warm-up)"
+    base = status("VmRSS")
+    fn(True)
+    peak = status("VmHWM")
+    return {"peak_mb": peak / 1024, "baseline_mb": base / 1024, "delta_mb": (peak - base) / 1024, "method": method}
+
+
+def bench_memory(cfg: BenchConfig) -> dict:
+    res = {}
+    for key, ck in (("no_checkpoint", None), ("checkpoint", cfg.checkpoint_every)):
+        spec = {"threads": cfg.threads, "dtype": "float64", "batch": cfg.memory_batch, "steps": cfg.memory_steps,
+                "compile": cfg.memory_mode == "compiled", "checkpoint_every": ck}
+        _log(f"memory: {key} ({cfg.memory_mode})")
+        code = ("import json, sys; from validate.bench import _peak_rss_child; "
+                f"print('RESULT ' + json.dumps(_peak_rss_child(json.loads({json.dumps(json.dumps(spec))}))))")
+        env = dict(os.environ, PYTHONWARNINGS="ignore")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                              cwd=str(Path(__file__).resolve().parents[1]))
+        line = next((x for x in proc.stdout.splitlines() if x.startswith("RESULT ")), None)
+        if proc.returncode != 0 or line is None:
+            raise RuntimeError(f"memory subprocess failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        res[key] = json.loads(line[7:])
+    return {"no_checkpoint_mb": res["no_checkpoint"]["delta_mb"], "checkpoint_mb": res["checkpoint"]["delta_mb"],
+            "checkpoint_every": cfg.checkpoint_every, "batch": cfg.memory_batch, "steps": cfg.memory_steps,
+            "mode": f"{cfg.memory_mode} float64", "details": res,
+            "ratio": res["no_checkpoint"]["delta_mb"] / max(res["checkpoint"]["delta_mb"], 1e-9)}
+
+
+# ----------------------------------------------------------------------------- driver
+TARGETS = {"speedup": 20.0, "speedup_vs_batch": 5.0, "steps_per_s": 1e7, "throughput_vs_batch": 50.0,
+           "backward_ratio": 3.0}
+
+
+def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = ("paper_sweep", "throughput", "backward_ratio",
+                                                                     "memory")) -> dict:
+    """Run the benchmark; returns the JSON-ready result."""
+    torch.set_num_threads(cfg.threads)
+    t_start = time.perf_counter()
+    result: dict[str, object] = {"config": asdict(cfg), "environment": _environment(cfg), "load_start": _load()}
+    plants = {dt: ElbowPlant(gravity=False, dtype=dt) for dt in (torch.float64, torch.float32)}
+    if "paper_sweep" in sections:
+        result["paper_sweep"] = bench_paper_sweep(cfg, plants)
+    if "throughput" in sections:
+        tp = bench_throughput(cfg, plants)
+        result["throughput"] = tp["rows"]
+        result["throughput_info"] = {k: v for k, v in tp.items() if k != "rows"}
+    if "backward_ratio" in sections:
+        bw = bench_backward(cfg, plants)
+        result["backward_ratio"] = bw["ratio"]
+        result["backward"] = bw
+    if "memory" in sections:
+        result["memory"] = bench_memory(cfg)
+    result["load_end"] = _load()
+    result["wall_s"] = time.perf_counter() - t_start
+    result["targets"] = _targets(result)
+    return result
+
+
+def _targets(r: dict) -> dict:
+    out = {}
+    ps = r.get("paper_sweep")
+    if ps:
+        if ps.get("speedup") is not None:
+            out["paper_sweep_vs_mujoco >= 20x"] = ps["speedup"] >= TARGETS["speedup"]
+        out["paper_sweep_vs_mujoco_batch >= 5x"] = ps["speedup_vs_batch"] >= TARGETS["speedup_vs_batch"]
+    tp = r.get("throughput")
+    if tp:
+        big = max(tp, key=lambda x: x["batch"])
+        best = max(tp, key=lambda x: x["torch_steps_per_s"])
+        out[">= 1e7 steps/s at large batch"] = best["torch_steps_per_s"] >= TARGETS["steps_per_s"]
+        out[">= 50x MuJoCo batch at large batch"] = big["ratio"] >= TARGETS["throughput_vs_batch"]
+    if "backward_ratio" in r:
+        out["forward+backward <= 3x forward"] = r["backward_ratio"] <= TARGETS["backward_ratio"]
+    return out
+
+
+def _fmt(x, unit="", digits=3) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}{unit}"
+    return f"{x}{unit}"
+
+
+def format_table(r: dict) -> str:
+    lines = []
+    env = r["environment"]
+    lines.append(f"torchelbow benchmark: {env['cpu']} ({env['cpu_count']} cores, {env['threads']} threads), "
+                 f"torch {env['torch']}, mujoco {env['mujoco']}; load {r['load_start'].get('load_1m', float('nan')):.2f}"
+                 f" -> {r['load_end'].get('load_1m', float('nan')):.2f}; wall {r['wall_s']:.0f} s")
+    ps = r.get("paper_sweep")
+    if ps:
+        v0 = next(iter(ps["torch_variants_s"]))
+        lines.append("")
+        lines.append(f"paper sweep: {ps['n_trials']} stretches, {ps['steps']} steps of 2 ms (batch), "
+                     f"{ps['trial_steps_total']} trial-steps (sequential); median of {len(ps['runs_s'][v0])}")
+        lines.append(f"  {'path':34s} {'wall s':>9s} {'vs (a)':>8s} {'vs (b)':>8s}")
+        a, b = ps.get("mujoco_s"), ps["mujoco_batch_s"]
+        rows = [("(a) MuJoCo sequential + Python ctl", a)]
+        rows += [(f"(b) MuJoCo batch + numpy ctl, {n} thr", t) for n, t in ps["mujoco_batch_s_by_threads"].items()]
+        rows += [(f"torch {v.replace('_', ' ')}", t) for v, t in ps["torch_variants_s"].items()]
+        for name, t in rows:
+            lines.append(f"  {name:34s} {_fmt(t, '', 4):>9s} {_fmt(a / t if a else None, 'x'):>8s} {_fmt(b / t, 'x'):>8s}")
+        lines.append(f"  best torch: {ps['torch_variant']} -> speedup {_fmt(ps['speedup'], 'x')} vs (a), "
+                     f"{_fmt(ps['speedup_vs_batch'], 'x')} vs (b); compile (first call): "
+                     + ", ".join(f"{k} {v:.0f} s" for k, v in ps["compile_s"].items()))
+        c = ps["checks"]
+        lines.append(f"  controller check (robot torque, trial {c['trial']['model']} G={c['trial']['gain']:g} "
+                     f"{c['trial']['velocity_deg_s']:g} deg/s, peak {c['torque_peak_nm']:.3g} N·m): "
+                     f"(a)-torch {_fmt(c.get('mujoco_vs_torch_trial_max_abs_nm'), ' N·m')}; over the "
+                     f"{c['trials_in_joint_range']} trials in the joint range: (a)-torch "
+                     f"{_fmt(c.get('mujoco_vs_torch_all_in_range_max_abs_nm'), ' N·m')}, (b)-torch "
+                     f"{_fmt(c.get('mujoco_batch_vs_torch_all_in_range_max_abs_nm'), ' N·m')}")
+    tp = r.get("throughput")
+    if tp:
+        lines.append("")
+        lines.append(f"throughput (90 deg/s stretch, rollout-steps/s; torch {r['throughput_info']['torch_variant']}, "
+                     "motor torque recorded; MuJoCo path (b))")
+        lines.append(f"  {'batch':>7s} {'torch':>10s} {'MuJoCo':>10s} {'ratio':>7s}")
+        for row in tp:
+            lines.append(f"  {row['batch']:7d} {row['torch_steps_per_s']:10.3g} {row['mujoco_steps_per_s']:10.3g} "
+                         f"{row['ratio']:7.3g}")
+    bw = r.get("backward")
+    if bw:
+        lines.append("")
+        lines.append(f"forward+backward / forward (batch {bw['batch']}, {bw['steps']} steps, {bw['loss']}, "
+                     f"grad to {bw['wrt']})")
+        for v, x in bw["variants"].items():
+            lines.append(f"  {v:18s} forward {x['forward_s']:.3g} s, forward+backward {x['forward_backward_s']:.3g} s,"
+                         f" ratio {x['ratio']:.2f} (first calls {x['first_call_forward_s']:.0f} s / "
+                         f"{x['first_call_backward_s']:.0f} s)")
+    mem = r.get("memory")
+    if mem:
+        lines.append("")
+        lines.append(f"peak memory of one forward+backward ({mem['mode']}, batch {mem['batch']}, {mem['steps']} steps): "
+                     f"{mem['no_checkpoint_mb']:.0f} MB without checkpointing, {mem['checkpoint_mb']:.0f} MB with "
+                     f"checkpoint_every={mem['checkpoint_every']} ({mem['ratio']:.1f}x less)")
+    if r.get("targets"):
+        lines.append("")
+        lines.append("targets: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in r["targets"].items()))
+    return "\n".join(lines)
+
+
+def _config_from_args(args: argparse.Namespace) -> BenchConfig:
+    cfg = QUICK if args.quick else DEFAULT
+    changes = {}
+    if args.repeats is not None:
+        changes["repeats"] = args.repeats
+    if args.threads is not None:
+        changes["threads"] = args.threads
+    if args.batches:
+        changes["throughput_batches"] = tuple(int(x) for x in args.batches.split(","))
+    if args.velocities:
+        changes["velocities"] = tuple(float(x) for x in args.velocities.split(","))
+    if args.variants:
+        changes["variants"] = tuple(args.variants.split(","))
+    if args.no_mujoco_sequential:
+        changes["mujoco_sequential"] = False
+    if args.memory_mode:
+        changes["memory_mode"] = args.memory_mode
+    return replace(cfg, **changes)
+
+
+def _cli(args: argparse.Namespace) -> int:
+    cfg = _config_from_args(args)
+    sections = args.only.split(",") if args.only else ("paper_sweep", "throughput", "backward_ratio", "memory")
+    result = run_bench(cfg, sections)
+    print(format_table(result))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2, default=float) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``bench`` subcommand to ``python -m validate``."""
+    p = subparsers.add_parser("bench", help="benchmark: torch vs MuJoCo (paper sweep, throughput, gradients, memory)",
+                              description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", metavar="PATH", help="write the result as JSON to PATH")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (the smoke test): 2 trials, one compiled variant, the rest eager")
+    p.add_argument("--repeats", type=int, help="runs per figure, median reported (default 3; quick 1)")
+    p.add_argument("--threads", type=int, help="torch threads and MuJoCo batch threads (default: all cores)")
+    p.add_argument("--batches", help="throughput batch sizes, comma-separated (default 1,32,512,4096,16384)")
+    p.add_argument("--velocities", help="paper sweep velocities in deg/s, comma-separated (default 10,...,90)")
+    p.add_argument("--variants", help=f"torch variants of the paper sweep (default {','.join(TORCH_VARIANTS)})")
+    p.add_argument("--no-mujoco-sequential", action="store_true", help="skip MuJoCo path (a) (the slowest)")
+    p.add_argument("--memory-mode", choices=("compiled", "eager"), help="rollout mode of the memory measurement")
+    p.add_argument("--only", help="comma-separated sections: paper_sweep,throughput,backward_ratio,memory")
+    p.set_defaults(func=_cli)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from validate.__main__ import main
+
+    sys.exit(main(["bench", *sys.argv[1:]]))
