@@ -1,0 +1,52 @@
+"""Smoke test of ``python -m validate bench`` at its tiny ``--quick`` size.
+
+No timing is asserted (timings are the benchmark's output, not a property of the code); the test
+checks that every section runs, that the JSON has the documented keys, and that the controllers
+the MuJoCo paths use (plain Python per step, numpy vectorised) produce the torch path's robot
+torque trace, and the compiled rollout the eager one: otherwise the benchmark would time
+different work on each path.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from validate.__main__ import main
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory) -> dict:
+    path = tmp_path_factory.mktemp("bench") / "bench.json"
+    assert main(["bench", "--quick", "--json", str(path)]) == 0
+    return json.loads(path.read_text())
+
+
+def test_json_has_the_documented_keys(quick):
+    ps = quick["paper_sweep"]
+    assert {"mujoco_s", "mujoco_batch_s", "torch_s", "speedup", "speedup_vs_batch"} <= set(ps)
+    assert ps["speedup"] == pytest.approx(ps["mujoco_s"] / ps["torch_s"])
+    assert ps["speedup_vs_batch"] == pytest.approx(ps["mujoco_batch_s"] / ps["torch_s"])
+    assert ps["torch_s"] == min(ps["torch_variants_s"].values())
+    rows = quick["throughput"]
+    assert [r["batch"] for r in rows] == [1, 4]
+    assert all({"batch", "torch_steps_per_s", "mujoco_steps_per_s"} <= set(r) for r in rows)
+    assert all(r["torch_steps_per_s"] > 0 and r["mujoco_steps_per_s"] > 0 for r in rows)
+    assert quick["backward_ratio"] > 1.0  # a backward pass is never free
+    mem = quick["memory"]
+    assert {"no_checkpoint_mb", "checkpoint_mb"} <= set(mem) and all(math.isfinite(mem[k]) for k in
+                                                                    ("no_checkpoint_mb", "checkpoint_mb"))
+    assert set(quick["targets"]) and all(isinstance(v, bool) for v in quick["targets"].values())
+
+
+def test_all_paths_run_the_same_stretch(quick):
+    c = quick["paper_sweep"]["checks"]
+    assert c["trials_in_joint_range"] == 2
+    # float64 everywhere: MuJoCo vs torch parity is ~1e-11 N·m on a ±30 N·m trace (tests/test_protocol.py)
+    assert c["mujoco_vs_torch_all_in_range_max_abs_nm"] <= 1e-9
+    assert c["mujoco_batch_vs_torch_all_in_range_max_abs_nm"] <= 1e-9
+    assert c["compiled_float64_vs_eager_float64_max_abs_nm"] <= 1e-9
+    # float32: round-off of a 30 N·m torque through a closed loop (measured 6.5e-4 N·m)
+    assert c["eager_float32_vs_eager_float64_max_abs_nm"] <= 1e-2

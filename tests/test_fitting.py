@@ -1,0 +1,425 @@
+"""Fitting reflex parameters (``torchelbow.fitting``, ``torchelbow fit``).
+
+* **Identifiability** (property-based): curves that torchelbow itself generates with known
+  parameters are fitted from a different start, and the parameters come back.
+* The fitting API pieces: parameter subsets, reparameterisation, restarts as one batch, both
+  optimisers, tolerance, the delay as a parameter.
+* An end-to-end ``torchelbow fit`` run, bad input (exit status 2 and a message naming the problem),
+  and divergence (``FitDivergedError`` with the last good parameters; the CLI exits 1 and writes
+  no ``fit.json``).
+
+Cost. Everything runs on a short protocol (80°→130°, 0.1 s holds; 518 steps at 60 °/s) with two
+velocities (60, 90 °/s) and one parameter set per evaluation, i.e. a batch of 2 trials. The
+rollouts are compiled (``compile=True``): one compilation per session for that batch size
+(≈ 40–60 s on a 2-core CPU, shared with the end-to-end CLI test, which uses the same batch size),
+after which a loss + gradient evaluation takes ≈ 0.5–0.9 s instead of ≈ 7.5 s eagerly. A fit of
+one example needs ≈ 15–25 evaluations, so compiling is ≈ 4× cheaper overall already for the
+handful of examples here (measured: 4 examples ≈ 60 s + 4 × 12 s compiled, ≈ 4 × 150 s eager).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, Phase, assume, given, settings
+from hypothesis import strategies as st
+
+from torchelbow import fitting
+from torchelbow.cli import main
+from torchelbow.fitting import (
+    FitConfig,
+    FitDivergedError,
+    FitParameter,
+    ReferenceCurve,
+    ReferenceCurveError,
+    StretchLoss,
+    default_fit_parameters,
+    fit_reflex,
+    load_reference_csv,
+)
+from torchelbow.protocol import StretchProtocol
+from torchelbow.reflex import spasticity_preset
+
+SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
+SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
+              "--no-progress"]
+VELOCITIES = (60.0, 90.0)
+ANGLES = np.arange(84.0, 129.0, 2.0)  # 23 reference angles inside the stretch
+MCPHERSON = Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv"
+FIELDS6 = ["gain_length", "gain_velocity", "gain_force", "threshold_length", "threshold_velocity", "threshold_force"]
+
+
+def _curves(torque: np.ndarray | None = None) -> list[ReferenceCurve]:
+    """Reference curves at ANGLES for VELOCITIES (torque (C, J), default zero)."""
+    return [ReferenceCurve(v, ANGLES.copy(), np.zeros_like(ANGLES) if torque is None else np.asarray(torque[i]))
+            for i, v in enumerate(VELOCITIES)]
+
+
+@pytest.fixture(scope="module")
+def generator(plant) -> StretchLoss:
+    """A compiled length-model loss on the short protocol whose ``predict`` generates references.
+
+    ``v_0`` (the baseline velocity of ``T_e``) is 60 °/s, the lowest velocity fitted here, to keep
+    the reflexes-off runs short; generated and fitted curves use the same passive terms, so the
+    choice does not matter for recovery."""
+    return StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
+                       plant=plant, compile=True, baseline_velocity_deg_s=60.0)
+
+
+def _generate(generator: StretchLoss, values: list[float]) -> np.ndarray:
+    """``T_s`` (C, J) at ANGLES for one parameter set, extracted exactly as the loss does.
+
+    The values require grad so that the compiled (training) graph of this batch size is reused: a
+    no-grad call would compile a second graph."""
+    x = torch.tensor([values], dtype=torch.float64, requires_grad=True)
+    return generator.predict(x)[0].detach().numpy()
+
+
+# ---------------------------------------------------------------------------------------------- identifiability
+# Which parameters the reflex torque T_s can identify at all (so that the test asks nothing impossible):
+#
+# * A gain hides behind a threshold that is never crossed: with lambda_l near 1 (length threshold
+#   at the end of the stretch), lambda_v above the peak lengthening velocity / v_max, or
+#   lambda_f above the muscle's peak tension / f_max, that feedback never fires, T_s does not
+#   depend on its gain (zero gradient) and any gain fits. Likewise a threshold is unidentifiable
+#   when its gain is 0.
+# * Force feedback of BICshort and BRA: in a relaxed stretch their passive tension stays far below
+#   lambda_f * f_max for any lambda_f above a few per cent, so their force gains and thresholds are
+#   not identifiable (BIClong's force feedback is only where its tension crosses the threshold).
+# * Trade-offs: at a single velocity, length and velocity feedback both grow during a constant-
+#   velocity ramp (R_v is a constant once crossed, R_l a ramp), and gain vs threshold trade off
+#   along a valley (a larger gain with a later threshold gives a similar curve: the McPherson
+#   landscape in validate/fit_bench.py shows it). Per muscle, the three reflex muscles' gains trade
+#   off against each other (only their moment-weighted sum reaches the torque). Several
+#   velocities separate the velocity term (its size changes with the velocity) from the length
+#   term (it does not, apart from the delay).
+# * Saturation: when E = G R clips at 1 (large gains), T_s stops depending on G.
+#
+# The test therefore uses the *length* model (gain G_l and threshold lambda_l shared by the reflex
+# muscles, Table I: G 1–3; lambda from the hybrid range 0.1–0.4, widened to 0.05–0.45) at two
+# velocities. It is identifiable when the threshold is crossed well inside the stretch and the
+# reflex is large enough to see, measured on the generated curves by `assume` below: peak T_s ≥
+# 0.5 N·m on every curve and reflex onset (first angle with T_s ≥ 10 % of the peak) ≥ 10° before
+# the last reference angle. The velocity and hybrid models are not used here: with the 30 ms delay
+# they oscillate (clonus-like), which makes the loss rugged (local minima along the gain–threshold
+# valley, see the McPherson case) and recovery from an arbitrary start a matter of restarts, not
+# of identifiability. The length model is smooth in its parameters.
+#
+# Tolerance (measured with these settings — short protocol, 60/90 °/s, 20 L-BFGS iterations, one
+# restart — on 20 random truth/start pairs from these ranges and the 6 worst corners, e.g. truth
+# G=1, lambda=0.45 (the weakest, latest reflex, peak 2.9 N·m) from G=3, lambda=0.05): every fit
+# reached the truth to |dG| ≤ 2e-11, |dlambda| ≤ 6e-12 except that corner (|dG| = 1.1e-4,
+# |dlambda| = 3.9e-5, RMSE 1e-4 N·m, still converging at iteration 20); the optimiser minimises the
+# MSE, so on exactly fittable curves L-BFGS converges superlinearly. The test allows |dG| ≤ 0.01,
+# |dlambda| ≤ 0.005 and RMSE ≤ 0.01 N·m: ≈ 100× the worst measured error (room for other CPUs'
+# round-off, which changes the path of a 20-iteration fit), yet 100× below the spacing of the
+# Table I grid (dG = 1, dlambda = 0.1), so a wrong minimum or a broken gradient cannot pass.
+GAIN_TOL, THRESHOLD_TOL, RMSE_TOL = 0.01, 0.005, 0.01
+
+
+@settings(max_examples=4, deadline=None, database=None, phases=(Phase.explicit, Phase.generate),
+          suppress_health_check=[HealthCheck.too_slow])
+@given(gain=st.floats(1.0, 3.0), threshold=st.floats(0.05, 0.45),
+       start_gain=st.floats(1.0, 3.0), start_threshold=st.floats(0.05, 0.45))
+def test_fit_recovers_known_parameters(generator, gain, threshold, start_gain, start_threshold):
+    # (no shrinking phase: each example costs ≈ 10–15 s; a failure is reported with its example as is)
+    assume(abs(gain - start_gain) >= 0.3 or abs(threshold - start_threshold) >= 0.1)  # a *different* start
+    reference = _generate(generator, [gain, threshold])
+    peaks = reference.max(axis=1)
+    assume(bool((peaks >= 0.5).all()))  # a visible reflex at every velocity
+    for curve, peak in zip(reference, peaks):
+        onset = ANGLES[np.argmax(curve >= 0.1 * peak)]
+        assume(onset <= ANGLES[-1] - 10.0)  # threshold crossed well inside the stretch
+
+    loss = StretchLoss(_curves(reference), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                       compile=True, passive=generator.passive)
+    truth = torch.tensor([[gain, threshold]], dtype=torch.float64, requires_grad=True)  # (grad: same graph)
+    assert float(loss(truth).detach()) < 1e-9  # the generated curves are extracted exactly as the loss does
+    result = fit_reflex(loss, FitConfig(optimizer="lbfgs", iterations=20, restarts=1, tolerance=0.0, progress=False),
+                        initial={"gain": start_gain, "threshold": start_threshold})
+    msg = f"true G={gain:.4f} λ={threshold:.4f}, start {start_gain:.3f}/{start_threshold:.3f}: {result.params}"
+    assert result.rmse_nm <= RMSE_TOL, msg
+    assert result.rmse_nm < result.initial_rmse_nm, msg
+    assert abs(result.params["gain"] - gain) <= GAIN_TOL, msg
+    assert abs(result.params["threshold"] - threshold) <= THRESHOLD_TOL, msg
+
+
+# ---------------------------------------------------------------------------------------------- API pieces
+def test_default_fit_parameters_subsets():
+    hybrid = default_fit_parameters("hybrid")
+    assert [(p.name, p.fields, p.muscle) for p in hybrid] == [
+        ("gain", ("gain_length", "gain_velocity"), None), ("threshold", ("threshold_length", "threshold_velocity"), None)]
+    per = default_fit_parameters("force", per_muscle=True, fit_delay=True)
+    assert [p.name for p in per] == ["gain[BIClong]", "gain[BICshort]", "gain[BRA]", "threshold[BIClong]",
+                                     "threshold[BICshort]", "threshold[BRA]", "delay_s"]
+    assert per[1].fields == ("gain_force",) and per[1].muscle == 1 and per[-1].fields == ("delay_s",)
+    many = default_fit_parameters("hybrid", per_muscle=True, fields=FIELDS6)
+    assert len(many) == 18 and len({p.name for p in many}) == 18
+    assert all((p.lower, p.upper) == ((0.0, 10.0) if p.name.startswith("gain") else (0.0, 1.0)) for p in many)
+    assert all(p.restart_bounds == ((0.5, 3.0) if p.name.startswith("gain") else (0.05, 0.5)) for p in many)
+    assert per[-1].restart_bounds == (0.01, 0.06)
+    with pytest.raises(ValueError, match="restart_range"):
+        FitParameter("g", ("gain_length",), 0.0, 1.0, 0.5, restart_range=(0.5, 2.0))
+    with pytest.raises(ValueError, match="unknown reflex parameter"):
+        default_fit_parameters("hybrid", fields=["gain_lenght"])
+    with pytest.raises(ValueError, match="model must be one of"):
+        default_fit_parameters("spastic")
+    with pytest.raises(ValueError, match="initial value"):
+        FitParameter("g", ("gain_length",), 0.0, 1.0, 2.0)
+
+
+def test_reflex_params_mapping(generator):
+    """Shared, tied, per-muscle and delay parameters land in the right ReflexParams fields."""
+    params = [*default_fit_parameters("hybrid"), FitParameter("gain_force[BRA]", ("gain_force",), 0, 10, 1, muscle=2),
+              FitParameter("delay_s", ("delay_s",), 0.0, 0.1, 0.03)]
+    loss = StretchLoss(_curves(), params, spasticity_preset("hybrid", 0.0), SHORT, plant=generator.plant,
+                       passive=generator.passive)
+    values = torch.tensor([[2.0, 0.35, 4.0, 0.02], [1.0, 0.1, 0.5, 0.05]], dtype=torch.float64)
+    rp, delay = loss.reflex_params(values)
+    assert rp.gain_length.tolist() == [[2.0] * 3, [1.0] * 3] and rp.gain_velocity.tolist() == rp.gain_length.tolist()
+    assert rp.threshold_velocity.tolist() == [[0.35] * 3, [0.1] * 3]
+    assert rp.gain_force.tolist() == [[0.0, 0.0, 4.0], [0.0, 0.0, 0.5]] and rp.threshold_force.tolist() == [[0.0] * 3] * 2
+    assert delay.tolist() == [0.02, 0.05]
+    with pytest.raises(ValueError, match="lack reflexes-off runs"):
+        StretchLoss([ReferenceCurve(30.0, ANGLES, ANGLES * 0)], params, spasticity_preset("hybrid", 0.0), SHORT,
+                    plant=generator.plant, passive=generator.passive)
+
+
+def test_reparameterisation_stays_inside_bounds():
+    lo, hi = torch.tensor([0.0, 0.2]), torch.tensor([10.0, 0.4])
+    raw = torch.tensor([[-1e3, 1e3], [0.0, 0.0], [40.0, -40.0]])
+    v = fitting._from_raw(raw, lo, hi)
+    assert bool(((v >= lo) & (v <= hi)).all()) and v[1].tolist() == pytest.approx([5.0, 0.3])
+    p = FitParameter("g", ("gain_length",), 0.0, 10.0, 2.0)
+    assert float(fitting._from_raw(torch.tensor(fitting._to_raw(2.0, p)), lo[0], hi[0])) == pytest.approx(2.0)
+    # a start on a bound sits just inside it (finite raw value, gradient not zero)
+    assert math.isfinite(fitting._to_raw(10.0, p)) and math.isfinite(fitting._to_raw(0.0, p))
+
+
+class _FakeLoss:
+    """A cheap stand-in for StretchLoss with a known minimum (records the batches it is given)."""
+
+    def __init__(self, parameters, target, nan_at: int | None = None, error_at: int | None = None):
+        self.parameters = list(parameters)
+        self.plant = types.SimpleNamespace(dtype=torch.float64, device=torch.device("cpu"))
+        self.target = torch.tensor(target, dtype=torch.float64)
+        self.n_used, self.n_excluded, self.calls, self.batches = 10, 0, 0, []
+        self.nan_at, self.error_at = nan_at, error_at
+
+    def __call__(self, values):
+        self.calls += 1
+        self.batches.append(values.detach().clone())
+        if self.error_at == self.calls:
+            raise ValueError("the controller returned NaN/inf at step 12")
+        d = values - self.target
+        out = torch.sqrt((d**2).sum(1) + 3 * (d[:, 0] * d[:, -1]) ** 2 + 1e-3)
+        return out * float("nan") if self.nan_at == self.calls else out
+
+    def reflex_params(self, values):
+        return None, None
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+def test_optimisers_restarts_as_one_batch(optimizer):
+    params = default_fit_parameters("hybrid", per_muscle=True, fields=FIELDS6)
+    target = [3.0 if p.name.startswith("gain") else 0.3 for p in params]
+    loss = _FakeLoss(params, target)
+    cfg = FitConfig(optimizer=optimizer, iterations=150, restarts=5, seed=3, tolerance=1e-9, patience=20,
+                    learning_rate=0.05, progress=False)
+    initial = {"gain_length[BIClong]": 2.0, "threshold_force[BRA]": 0.5}
+    res = fit_reflex(loss, cfg, initial)
+    assert all(b.shape == (5, 18) for b in loss.batches)  # every evaluation: all restarts in one batch
+    first = loss.batches[0]
+    assert first[0, 0] == pytest.approx(2.0, abs=1e-3) and first[0, -1] == pytest.approx(0.5, abs=1e-3)
+    assert first[0, 1] == pytest.approx(1.0, abs=1e-3)  # default initial gain
+    assert len({tuple(r.tolist()) for r in first}) == 5  # distinct random restarts, in their restart ranges
+    rlo, rhi = (torch.tensor([p.restart_bounds[i] for p in params], dtype=torch.float64) for i in (0, 1))
+    assert bool(((first[1:] >= rlo - 1e-9) & (first[1:] <= rhi + 1e-9)).all())
+    assert res.n_evaluations == loss.calls and res.iterations <= 150 and len(res.restart_rmse_nm) == 5
+    assert res.rmse_nm == min(res.restart_rmse_nm) and res.history == sorted(res.history, reverse=True)
+    assert res.rmse_nm < (0.04 if optimizer == "lbfgs" else 0.1) and res.rmse_nm <= res.initial_rmse_nm
+    assert max(abs(res.params[p.name] - t) for p, t in zip(params, target)) < 0.1
+    doc = res.to_json()
+    assert {"params", "rmse_nm", "initial_rmse_nm", "iterations", "wall_s"} <= set(doc)
+    json.dumps(doc)
+
+
+def test_tolerance_and_zero_iterations():
+    params = default_fit_parameters("length")
+    flat = _FakeLoss(params, [1.0, 0.2])
+    res = fit_reflex(flat, FitConfig(optimizer="adam", iterations=100, patience=3, tolerance=0.5, progress=False))
+    assert res.iterations == 3  # no 50 % improvement over 3 iterations: stop
+    res0 = fit_reflex(_FakeLoss(params, [1.0, 0.2]), FitConfig(iterations=0, progress=False),
+                      {"gain": 2.0, "threshold": 0.35})
+    assert res0.iterations == 0 and res0.params == pytest.approx({"gain": 2.0, "threshold": 0.35})
+    assert res0.rmse_nm == res0.initial_rmse_nm
+    with pytest.raises(ValueError, match="unknown parameter"):
+        fit_reflex(flat, FitConfig(progress=False), {"gian": 1.0})
+    with pytest.raises(ValueError, match="must lie in"):
+        fit_reflex(flat, FitConfig(progress=False), {"gain": 11.0})
+    with pytest.raises(ValueError, match="optimizer"):
+        FitConfig(optimizer="sgd")
+
+
+def test_delay_is_a_differentiable_parameter(generator):
+    """The reflex delay as a fitted parameter: finite, non-zero gradient through the rollout (eager,
+    one curve at 90 °/s)."""
+    params = [*default_fit_parameters("length"), FitParameter("delay_s", ("delay_s",), 0.0, 0.1, 0.03)]
+    ref = _generate(generator, [2.0, 0.2])[1]
+    loss = StretchLoss([ReferenceCurve(90.0, ANGLES, ref)], params, generator.base, SHORT, plant=generator.plant,
+                       passive=generator.passive)
+    x = torch.tensor([[2.0, 0.2, 0.045]], dtype=torch.float64, requires_grad=True)
+    value = loss(x)
+    (grad,) = torch.autograd.grad(value.sum(), x)
+    assert float(value.detach()) > 0.05 and bool(torch.isfinite(grad).all()) and abs(float(grad[0, 2])) > 1.0
+
+
+def test_compiled_and_checkpointed_losses_match_eager(generator):
+    """The loss and its gradient are the same numbers whether the rollout runs eagerly, as one
+    compiled scan (``compile=True``, the generator's graph) or eagerly under gradient checkpointing
+    (``checkpoint_every``): float64 round-off of a different operation order, measured ≤ 1e-12 N·m."""
+    ref = _generate(generator, [1.8, 0.25])
+    x0 = torch.tensor([[2.2, 0.2]], dtype=torch.float64)
+    out = {}
+    for key, compile, ck in (("eager", False, None), ("compiled", True, None), ("checkpointed", False, 97)):
+        loss = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                           compile=compile, checkpoint_every=ck, passive=generator.passive)
+        x = x0.clone().requires_grad_(True)
+        value = loss(x)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        out[key] = (float(value.detach()), grad[0].tolist())
+    value, grad = out["eager"]
+    assert value > 0.1 and all(abs(g) > 1e-3 for g in grad)  # a real residual with a gradient in both parameters
+    for key in ("compiled", "checkpointed"):
+        assert out[key][0] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+        assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
+
+
+# ---------------------------------------------------------------------------------------------- divergence
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+def test_fit_diverged_names_last_good_parameters(optimizer):
+    params = default_fit_parameters("hybrid")
+    loss = _FakeLoss(params, [3.0, 0.3], nan_at=3)
+    with pytest.raises(FitDivergedError, match="non-finite at iteration") as info:
+        fit_reflex(loss, FitConfig(optimizer=optimizer, iterations=10, progress=False), {"gain": 2.0, "threshold": 0.35})
+    good = info.value.last_good_params
+    assert set(good) == {"gain", "threshold"} and all(math.isfinite(v) for v in good.values())
+    assert "last good parameters" in str(info.value)
+    # the best of the two finite evaluations
+    finite = loss.batches[:2]
+    losses = [float(_FakeLoss(params, [3.0, 0.3])(b)) for b in finite]
+    assert [good["gain"], good["threshold"]] == pytest.approx(finite[int(np.argmin(losses))][0].tolist())
+    # a simulation that fails on non-finite values mid-fit is a divergence too
+    with pytest.raises(FitDivergedError, match="simulation failed"):
+        fit_reflex(_FakeLoss(params, [3.0, 0.3], error_at=2), FitConfig(optimizer=optimizer, progress=False))
+
+
+def test_real_loss_nan_at_iteration_2_raises(generator):
+    """A StretchLoss subclass that returns NaN from its second evaluation on (the first is real)."""
+
+    class NaNLoss(StretchLoss):
+        calls = 0
+
+        def __call__(self, values):
+            NaNLoss.calls += 1
+            out = super().__call__(values)
+            return out * float("nan") if NaNLoss.calls >= 2 else out
+
+    loss = NaNLoss(_curves(_generate(generator, [2.0, 0.2])), generator.parameters, generator.base, SHORT,
+                   plant=generator.plant, compile=True, passive=generator.passive)
+    with pytest.raises(FitDivergedError) as info:
+        fit_reflex(loss, FitConfig(optimizer="adam", iterations=5, progress=False), {"gain": 1.5, "threshold": 0.3})
+    assert info.value.last_good_params == pytest.approx({"gain": 1.5, "threshold": 0.3}, abs=1e-6)
+
+
+def test_cli_diverged_exits_1_without_fit_json(tmp_path, capsys, monkeypatch, generator):
+    calls = []
+
+    def nan_from_second(self, values):
+        calls.append(1)
+        out = (values - 1.0).pow(2).sum(1).add(1.0).sqrt()
+        return out * float("nan") if len(calls) >= 2 else out
+
+    monkeypatch.setattr(StretchLoss, "__call__", nan_from_second)
+    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: generator.passive)  # skip the reflex-off runs
+    out = tmp_path / "fit"
+    rc = main(["fit", "--reference", str(MCPHERSON), "--velocity", "90", "--iterations", "5", "--no-compile",
+               *SHORT_ARGS, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "fit diverged" in err and "last good parameters" in err and "'gain'" in err
+    assert not (out / "fit.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def test_cli_fit_end_to_end(tmp_path, capsys):
+    """``torchelbow fit`` on the short protocol: two references (so the batch size, 2, is the one
+    compiled above), two L-BFGS iterations."""
+    out = tmp_path / "fit"
+    rc = main(["fit", "--reference", str(MCPHERSON), "--velocity", "90", "--reference", str(MCPHERSON),
+               "--velocity", "60", "--model", "length", "--iterations", "2", "--restarts", "1",
+               "--initial", "gain=2,threshold=0.2", *SHORT_ARGS, "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "lie outside the stretch range" in captured.out  # McPherson points beyond 130° / before 80°
+    doc = json.loads((out / "fit.json").read_text())
+    assert {"params", "rmse_nm", "initial_rmse_nm", "iterations", "wall_s"} <= set(doc)
+    assert set(doc["params"]) == {"gain", "threshold"} and doc["iterations"] <= 2
+    assert all(math.isfinite(v) for v in doc["params"].values())
+    angles = load_reference_csv(MCPHERSON, 90).angle_deg
+    assert doc["rmse_nm"] <= doc["initial_rmse_nm"] and doc["n_points_used"] == 2 * int(((angles >= 80) & (angles <= 130)).sum())
+    assert (out / "fit.png").stat().st_size > 10_000
+
+
+def _write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("content, velocity, message", [
+    ("", "90", "empty"),
+    ("# only a comment\n", "90", "empty"),
+    ("angle_deg,torque_nm\n100,1\n110,abc\n120,3\n", "90", "row 3 is not numeric"),
+    ("angle_deg,torque_nm\n100,1\n110,nan\n120,3\n", "90", "NaN or inf"),
+    ("angle_deg,torque_nm\n100,1\n110,2\n", "90", "at least 3 points, got 2"),
+    ("angle,torque\n100,1\n110,2\n120,3\n", "90", "expected header"),
+    ("angle_deg,torque_nm\n20,1\n30,2\n40,3\n170,4\n", "90", "0 reference point(s) lie inside the stretch range"),
+    ("angle_deg,torque_nm\n100,1\n110,2\n120,3\n", "0", "velocity must be > 0"),
+    ("angle_deg,torque_nm\n100,1\n110,2\n120,3\n", "-30", "velocity must be > 0"),
+    ("angle_deg,torque_nm\n100,1\n110,2\n120,3\n", "nan", "velocity must be > 0"),
+    ("angle_deg,torque_nm\n100,1\n110,2\n120,3\n", "200", "stretch velocity 200"),
+])
+def test_cli_bad_reference(tmp_path, capsys, content, velocity, message):
+    ref = _write(tmp_path / "ref.csv", content)
+    rc = main(["fit", "--reference", ref, "--velocity", velocity, "--no-compile", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("torchelbow: error:") and message in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_bad_options(tmp_path, capsys):
+    ref = str(MCPHERSON)
+    cases = [(["--velocity", "90", "--velocity", "60"], "one --velocity per --reference"),
+             (["--velocity", "90", "--initial", "gain=2,lambda=0.3"], "unknown parameter(s) ['lambda']"),
+             (["--velocity", "90", "--initial", "gain"], "NAME=VALUE"),
+             (["--velocity", "90", "--params", "gain_lenght"], "unknown reflex parameter")]
+    for extra, message in cases:
+        rc = main(["fit", "--reference", ref, *extra, "--iterations", "0", "--no-compile", *SHORT_ARGS,
+                   "--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert rc == 2 and message in err, (extra, err)
+    rc = main(["fit", "--reference", str(tmp_path / "missing.csv"), "--velocity", "90"])
+    assert rc == 2 and "not found" in capsys.readouterr().err
+
+
+def test_load_reference_csv_sorts_and_keeps_source():
+    c = load_reference_csv(MCPHERSON, 90)
+    assert c.velocity_deg_s == 90.0 and len(c.angle_deg) == 27 and bool(np.all(np.diff(c.angle_deg) >= 0))
+    assert c.source.endswith("mcpherson2019_reflex_torque.csv")
+    with pytest.raises(ReferenceCurveError):
+        StretchLoss([], default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT)
