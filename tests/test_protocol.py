@@ -160,3 +160,19 @@ def test_torque_mode_pulses_move_the_relaxed_arm(plant):
     torque = rec.motor_torque[0]
     assert torque[:50].abs().max().item() == 0.0 and torque[60].item() == pytest.approx(-2.0)
     assert rec.q[0, -1].item() < 1.5  # negative torque extends the elbow
+
+
+@pytest.mark.parametrize("backend", ["torch", "mujoco"])
+def test_record_keeps_only_the_asked_fields(plant, backend):
+    """``run_stretch(record=...)``: the asked series (and the time axis), the same numbers as a full
+    record; the others are None; unknown names are errors naming the valid ones."""
+    trials = [Trial(spasticity_preset("hybrid", 2.0), 90.0)]
+    res = run_stretch(trials, SHORT, plant=plant, backend=backend, record=("q", "motor_torque"))
+    rec = res.record
+    assert rec.time is not None and rec.q is not None and rec.motor_torque is not None
+    assert all(getattr(rec, f) is None for f in ("qdot", "qacc", "act", "ctrl", "muscle_force", "joint_torque"))
+    full = run_stretch(trials, SHORT, plant=plant, backend=backend)
+    assert torch.equal(rec.motor_torque, full.record.motor_torque) and torch.equal(rec.q, full.record.q)
+    assert torch.equal(res.resistance_torque_nm, full.resistance_torque_nm)
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['torque'\].*motor_torque"):
+        run_stretch(trials, SHORT, plant=plant, backend=backend, record=("q", "torque"))

@@ -70,6 +70,9 @@ __all__ = [
 ]
 
 _GAIN_FIELDS = ("gain_length", "gain_velocity", "gain_force")
+#: what the loss reads from a rollout (T_total, T_i, T_v and the angle); recording only these
+#: keeps a fit's backward from storing every muscle's series at every step
+LOSS_RECORD_FIELDS = ("time", "q", "qdot", "qacc", "motor_torque")
 _THRESHOLD_FIELDS = ("threshold_length", "threshold_velocity", "threshold_force")
 
 
@@ -384,7 +387,7 @@ class StretchLoss:
             protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(C)))
         return run_stretch(trials, protocol, plant=self.plant,
                            compile=self.compile if compile is None else compile,
-                           checkpoint_every=self.checkpoint_every)
+                           checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS)
 
     def _series(self, res) -> torch.Tensor:
         """(B, T) ``T_total - T_i - T_v``; ``T_s`` is this minus ``T_e(θ)``."""

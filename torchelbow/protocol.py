@@ -31,7 +31,7 @@ from torchelbow.reflex import (
     spasticity_preset,
 )
 from torchelbow.robot import PositionController, RobotGains, TorqueProfile
-from torchelbow.rollout import Record, rollout
+from torchelbow.rollout import Record, check_record_fields, rollout
 from torchelbow.state import Observation
 from torchelbow.trajectory import RampAndHold, Trajectory, TrajectoryError
 
@@ -243,7 +243,8 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
                 trajectory: Trajectory | None = None, law: Callable | None = None,
                 drive: Callable[[Observation], torch.Tensor] | None = None,
                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
-                compile: bool = False, checkpoint_every: int | None = None) -> StretchResult:
+                compile: bool = False, checkpoint_every: int | None = None,
+                record: Sequence[str] | None = None) -> StretchResult:
     """Run all ``trials`` as one batch and return their records.
 
     Args:
@@ -257,6 +258,10 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
             :class:`~torchelbow.reflex.EquationReflex`.
         drive: supraspinal drive ``C``: ``f(obs) -> (B, M)`` (default relaxed, 0).
         compile, checkpoint_every: passed to :func:`~torchelbow.rollout.rollout` (torch backend).
+        record: the :data:`~torchelbow.rollout.RECORD_FIELDS` to keep (default all; ``time`` is always
+            kept). Recording less saves memory (a fit's backward keeps every recorded step) and
+            time at large batch; the :class:`StretchResult` properties need ``q``, ``qdot`` and
+            ``motor_torque``, the analysis also ``qacc``, the excitation plots ``ctrl``.
     """
     protocol = protocol or StretchProtocol()
     if not trials:
@@ -301,11 +306,13 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
         raise ValueError(f"backend must be 'torch' or 'mujoco', got {backend!r}")
     controller = _build_controller(sim, plant, trials, protocol, trajectory, law, drive)
     state0 = plant.initial_state(q0, 0.0, 0.0)
+    keep = check_record_fields(record)
+    keep = None if keep is None else tuple(dict.fromkeys(("time", *keep)))  # the result's time axis
     if backend == "torch":
         record = rollout(plant, state0, controller=controller, n_steps=T, compile=compile,
-                         checkpoint_every=checkpoint_every)
+                         checkpoint_every=checkpoint_every, record=keep)
     else:
-        record = sim.rollout(state0, controller=controller, n_steps=T)
+        record = sim.rollout(state0, controller=controller, n_steps=T, record=keep)
     # trajectories broadcast a (T, B) time grid against their (B,) parameters
     reference = trajectory.reference(record.time.detach().T.contiguous())[0].T
     return StretchResult(list(trials), protocol, record, n_steps.to(record.q.device), ramp_start,

@@ -19,7 +19,7 @@ import torch.utils.checkpoint
 
 from torchelbow.state import Observation, PlantState
 
-__all__ = ["Controller", "Record", "RECORD_FIELDS", "rollout", "as_controller", "LimitWarning"]
+__all__ = ["Controller", "Record", "RECORD_FIELDS", "rollout", "as_controller", "check_record_fields", "LimitWarning"]
 
 
 class LimitWarning(UserWarning):
@@ -107,6 +107,17 @@ _OBS_FIELDS = ("time", "q", "qdot", "act", "muscle_length", "muscle_velocity", "
                "muscle_torque")
 #: The time-series fields of a :class:`Record`, the names ``rollout(..., record=...)`` accepts.
 RECORD_FIELDS = _OBS_FIELDS + _STEP_FIELDS
+
+
+def check_record_fields(record: Sequence[str] | str | None) -> tuple[str, ...] | None:
+    """``record=`` of a rollout as a tuple of :data:`RECORD_FIELDS` (``None``: all); unknown names are errors."""
+    if record is None:
+        return None
+    record = (record,) if isinstance(record, str) else tuple(record)
+    unknown = [f for f in record if f not in RECORD_FIELDS]
+    if unknown:
+        raise ValueError(f"record: unknown field(s) {unknown}; choose from {list(RECORD_FIELDS)}")
+    return record
 
 
 def stack_record(obs_list: list[Observation], steps: list[dict[str, torch.Tensor]], final_state: PlantState,
@@ -276,6 +287,9 @@ def _compiled_scan(dtype: torch.dtype, grad: bool) -> Callable:
     return _COMPILED[key]
 
 
+_MIN_BATCH_PER_THREAD = 1024  # trials per thread below which a compiled rollout uses fewer threads
+
+
 def _scan_rollout(plant, ctl, initial_state: PlantState, ctl_state, times: torch.Tensor,
                   controls: torch.Tensor | None, fields: tuple[str, ...], checkpoint_every: int | None):
     """The compiled rollout: one scan, or a scan per ``checkpoint_every`` steps under gradient
@@ -292,11 +306,21 @@ def _scan_rollout(plant, ctl, initial_state: PlantState, ctl_state, times: torch
     chunk = T if checkpoint_every is None else int(checkpoint_every)
     gc_was_enabled = gc.isenabled()
     gc.disable()  # the generated loop allocates per step; cyclic GC passes cost ~10 % at large batch
+    threads = torch.get_num_threads()
+    # the generated code's thread count is fixed when it compiles; below ~1000 trials per thread
+    # the OpenMP barriers between the step's loops cost more than the threads gain (perf, batch
+    # 108 on 2 threads: 45 % of the time in libgomp's barrier wait; 1 thread 71 vs 83 µs/step at
+    # batch 108, 183 vs 217 at 512, but 743 vs 592 at 2048), so small batches run on fewer threads
+    use_threads = max(1, min(threads, B // _MIN_BATCH_PER_THREAD))
     try:
+        if use_threads != threads:
+            torch.set_num_threads(use_threads)
         with torch._dynamo.config.patch(capture_scalar_outputs=True):
             pieces = _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk,
                                  checkpoint_every)
     finally:
+        if use_threads != threads:
+            torch.set_num_threads(threads)
         if gc_was_enabled:
             gc.enable()
     state, monitor, pieces = pieces
@@ -366,12 +390,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         raise ValueError(f"n_steps must be a positive integer with a controller, got {n_steps}")
     if checkpoint_every is not None and int(checkpoint_every) < 1:
         raise ValueError(f"checkpoint_every must be a positive number of steps or None, got {checkpoint_every}")
-    if record is not None:
-        if isinstance(record, str):
-            record = (record,)
-        unknown = [f for f in record if f not in RECORD_FIELDS]
-        if unknown:
-            raise ValueError(f"record: unknown field(s) {unknown}; choose from {list(RECORD_FIELDS)}")
+    record = check_record_fields(record)
     fields = tuple(f for f in RECORD_FIELDS if record is None or f in record)
     n_steps = int(n_steps)
     ctl = as_controller(controller) if controller is not None else None

@@ -15,6 +15,8 @@ their ratios see the same machine load):
       ``mujoco.batch.Batch`` on ``--threads`` threads, the controllers vectorised in numpy;
   (c) torch: eager and compiled (``rollout(compile=True)``), float64 and float32; ``torch_s`` is the
       fastest, ``speedup`` = (a) / torch, ``speedup_vs_batch`` = (b) / torch;
+
+  every path records the joint angle and the robot torque per step, nothing else;
 * ``throughput``: rollout-steps per second (batch x steps / s) of the 90 deg/s stretch versus batch
   size, torch (compiled float32, recording the motor torque only) and MuJoCo path (b);
 * ``backward_ratio``: forward+backward time over forward time of a 90 deg/s stretch batch (loss on
@@ -66,6 +68,8 @@ from validate.mujoco_path import MujocoElbow
 __all__ = ["BenchConfig", "DEFAULT", "QUICK", "run_bench", "sweep_trials", "format_table", "register"]
 
 PAPER_MODELS = ("length", "velocity", "force", "hybrid")
+#: what every path of the paper sweep keeps per step (the MuJoCo paths keep the same two series)
+SWEEP_RECORD = ("q", "motor_torque")
 PAPER_GAINS = (1.0, 2.0, 3.0)
 TORCH_VARIANTS = ("eager_float64", "eager_float32", "compiled_float64", "compiled_float32")
 
@@ -503,7 +507,8 @@ def bench_paper_sweep(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -
     def torch_run(variant: str):
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", LimitWarning)
-            return run_stretch(trials, protocol, plant=plants[_dtype(variant)], compile=variant.startswith("compiled"))
+            return run_stretch(trials, protocol, plant=plants[_dtype(variant)], compile=variant.startswith("compiled"),
+                               record=SWEEP_RECORD)
 
     first: dict[str, float] = {}
     for v in cfg.variants:  # first calls: compile (reported, not timed)

@@ -120,7 +120,10 @@ def run_cma(loss: StretchLoss, initial: dict[str, float], *, time_budget_s: floa
             eval_budget: int | None = None, popsize: int | None = None, sigma0: float = 0.2, seed: int = 0) -> dict:
     """CMA-ES on ``loss`` in normalised coordinates (bounds = the parameters' ranges); each
     population is one batch. Stops at the time or evaluation budget (whichever is given)."""
-    import cma
+    try:
+        import cma
+    except ImportError as exc:  # a test extra, not a dependency of the package
+        raise SystemExit("python -m validate.fit_bench needs the 'cma' package: pip install -e '.[test]'") from exc
 
     params = loss.parameters
     lo = np.array([p.lower for p in params])

@@ -9,7 +9,7 @@ step, which are recorded.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -17,7 +17,7 @@ import torch
 
 from torchelbow.model import ElbowModel, load_model
 from torchelbow.plant import check_state
-from torchelbow.rollout import Controller, Record, as_controller, stack_record
+from torchelbow.rollout import Controller, Record, as_controller, check_record_fields, stack_record
 from torchelbow.state import Observation, PlantState
 
 __all__ = ["MujocoElbow"]
@@ -83,10 +83,11 @@ class MujocoElbow:
 
     def rollout(self, initial_state: PlantState, controls: torch.Tensor | None = None, *,
                 controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
-                n_steps: int | None = None, start_time: float = 0.0) -> Record:
-        """Same contract as :func:`torchelbow.rollout.rollout`."""
+                n_steps: int | None = None, start_time: float = 0.0, record: Sequence[str] | None = None) -> Record:
+        """Same contract as :func:`torchelbow.rollout.rollout` (``record``: the fields to keep)."""
         if (controls is None) == (controller is None):
             raise ValueError("give exactly one of controls (B, T, U) or controller")
+        record = check_record_fields(record)
         # the same checks as the torch plant (any float dtype: MuJoCo computes in float64)
         q = getattr(initial_state, "q", None)
         check_state(initial_state, n_muscles=self.n_muscles, dtype=getattr(q, "dtype", torch.float64),
@@ -144,4 +145,4 @@ class MujocoElbow:
             obs_list.append(obs)
         final = PlantState(torch.tensor([d.qpos[0] for d in datas]), torch.tensor([d.qvel[0] for d in datas]),
                            torch.tensor(np.array([d.act.copy() for d in datas])))
-        return stack_record(obs_list, steps, final, self.q_range)
+        return stack_record(obs_list, steps, final, self.q_range, record)
