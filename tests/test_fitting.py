@@ -282,12 +282,15 @@ def test_delay_is_a_differentiable_parameter(generator):
 
 def test_compiled_and_checkpointed_losses_match_eager(generator):
     """The loss and its gradient are the same numbers whether the rollout runs eagerly, as one
-    compiled scan (``compile=True``, the generator's graph) or eagerly under gradient checkpointing
-    (``checkpoint_every``): float64 round-off of a different operation order, measured ≤ 1e-12 N·m."""
+    compiled scan (``compile=True``, the generator's graph), or under gradient checkpointing
+    (``checkpoint_every``), eager or compiled (two compiled chunks of 259 of the 518 steps, which
+    backward recomputes through the compiled chunk): float64 round-off of a different operation
+    order, measured ≤ 1e-12 N·m."""
     ref = _generate(generator, [1.8, 0.25])
     x0 = torch.tensor([[2.2, 0.2]], dtype=torch.float64)
     out = {}
-    for key, compile, ck in (("eager", False, None), ("compiled", True, None), ("checkpointed", False, 97)):
+    for key, compile, ck in (("eager", False, None), ("compiled", True, None), ("checkpointed", False, 97),
+                             ("compiled_checkpointed", True, 259)):
         loss = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
                            compile=compile, checkpoint_every=ck, passive=generator.passive)
         x = x0.clone().requires_grad_(True)
@@ -296,7 +299,7 @@ def test_compiled_and_checkpointed_losses_match_eager(generator):
         out[key] = (float(value.detach()), grad[0].tolist())
     value, grad = out["eager"]
     assert value > 0.1 and all(abs(g) > 1e-3 for g in grad)  # a real residual with a gradient in both parameters
-    for key in ("compiled", "checkpointed"):
+    for key in ("compiled", "checkpointed", "compiled_checkpointed"):
         assert out[key][0] == pytest.approx(value, rel=1e-9, abs=1e-12), key
         assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
 

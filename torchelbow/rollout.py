@@ -7,6 +7,7 @@ the plant's buffers made to require grad, and any controller parameters. The MuJ
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import warnings
@@ -304,34 +305,31 @@ def _scan_rollout(plant, ctl, initial_state: PlantState, ctl_state, times: torch
         lo, hi = plant.q_range
         monitor = (monitor[0], ((state.q < lo) | (state.q > hi)).to(plant.dtype))
     chunk = T if checkpoint_every is None else int(checkpoint_every)
-    gc_was_enabled = gc.isenabled()
-    gc.disable()  # the generated loop allocates per step; cyclic GC passes cost ~10 % at large batch
-    threads = torch.get_num_threads()
     # the generated code's thread count is fixed when it compiles; below ~1000 trials per thread
     # the OpenMP barriers between the step's loops cost more than the threads gain (perf, batch
     # 108 on 2 threads: 45 % of the time in libgomp's barrier wait; 1 thread 71 vs 83 µs/step at
     # batch 108, 183 vs 217 at 512, but 743 vs 592 at 2048), so small batches run on fewer threads
-    use_threads = max(1, min(threads, B // _MIN_BATCH_PER_THREAD))
-    try:
-        if use_threads != threads:
-            torch.set_num_threads(use_threads)
-        with torch._dynamo.config.patch(capture_scalar_outputs=True):
-            pieces = _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk,
-                                 checkpoint_every)
-    finally:
-        if use_threads != threads:
-            torch.set_num_threads(threads)
-        if gc_was_enabled:
-            gc.enable()
+    threads = max(1, min(torch.get_num_threads(), B // _MIN_BATCH_PER_THREAD))
+    with _compiled_run_context(threads):
+        pieces = _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk,
+                             checkpoint_every, threads)
     state, monitor, pieces = pieces
     ys = [p[0] if len(pieces) == 1 else torch.cat(p, 0) for p in zip(*pieces)] if pieces and pieces[0] else []
     final = PlantState(state.q, state.qdot, state.act.contiguous())
     return final, dict(zip(fields, ys)), monitor[0], monitor[1] > 0.5
 
 
-def _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk, checkpoint_every):
+def _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fields, chunk, checkpoint_every,
+                threads):
     T = times.shape[0]
     pieces: list[tuple[torch.Tensor, ...]] = []
+
+    def recomputable(*args):
+        # a checkpointed chunk is run again during backward, outside this rollout: under the same
+        # context, so that it meets the compiled graph's guards instead of recompiling there
+        with _compiled_run_context(threads):
+            return fn(*args)
+
     for k0 in range(0, T, chunk):
         k1 = min(T, k0 + chunk)
         ctrl_k = None if controls is None else controls[:, k0:k1]
@@ -339,9 +337,30 @@ def _run_chunks(fn, plant, ctl, state, ctl_state, times, controls, monitor, fiel
             state, ctl_state, monitor, ys = fn(plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields)
         else:
             state, ctl_state, monitor, ys = torch.utils.checkpoint.checkpoint(
-                fn, plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields, use_reentrant=False)
+                recomputable, plant, ctl, state, ctl_state, times[k0:k1], ctrl_k, monitor, fields,
+                use_reentrant=False)
         pieces.append(tuple(ys))
     return state, monitor, pieces
+
+
+@contextlib.contextmanager
+def _compiled_run_context(threads: int):
+    """Every call of a compiled scan runs with ``threads`` torch threads, without cyclic GC (the
+    generated loop allocates per step; GC passes cost ~10 % at large batch) and with dynamo's
+    ``capture_scalar_outputs`` (the scan's length); restored afterwards."""
+    before = torch.get_num_threads()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        if threads != before:
+            torch.set_num_threads(threads)
+        with torch._dynamo.config.patch(capture_scalar_outputs=True):
+            yield
+    finally:
+        if threads != before:
+            torch.set_num_threads(before)
+        if gc_was_enabled:
+            gc.enable()
 
 
 def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = None, *,
