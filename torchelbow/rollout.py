@@ -156,15 +156,19 @@ _COMPILED: dict[str, Callable] = {}
 _MIN_RECOMPILE_LIMIT = 64
 
 
+def _raise_recompile_limit() -> None:
+    """Every (batch size, dtype, grad mode, recorded fields, chunk length) is a graph of its own:
+    let dynamo keep more than its default 8 before it falls back to eager."""
+    for key in ("recompile_limit", "cache_size_limit"):
+        if hasattr(torch._dynamo.config, key) and getattr(torch._dynamo.config, key) < _MIN_RECOMPILE_LIMIT:
+            setattr(torch._dynamo.config, key, _MIN_RECOMPILE_LIMIT)
+
+
 def _compiled(name: str, fn: Callable) -> Callable:
     """One ``torch.compile`` wrapper per step kind, shared by all rollouts: new plants/controllers
     of the same structure and batch size reuse its graphs (tensors are graph inputs, not constants)."""
     if name not in _COMPILED:
-        # every (batch size, dtype, grad mode, recorded fields, chunk length) is a graph of its own:
-        # let dynamo keep more than its default 8 before it falls back to eager
-        for key in ("recompile_limit", "cache_size_limit"):
-            if hasattr(torch._dynamo.config, key) and getattr(torch._dynamo.config, key) < _MIN_RECOMPILE_LIMIT:
-                setattr(torch._dynamo.config, key, _MIN_RECOMPILE_LIMIT)
+        _raise_recompile_limit()
         # Inductor's vectorised CPU code for the float64 backward of the step corrupted the heap in
         # torch 2.13 ("free(): invalid next size") with the batch-first step; the per-step fallback
         # keeps scalar code. The scan path vectorises (see _scan_options).
@@ -282,7 +286,7 @@ def _scan_options(grad: bool) -> dict:
 def _compiled_scan(dtype: torch.dtype, grad: bool) -> Callable:
     key = f"scan-{dtype}-{'grad' if grad else 'nograd'}"
     if key not in _COMPILED:
-        _compiled("closed", _closed_loop_step)  # raise dynamo's recompile limit once
+        _raise_recompile_limit()
         _register_view_copy_decompositions()
         _COMPILED[key] = torch.compile(_scan_chunk, dynamic=False, options=_scan_options(grad))
     return _COMPILED[key]

@@ -49,7 +49,6 @@ import mujoco
 import numpy as np
 import torch
 
-from torchelbow.model import load_model
 from torchelbow.plant import ElbowPlant
 from torchelbow.protocol import (
     PAPER_VELOCITIES_DEG_S,
@@ -63,7 +62,9 @@ from torchelbow.reflex import EquationReflex, ReflexLoop, ReflexParams, derive_n
 from torchelbow.robot import PositionController
 from torchelbow.rollout import LimitWarning, rollout
 from torchelbow.trajectory import RampAndHold
+from validate.memory import reset_peak_rss, status_kb
 from validate.mujoco_path import MujocoElbow
+from validate.report import write_json
 
 __all__ = ["BenchConfig", "DEFAULT", "QUICK", "run_bench", "sweep_trials", "format_table", "register"]
 
@@ -334,7 +335,6 @@ def mujoco_sequential(s: _Setup, mj_model: mujoco.MjModel, steps: np.ndarray | N
     steps = s.n_steps if steps is None else steps
     torques, qs = [], []
     ids = s.muscle_act.tolist()
-    reflex_act = [ids[i] for i in s.reflex_ids]  # noqa: F841  (documentation: the reflex muscles' actuators)
     h = s.h
     for b in range(len(s.trials)):
         d = mujoco.MjData(mj_model)
@@ -696,20 +696,10 @@ def _peak_rss_child(spec: dict) -> dict:
     fn(True)  # warm-up (compiles)
     gc.collect()
 
-    def status(key: str) -> int:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(key + ":"):
-                return int(line.split()[1])  # kB
-        raise KeyError(key)
-
-    method = "VmHWM after reset"
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        method = "VmHWM (not reset: includes the warm-up)"
-    base = status("VmRSS")
+    method = "VmHWM after reset" if reset_peak_rss() else "VmHWM (not reset: includes the warm-up)"
+    base = status_kb("VmRSS")
     fn(True)
-    peak = status("VmHWM")
+    peak = status_kb("VmHWM")
     return {"peak_mb": peak / 1024, "baseline_mb": base / 1024, "delta_mb": (peak - base) / 1024, "method": method}
 
 
@@ -875,10 +865,7 @@ def _cli(args: argparse.Namespace) -> int:
     result = run_bench(cfg, sections)
     print(format_table(result))
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2, default=float) + "\n")
-        print(f"wrote {path}")
+        print(f"wrote {write_json(args.json, result)}")
     return 0
 
 

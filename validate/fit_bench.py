@@ -32,7 +32,6 @@ the default run takes ≈ 15–20 min on a 2-core CPU.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -40,7 +39,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch._dynamo
 
 from torchelbow.fitting import (
     FitConfig,
@@ -52,6 +50,7 @@ from torchelbow.fitting import (
 )
 from torchelbow.protocol import PAPER_VELOCITIES_DEG_S, StretchProtocol
 from torchelbow.reflex import spasticity_preset
+from validate.report import write_json
 
 __all__ = ["main", "run_cma", "landscape", "mcpherson_problem", "many_problem", "MANY_TRUTH"]
 
@@ -226,9 +225,6 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"unknown case(s) {sorted(unknown)}")
     compile = not args.no_compile
-    # each batch size × grad mode × trajectory is its own compiled graph (3 per batch size with
-    # gradient: the first two steps differ in requires_grad); 8 would be reached by both cases
-    torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 32)
     rows = []
     t_all = time.perf_counter()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, compile={compile}, budget={args.budget}")
@@ -264,7 +260,7 @@ def main(argv=None) -> int:
             print(f"\n{r['case']}: max |parameter error| gradient {r['gradient']['max_abs_param_error']:.3f}, "
                   f"CMA-ES {r['cma']['max_abs_param_error']:.3f} (not all 18 are identifiable from torque)")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        write_json(args.json, rows)
     return 0
 
 

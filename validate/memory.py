@@ -34,15 +34,14 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
-__all__ = ["main", "measure"]
+__all__ = ["main", "measure", "status_kb", "reset_peak_rss"]
 
 _VELOCITIES = (10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0)
 
 
-def _status_kb(field: str) -> int:
+def status_kb(field: str) -> int:
     with open("/proc/self/status") as fh:
         for line in fh:
             if line.startswith(field + ":"):
@@ -50,7 +49,7 @@ def _status_kb(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def _reset_hwm() -> bool:
+def reset_peak_rss() -> bool:
     """Reset the kernel's peak-RSS mark of this process (Linux ≥ 4.0)."""
     try:
         with open("/proc/self/clear_refs", "w") as fh:
@@ -111,13 +110,13 @@ def _child(spec: dict) -> dict:
         # compile outside the measurement: one full evaluation first (compiled steps guard on the
         # trajectory's values, so a shorter warm-up rollout would not be reused); its own peak
         # (compilation + first evaluation) is reported too
-        rss_w = _status_kb("VmRSS")
-        _reset_hwm()
+        rss_w = status_kb("VmRSS")
+        reset_peak_rss()
         t0 = time.perf_counter()
         x = values.clone().requires_grad_(True)
         loss(x).pow(2).sum().backward()
         t_compile = time.perf_counter() - t0
-        warm_extra_kb = _status_kb("VmHWM") - rss_w
+        warm_extra_kb = status_kb("VmHWM") - rss_w
         del x
     import gc
 
@@ -128,11 +127,11 @@ def _child(spec: dict) -> dict:
 
     def sample():
         while not stop.is_set():
-            samples[0] = max(samples[0], _status_kb("VmRSS"))
+            samples[0] = max(samples[0], status_kb("VmRSS"))
             time.sleep(0.01)
 
-    rss0 = _status_kb("VmRSS")
-    reset = _reset_hwm()
+    rss0 = status_kb("VmRSS")
+    reset = reset_peak_rss()
     thread = threading.Thread(target=sample, daemon=True)
     thread.start()
     t0 = time.perf_counter()
@@ -143,7 +142,7 @@ def _child(spec: dict) -> dict:
     t_total = time.perf_counter() - t0
     stop.set()
     thread.join()
-    hwm = _status_kb("VmHWM")
+    hwm = status_kb("VmHWM")
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
     from torchelbow.trajectory import RampAndHold
 
@@ -219,12 +218,19 @@ def main(argv=None) -> int:
                    [int(k) for k in args.checkpoints.split(",")], compile=not args.eager, short=args.short,
                    threads=args.threads)
     if args.short:
-        full = 1 + round((0.8 + 80.0 / min(float(v) for v in args.velocities.split(",")) + 0.5) / 0.002)
+        from torchelbow.model import load_model
+
+        full_protocol = _protocol(False)
+        ramp_s = (full_protocol.end_deg - full_protocol.start_deg) / min(float(v) for v in args.velocities.split(","))
+        duration_s = full_protocol.hold_before_s + ramp_s + full_protocol.hold_after_s
+        full = 1 + round(duration_s / load_model().timestep)
         for r in rows:
             print(f"  extrapolated to the full protocol ({full} steps): checkpoint_every={r['checkpoint_every'] or 'off'}"
                   f" ≈ {r['extra_mb'] * full / r['steps']:.0f} MB")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2))
+        from validate.report import write_json
+
+        write_json(args.json, rows)
     return 0
 
 

@@ -21,11 +21,9 @@ tests in ``tests/``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -36,6 +34,7 @@ from torchelbow.plant import ElbowPlant
 from torchelbow.rollout import rollout
 from torchelbow.state import PlantState
 from validate.mujoco_path import MujocoElbow
+from validate.report import write_json
 
 __all__ = [
     "PARITY_KEYS",
@@ -305,10 +304,7 @@ def _cli(args: argparse.Namespace) -> int:
     print(f"{args.states} states, {args.rollouts} rollouts x {args.steps} steps, seed {args.seed}; "
           f"rollout candidates that left the joint range and were replaced: {rej}")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {path}")
+        print(f"wrote {write_json(args.json, result)}")
     return 0
 
 
