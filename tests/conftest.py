@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import torchelbow
-from torchelbow.model import ElbowModel
+from torchelbow.model.mjcf import ElbowModel
 
 PROJECT_XML = Path(__file__).resolve().parents[1] / "assets" / "myoelbow_1dof6muscles_1dofexo.xml"
 
@@ -61,7 +61,7 @@ def plant(plants) -> torchelbow.ElbowPlant:
 @pytest.fixture(scope="session")
 def mujocos(model):
     """MuJoCo reference paths keyed by gravity on (True) / off (False)."""
-    from validate import MujocoElbow
+    from torchelbow.backends.mujoco import MujocoElbow
 
     return {g: MujocoElbow(model, gravity=g) for g in (False, True)}
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from torchelbow.analysis import (
+from torchelbow.experiment.analysis import (
     PassiveBaseline,
     analyze,
     is_reflex_off,
@@ -17,11 +17,11 @@ from torchelbow.analysis import (
     reflex_metrics,
     velocity_dependence,
 )
-from torchelbow.plant import ElbowPlant
-from torchelbow.protocol import StretchProtocol, Trial, grid_trials, run_stretch
-from torchelbow.reflex import ReflexParams, spasticity_preset
-from torchelbow.robot import RobotGains
-from torchelbow.trajectory import RecordedTrajectory
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.experiment.protocol import StretchProtocol, Trial, grid_trials, run_stretch
+from torchelbow.control.reflex import ReflexParams, spasticity_preset
+from torchelbow.control.robot import RobotGains
+from torchelbow.control.trajectory import RecordedTrajectory
 
 SHORT = StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.1, hold_after_s=0.1)
 SETS = [spasticity_preset("none"), spasticity_preset("hybrid", 2.0), spasticity_preset("length", 2.0)]

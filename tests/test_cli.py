@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from torchelbow.cli import CLIError, main, parse_velocities
-from torchelbow.outputs import read_csv_rows
+from torchelbow.app.cli import CLIError, main, parse_velocities
+from torchelbow.app.outputs import read_csv_rows
 
 SHORT = ["--start-angle", "80", "--end-angle", "120", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
          "--no-progress"]

@@ -1,4 +1,4 @@
-"""Fitting reflex parameters (``torchelbow.fitting``, ``torchelbow fit``).
+"""Fitting reflex parameters (``torchelbow.experiment.fitting``, ``torchelbow fit``).
 
 * **Identifiability** (property-based): curves that torchelbow itself generates with known
   parameters are fitted from a different start, and the parameters come back.
@@ -30,9 +30,9 @@ import torch
 from hypothesis import HealthCheck, Phase, assume, given, settings
 from hypothesis import strategies as st
 
-from torchelbow import fitting
-from torchelbow.cli import main
-from torchelbow.fitting import (
+from torchelbow.experiment import fitting
+from torchelbow.app.cli import main
+from torchelbow.experiment.fitting import (
     FitConfig,
     FitDivergedError,
     FitParameter,
@@ -43,8 +43,8 @@ from torchelbow.fitting import (
     fit_reflex,
     load_reference_csv,
 )
-from torchelbow.protocol import StretchProtocol
-from torchelbow.reflex import spasticity_preset
+from torchelbow.experiment.protocol import StretchProtocol
+from torchelbow.control.reflex import spasticity_preset
 
 SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
 SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",

@@ -29,7 +29,7 @@ import torch
 from torch.autograd import gradcheck
 
 import torchelbow
-from torchelbow.muscle import normalized_length, normalized_velocity
+from torchelbow.sim.muscle import normalized_length, normalized_velocity
 
 F64 = torch.float64
 N_STEPS = 20  # rollout gradchecks

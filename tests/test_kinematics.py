@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pytorch_kinematics import mjcf as pk_mjcf
 
-from torchelbow.kinematics import ElbowKinematics, build_chain, pk_joint_type_workaround_needed
+from torchelbow.model.kinematics import ElbowKinematics, build_chain, pk_joint_type_workaround_needed
 
 Q_MIN, Q_MAX = 0.0, 2.26893
 TOL_POS = 5e-15  # m, measured 4.4e-16

@@ -1,6 +1,6 @@
-"""The torch plant equals MuJoCo step for step (DESIGN.md §2), in float64, gravity on and off.
+"""The torch plant equals MuJoCo step for step (docs/physics.md §2), in float64, gravity on and off.
 
-Three kinds of check, each against ``validate.MujocoElbow`` (MuJoCo's own ``mj_step``):
+Three kinds of check, each against :class:`~torchelbow.backends.mujoco.MujocoElbow` (MuJoCo's own ``mj_step``):
 
 * one step from random states over the whole joint range with random controls (hypothesis):
   muscle length, velocity, moment, actuator forces, joint torque, qacc and the next state;

@@ -9,7 +9,7 @@ derivative of the length: autograd dL/dq and a central finite difference.
 Measured (mujoco 4.0.1, torch 2.13, x86-64, float64) -- the tolerances below are ~10x these:
 
 * wrap switches of the project model: BRA leaves ``TRI_wrap`` at q = 0.781952 rad (wraps below),
-  the three triceps start wrapping it at q = 1.242825 rad (wrap above); DESIGN.md's "about 1.1"
+  the three triceps start wrapping it at q = 1.242825 rad (wrap above); docs/physics.md's "about 1.1"
   and "about 1.4" are rough.
 * far from a switch (> 1e-2 rad): |dL| <= 6.4e-16 m, |dJ| <= 3.9e-16 m/rad.
 * close to a switch the wrap arc is tiny and MuJoCo's ``acos`` of a cosine near 1 loses digits
@@ -37,8 +37,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchelbow
-from torchelbow.paths import MusclePaths, check_paths_against_mujoco
-from torchelbow.wrapping import wrap
+from torchelbow.sim.paths import MusclePaths, check_paths_against_mujoco
+from torchelbow.sim.wrapping import wrap
 from validate.parity import mujoco_tendon_geometry, mujoco_wrapped_geoms, wrap_switch_angles
 
 Q_MIN, Q_MAX = 0.0, 2.26893
@@ -234,7 +234,7 @@ def _mujoco_path_points(model, q):
 
 
 def test_wrap_tangent_points_match_mujoco(model, wrap_switches):
-    """torchelbow.wrapping.wrap on MuJoCo's own site/geom poses: same wrap decision, same tangent
+    """torchelbow.sim.wrapping.wrap on MuJoCo's own site/geom poses: same wrap decision, same tangent
     points (measured 2.5e-16 m; 4.0e-13 m at 1e-6 rad from a switch, where the helix height of a
     cylinder depends on the ill-conditioned arc length)."""
     m = model.mj_model

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from torchelbow import ElbowPlant
-from torchelbow.protocol import StretchProtocol, Trial, grid_trials, paper_trials, run_stretch
-from torchelbow.reflex import ReflexConfig, ReflexParams, spasticity_preset
-from torchelbow.robot import RobotGains, TorqueProfile, pulse_train
-from torchelbow.trajectory import RecordedTrajectory
+from torchelbow.experiment.protocol import StretchProtocol, Trial, grid_trials, paper_trials, run_stretch
+from torchelbow.control.reflex import ReflexConfig, ReflexParams, spasticity_preset
+from torchelbow.control.robot import RobotGains, TorqueProfile, pulse_train
+from torchelbow.control.trajectory import RecordedTrajectory
 
 SHORT = StretchProtocol(start_deg=80.0, end_deg=160.0, hold_before_s=0.1, hold_after_s=0.2)
 MODELS = [spasticity_preset("none"), spasticity_preset("length", 2), spasticity_preset("velocity", 2),
@@ -148,8 +148,8 @@ def test_recorded_trajectory_drives_the_robot(plant, tmp_path):
 
 
 def test_torque_mode_pulses_move_the_relaxed_arm(plant):
-    from torchelbow.protocol import StretchController
-    from torchelbow.rollout import rollout
+    from torchelbow.experiment.protocol import StretchController
+    from torchelbow.sim.rollout import rollout
 
     pulses = pulse_train(start_s=0.1, period_s=0.3, width_s=0.05, amplitude_nm=-2.0, count=2)
     controller = StretchController(plant, TorqueProfile(pulses))

@@ -1,4 +1,4 @@
-"""Stretch-reflex controller (DESIGN.md §3): normalisers, equations E5–E9, delay line, ZOH, gradients."""
+"""Stretch-reflex controller (docs/physics.md §3): normalisers, equations E5–E9, delay line, ZOH, gradients."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from torchelbow import ElbowPlant
-from torchelbow.reflex import (
+from torchelbow.control.reflex import (
     PAPER_NORMALIZERS,
     EquationReflex,
     ReflexConfig,
@@ -19,7 +19,7 @@ from torchelbow.reflex import (
     derive_normalizers,
     spasticity_preset,
 )
-from torchelbow.state import Observation
+from torchelbow.sim.state import Observation
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_derived_normalizers_match_paper_table_within_5_percent(plant):
     for key in ("l_0", "l_r", "v_max", "f_max"):
         for muscle, ours, paper in zip(PAPER_NORMALIZERS.muscles, getattr(derived, key), getattr(PAPER_NORMALIZERS, key)):
             assert abs(ours - paper) <= 0.05 * paper, f"{muscle} {key}: derived {ours:.4g} vs paper {paper}"
-    # DESIGN.md: BIClong's v_max derives to 0.174 m/s where the paper wrote 0.18
+    # docs/physics.md: BIClong's v_max derives to 0.174 m/s where the paper wrote 0.18
     assert derived.v_max[0] == pytest.approx(0.174, abs=5e-4)
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torchelbow import ElbowPlant
-from torchelbow.neural import (
+from torchelbow.control.neural import (
     CheckpointError,
     ConcatLaw,
     NeuralReflex,
@@ -22,8 +22,8 @@ from torchelbow.neural import (
     save_checkpoint,
     stack_condition,
 )
-from torchelbow.protocol import StretchProtocol, Trial, run_stretch
-from torchelbow.reflex import ReflexConfig, derive_normalizers, spasticity_preset
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.control.reflex import ReflexConfig, derive_normalizers, spasticity_preset
 from train.common import ConfigError, load_config
 from train.reflex import (
     ImitationData,
@@ -342,7 +342,7 @@ def test_bad_module_configs_are_rejected(norms):
     with pytest.raises(ValueError, match="hidden must be an integer"):
         NeuralReflexConfig(hidden=0)
     with pytest.raises(ValueError, match="per-trial normalisers"):
-        from torchelbow.reflex import ReflexNormalizers
+        from torchelbow.control.reflex import ReflexNormalizers
         NeuralReflex(NeuralReflexConfig(), ReflexNormalizers(norms.muscles, *(torch.ones(2, 3) for _ in range(4))))
     with pytest.raises(ValueError, match="unknown field|VoluntaryPolicyConfig"):
         VoluntaryPolicyConfig.from_dict({"hiden": 3})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchelbow.trajectory import MinimumJerk, RampAndHold, RecordedTrajectory, TrajectoryError, q_to_theta, theta_to_q
+from torchelbow.control.trajectory import MinimumJerk, RampAndHold, RecordedTrajectory, TrajectoryError, q_to_theta, theta_to_q
 
 
 def test_angle_conventions():

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchelbow.neural import CheckpointError, config_from_dict
+from torchelbow.control.neural import CheckpointError, config_from_dict
 
 __all__ = ["ConfigError", "load_config", "add_config_args", "config_to_json", "seed_everything", "Timer",
            "TruncatedTrajectory", "check_finite", "write_json"]

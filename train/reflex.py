@@ -5,10 +5,10 @@
 Design
 ------
 * **One network per model type** (length, velocity, force, hybrid), each **conditioned on the reflex
-  parameters** (the six ReflexParams fields, per muscle; see :mod:`torchelbow.neural`). The gain is
+  parameters** (the six ReflexParams fields, per muscle; see :mod:`torchelbow.control.neural`). The gain is
   an input, so a network trained on G ∈ ``train_gains`` is evaluated at ``eval_gains`` it never saw.
   One network per type (rather than one for all types) keeps each function simple; the four
-  networks still run as one batched rollout (:class:`~torchelbow.neural.ConcatLaw`).
+  networks still run as one batched rollout (:class:`~torchelbow.control.neural.ConcatLaw`).
 * **Data**: one batched rollout of the equation models on every trial (train, held-out velocity,
   held-out gain) with the paper's protocol but short holds (``hold_before_s``/``hold_after_s``).
   The law's inputs/outputs are recorded by wrapping it (:class:`RecordingLaw`); only the *train*
@@ -50,10 +50,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from torchelbow.neural import ConcatLaw, NeuralReflex, NeuralReflexConfig, PARAM_FIELDS, save_checkpoint, stack_condition
-from torchelbow.plant import ElbowPlant
-from torchelbow.protocol import StretchProtocol, StretchResult, Trial, run_stretch
-from torchelbow.reflex import (
+from torchelbow.control.neural import ConcatLaw, NeuralReflex, NeuralReflexConfig, PARAM_FIELDS, save_checkpoint, stack_condition
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, run_stretch
+from torchelbow.control.reflex import (
     SPASTICITY_MODELS,
     EquationReflex,
     ReflexConfig,
@@ -62,10 +62,10 @@ from torchelbow.reflex import (
     derive_normalizers,
     spasticity_preset,
 )
-from torchelbow.rollout import LimitWarning
-from torchelbow.trajectory import RampAndHold
+from torchelbow.sim.rollout import LimitWarning
+from torchelbow.control.trajectory import RampAndHold
 
-from train.common import (
+from .common import (
     ConfigError,
     Timer,
     TruncatedTrajectory,

@@ -3,12 +3,12 @@
     python -m train.voluntary --out DIR [--config cfg.json] [--field value ...]
 
 The counterpart of the published work's RL-trained human controller, trained here by
-backpropagation through plant rollouts (no RL): a :class:`~torchelbow.neural.VoluntaryPolicy`
+backpropagation through plant rollouts (no RL): a :class:`~torchelbow.control.neural.VoluntaryPolicy`
 maps (target angle, q, qdot, muscle lengths, activations) to the excitation of all six muscles
 and learns to move the elbow to a target angle and hold it there.
 
 * **Robot passive**: the motor's control is 0 (the plant is run directly with
-  :func:`torchelbow.rollout.rollout`).
+  :func:`torchelbow.sim.rollout.rollout`).
 * **Gravity off** by default, as in the stretch protocol where the policy is used as the drive
   ``C`` (``gravity=true`` trains a policy for the upright arm instead; it is not the protocol's).
 * **Episodes**: batches of (start angle, target) pairs; start angles uniform in the target range,
@@ -42,13 +42,13 @@ from typing import Any
 
 import torch
 
-from torchelbow.neural import VoluntaryPolicy, VoluntaryPolicyConfig, save_checkpoint
-from torchelbow.plant import ElbowPlant
-from torchelbow.protocol import StretchProtocol, Trial, run_stretch
-from torchelbow.reflex import spasticity_preset
-from torchelbow.rollout import LimitWarning, Record, rollout
+from torchelbow.control.neural import VoluntaryPolicy, VoluntaryPolicyConfig, save_checkpoint
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.control.reflex import spasticity_preset
+from torchelbow.sim.rollout import LimitWarning, Record, rollout
 
-from train.common import ConfigError, Timer, add_config_args, config_to_json, load_config, seed_everything, write_json
+from .common import ConfigError, Timer, add_config_args, config_to_json, load_config, seed_everything, write_json
 
 __all__ = ["VoluntaryTrainConfig", "build_policy", "policy_rollout", "episode_loss", "train_policy",
            "evaluate_tracking", "run", "main"]
@@ -73,7 +73,7 @@ class VoluntaryTrainConfig:
     velocity_weight: float = 0.1
     effort: float = 0.01
     grad_clip: float = 1.0
-    compile: bool = False  # training rollouts through torch.compile (torchelbow.rollout(compile=True))
+    compile: bool = False  # training rollouts through torch.compile (torchelbow.sim.rollout(compile=True))
     eval_horizon_s: float = 1.2
     hidden: int = 64
     layers: int = 2
@@ -222,7 +222,7 @@ def stretch_demo(policy: VoluntaryPolicy, velocities=(30.0, 90.0), hold_gain: fl
     (C = 0), ``hold_start`` (the subject holds the start angle at ``hold_gain`` of the policy's
     excitation), ``follow_robot`` (the subject moves with the robot: target = the robot's reference);
     each with the reflex off and the hybrid G = 1 reflex."""
-    from torchelbow.trajectory import RampAndHold
+    from torchelbow.control.trajectory import RampAndHold
 
     protocol = StretchProtocol(hold_before_s=0.1, hold_after_s=0.2)
     cases = {"relaxed": 0.0, f"hold_start_{int(hold_gain * 100)}pct": hold_gain, "follow_robot": 1.0}

@@ -1,5 +1,3 @@
-"""The MuJoCo reference path of torchelbow and the cross-checks and benchmarks against it."""
-
-from validate.mujoco_path import MujocoElbow
-
-__all__ = ["MujocoElbow"]
+"""Cross-checks and benchmarks of torchelbow against MuJoCo (``python -m validate ...`` from a checkout,
+``python -m torchelbow.validate ...`` when installed). The MuJoCo stepper itself is the package's
+backend :mod:`torchelbow.backends.mujoco`."""

@@ -13,14 +13,14 @@ import sys
 from collections.abc import Sequence
 
 #: Modules that provide a subcommand, in the order shown by ``--help``.
-COMMAND_MODULES: tuple[str, ...] = ("validate.parity", "validate.bench")
+COMMAND_MODULES: tuple[str, ...] = (".parity", ".bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m validate", description=__doc__.split("\n\n")[0])
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
-        importlib.import_module(name).register(subparsers)
+        importlib.import_module(name, __package__).register(subparsers)
     return parser
 
 

@@ -49,8 +49,8 @@ import mujoco
 import numpy as np
 import torch
 
-from torchelbow.plant import ElbowPlant
-from torchelbow.protocol import (
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.experiment.protocol import (
     PAPER_VELOCITIES_DEG_S,
     StretchController,
     StretchProtocol,
@@ -58,13 +58,13 @@ from torchelbow.protocol import (
     grid_trials,
     run_stretch,
 )
-from torchelbow.reflex import EquationReflex, ReflexLoop, ReflexParams, derive_normalizers, spasticity_preset
-from torchelbow.robot import PositionController
-from torchelbow.rollout import LimitWarning, rollout
-from torchelbow.trajectory import RampAndHold
-from validate.memory import reset_peak_rss, status_kb
-from validate.mujoco_path import MujocoElbow
-from validate.report import write_json
+from torchelbow.control.reflex import EquationReflex, ReflexLoop, ReflexParams, derive_normalizers, spasticity_preset
+from torchelbow.control.robot import PositionController
+from torchelbow.sim.rollout import LimitWarning, rollout
+from torchelbow.control.trajectory import RampAndHold
+from .memory import reset_peak_rss, status_kb
+from torchelbow.backends.mujoco import MujocoElbow
+from .report import write_json
 
 __all__ = ["BenchConfig", "DEFAULT", "QUICK", "run_bench", "sweep_trials", "format_table", "register"]
 
@@ -207,7 +207,7 @@ class _PythonController:
         return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
 
     def __call__(self, t: float, q: float, qdot: float, length, velocity, force) -> tuple[float, list[float]]:
-        # robot: cascaded PI with velocity feed-forward and anti-windup (torchelbow.robot)
+        # robot: cascaded PI with velocity feed-forward and anti-windup (torchelbow.control.robot)
         g, h = self.g, self.h
         tr = max(t - self.hold, 0.0)
         theta = self.s0 + self.direction * self.v * tr if tr < self.ramp_end else self.e0
@@ -887,6 +887,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    from validate.__main__ import main
+    from .__main__ import main
 
     sys.exit(main(["bench", *sys.argv[1:]]))

@@ -1,7 +1,7 @@
-"""Benchmark: gradient fit (``torchelbow.fitting``) vs a gradient-free baseline (CMA-ES), side by side.
+"""Benchmark: gradient fit (``torchelbow.experiment.fitting``) vs a gradient-free baseline (CMA-ES), side by side.
 
 ``python -m validate.fit_bench`` fits two problems with both optimisers on the *same loss*
-(:class:`torchelbow.fitting.StretchLoss`, the RMSE of the reflex torque ``T_s``) and prints, in one
+(:class:`torchelbow.experiment.fitting.StretchLoss`, the RMSE of the reflex torque ``T_s``) and prints, in one
 run, the wall time, the number of simulated parameter sets and the final RMSE of each:
 
 * ``mcpherson`` — the paper's case: the hybrid model's ``G`` and ``λ`` (2 parameters, bounds
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchelbow.fitting import (
+from torchelbow.experiment.fitting import (
     FitConfig,
     ReferenceCurve,
     StretchLoss,
@@ -48,9 +48,9 @@ from torchelbow.fitting import (
     fit_reflex,
     load_reference_csv,
 )
-from torchelbow.protocol import PAPER_VELOCITIES_DEG_S, StretchProtocol
-from torchelbow.reflex import spasticity_preset
-from validate.report import write_json
+from torchelbow.experiment.protocol import PAPER_VELOCITIES_DEG_S, StretchProtocol
+from torchelbow.control.reflex import spasticity_preset
+from .report import write_json
 
 __all__ = ["main", "run_cma", "landscape", "mcpherson_problem", "many_problem", "MANY_TRUTH"]
 

@@ -1,7 +1,7 @@
 """Peak memory of one forward + backward of a fit batch, with and without gradient checkpointing.
 
 ``python -m validate.memory`` measures, for each configuration in a *fresh subprocess*, the peak
-resident memory of one loss + gradient evaluation of :class:`torchelbow.fitting.StretchLoss` for
+resident memory of one loss + gradient evaluation of :class:`torchelbow.experiment.fitting.StretchLoss` for
 ``restarts`` parameter sets × the reference velocities (default 64 × 9 = 576 trials of the full
 default protocol, hybrid model) — the batch a 64-restart fit at the nine paper velocities runs at
 every evaluation.
@@ -70,7 +70,7 @@ def _trim() -> None:
 
 
 def _protocol(short: bool):
-    from torchelbow.protocol import StretchProtocol
+    from torchelbow.experiment.protocol import StretchProtocol
 
     if short:
         return StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.2, hold_after_s=0.2)
@@ -80,7 +80,7 @@ def _protocol(short: bool):
 def _curves(velocities, protocol):
     import numpy as np
 
-    from torchelbow.fitting import ReferenceCurve
+    from torchelbow.experiment.fitting import ReferenceCurve
 
     angles = np.linspace(protocol.start_deg + 4.0, protocol.end_deg - 2.0, 20)
     return [ReferenceCurve(float(v), angles, np.linspace(0.0, 5.0, angles.size)) for v in velocities]
@@ -90,8 +90,8 @@ def _child(spec: dict) -> dict:
     """Runs in the fresh subprocess: one forward + backward, peak memory."""
     import torch
 
-    from torchelbow.fitting import StretchLoss, default_fit_parameters
-    from torchelbow.reflex import spasticity_preset
+    from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
+    from torchelbow.control.reflex import spasticity_preset
 
     torch.set_num_threads(spec["threads"]) if spec["threads"] else None
     protocol = _protocol(spec["short"])
@@ -144,7 +144,7 @@ def _child(spec: dict) -> dict:
     thread.join()
     hwm = status_kb("VmHWM")
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
-    from torchelbow.trajectory import RampAndHold
+    from torchelbow.control.trajectory import RampAndHold
 
     traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(spec["velocities"]), protocol.hold_before_s,
                        protocol.hold_after_s)
@@ -163,8 +163,8 @@ def measure(restarts: int = 64, velocities=_VELOCITIES, checkpoints=(0, 100), *,
     """Each ``checkpoint_every`` in ``checkpoints`` (0 = off) in a fresh subprocess; returns the rows."""
     import torch
 
-    from torchelbow.fitting import StretchLoss, default_fit_parameters
-    from torchelbow.reflex import spasticity_preset
+    from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
+    from torchelbow.control.reflex import spasticity_preset
 
     protocol = _protocol(short)
     log(f"passive terms (reflexes-off runs at {len(velocities)} velocities) ...")
@@ -180,7 +180,7 @@ def measure(restarts: int = 64, velocities=_VELOCITIES, checkpoints=(0, 100), *,
                         short=short, passive=str(path), threads=threads)
             log(f"checkpoint_every={k or 'off'}: {restarts} × {len(velocities)} trials, "
                 f"{'compiled' if compile else 'eager'}, fresh subprocess ...")
-            out = subprocess.run([sys.executable, "-m", "validate.memory", "--child", json.dumps(spec)],
+            out = subprocess.run([sys.executable, "-m", f"{__package__}.memory", "--child", json.dumps(spec)],
                                  capture_output=True, text=True, timeout=timeout_s,
                                  env={**os.environ, "PYTHONWARNINGS": "ignore"})
             if out.returncode != 0:
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
                    [int(k) for k in args.checkpoints.split(",")], compile=not args.eager, short=args.short,
                    threads=args.threads)
     if args.short:
-        from torchelbow.model import load_model
+        from torchelbow.sim.load import load_model
 
         full_protocol = _protocol(False)
         ramp_s = (full_protocol.end_deg - full_protocol.start_deg) / min(float(v) for v in args.velocities.split(","))
@@ -228,7 +228,7 @@ def main(argv=None) -> int:
             print(f"  extrapolated to the full protocol ({full} steps): checkpoint_every={r['checkpoint_every'] or 'off'}"
                   f" ≈ {r['extra_mb'] * full / r['steps']:.0f} MB")
     if args.json:
-        from validate.report import write_json
+        from .report import write_json
 
         write_json(args.json, rows)
     return 0

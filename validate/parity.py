@@ -1,4 +1,4 @@
-"""Parity sweep: the torch plant against MuJoCo on a fixed, seeded set of inputs (DESIGN.md §2).
+"""Parity sweep: the torch plant against MuJoCo on a fixed, seeded set of inputs (docs/physics.md §2).
 
 ``python -m validate parity --json PATH`` runs :func:`run_parity` and writes the maximum absolute
 errors. The sweep, in float64, with gravity both off (the experiments) and on (the file's
@@ -29,12 +29,13 @@ import mujoco
 import numpy as np
 import torch
 
-from torchelbow.model import ElbowModel, load_model
-from torchelbow.plant import ElbowPlant
-from torchelbow.rollout import rollout
-from torchelbow.state import PlantState
-from validate.mujoco_path import MujocoElbow
-from validate.report import write_json
+from torchelbow.model.mjcf import ElbowModel
+from torchelbow.sim.load import load_model
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.sim.rollout import rollout
+from torchelbow.sim.state import PlantState
+from torchelbow.backends.mujoco import MujocoElbow
+from .report import write_json
 
 __all__ = [
     "PARITY_KEYS",
@@ -322,6 +323,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover - ``python -m validate.parity ...`` = ``python -m validate parity ...``
-    from validate.__main__ import main
+    from .__main__ import main
 
     sys.exit(main(["parity", *sys.argv[1:]]))

@@ -3,7 +3,7 @@
 All tensors are batch-first. ``M`` = number of muscles, ``U`` = number of actuators (MuJoCo's
 ``ctrl`` vector, in the model's actuator order: for the MyoSuite elbow ``Exo`` then the six
 muscles). Torques are joint torques in N·m, positive in the direction of increasing ``q``
-(flexion) — the MuJoCo convention; the *resistance* torque of DESIGN.md §1 is reported by the
+(flexion) — the MuJoCo convention; the *resistance* torque of docs/physics.md §1 is reported by the
 protocol and analysis modules, which say so.
 """
 

@@ -1,10 +1,10 @@
 """Command line: ``torchelbow stretch`` (one parameter set over velocities) and ``torchelbow paper``
 (the paper's Table I sweep with its figures).
 
-Both simulate all trials as one batch, analyse them (:mod:`torchelbow.analysis`), write
+Both simulate all trials as one batch, analyse them (:mod:`torchelbow.experiment.analysis`), write
 ``summary.csv``, ``timeseries.parquet``, ``velocity_dependence.csv``, ``viscous.csv``,
-``summary.txt``, ``analysis.json`` and PNG figures into ``--out`` (see :mod:`torchelbow.outputs`,
-:mod:`torchelbow.figures`) and print a compact summary table.
+``summary.txt``, ``analysis.json`` and PNG figures into ``--out`` (see :mod:`torchelbow.app.outputs`,
+:mod:`torchelbow.app.figures`) and print a compact summary table.
 
 Bad input (a velocity the robot cannot track, thresholds outside [0, 1], negative gains, angles
 outside the joint range, unknown muscles, malformed trajectory files, ...) prints
@@ -209,9 +209,9 @@ def _setup(args):
     """Validate the shared options; return (torch dtype, device, plant, protocol kwargs)."""
     import torch
 
-    from torchelbow.plant import ElbowPlant
-    from torchelbow.reflex import DEFAULT_REFLEX_MUSCLES, ReflexConfig
-    from torchelbow.robot import RobotGains
+    from torchelbow.sim.plant import ElbowPlant
+    from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, ReflexConfig
+    from torchelbow.control.robot import RobotGains
 
     dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
     try:
@@ -295,7 +295,7 @@ def _simulate(trials, protocol, args, plant, dtype, device, trajectory=None, n_s
     """Run the batch with a progress bar; returns (result, wall seconds, warnings)."""
     from tqdm import tqdm
 
-    from torchelbow.protocol import run_stretch
+    from torchelbow.experiment.protocol import run_stretch
 
     bar = tqdm(total=n_steps_hint, desc=f"simulating {len(trials)} trials ({args.backend})", unit="step",
                disable=args.no_progress, file=sys.stderr, mininterval=0.5, leave=False)
@@ -306,7 +306,7 @@ def _simulate(trials, protocol, args, plant, dtype, device, trajectory=None, n_s
         try:
             law = None
             if getattr(args, "reflex_checkpoint", None):
-                from torchelbow.neural import load_reflex_checkpoint
+                from torchelbow.control.neural import load_reflex_checkpoint
 
                 law = load_reflex_checkpoint(args.reflex_checkpoint, dtype=dtype, device=device)
             result = run_stretch(trials, protocol, backend=args.backend, plant=plant, trajectory=trajectory,
@@ -327,7 +327,7 @@ def _n_steps(protocol, velocities, timestep: float, trajectory=None) -> int:
 
 def _finish(an, args, out: Path, wall_s: float, caught: list[str], figure_files, extra: dict, compact: bool,
             notes: tuple[str, ...] = ()) -> int:
-    from torchelbow.outputs import format_report, write_outputs
+    from torchelbow.app.outputs import format_report, write_outputs
 
     files = write_outputs(an, out, timeseries=not args.no_timeseries,
                           extra={**extra, "simulation_wall_s": wall_s, "figures": [str(f) for f in figure_files]})
@@ -355,7 +355,7 @@ def _finish(an, args, out: Path, wall_s: float, caught: list[str], figure_files,
 
 
 def _analyze(result, args, plant, trajectory=None):
-    from torchelbow.analysis import analyze
+    from torchelbow.experiment.analysis import analyze
 
     plain = args.plain_reflex_torque
     return analyze(result, subtract_inertial=not plain, subtract_viscous=not plain,
@@ -381,9 +381,9 @@ def _run_info(args) -> dict:
 
 # ---------------------------------------------------------------------------------------------- commands
 def _cmd_stretch(args) -> int:
-    from torchelbow.protocol import StretchProtocol, Trial
-    from torchelbow.reflex import ReflexParams, spasticity_preset
-    from torchelbow.trajectory import RecordedTrajectory, TrajectoryError
+    from torchelbow.experiment.protocol import StretchProtocol, Trial
+    from torchelbow.control.reflex import ReflexParams, spasticity_preset
+    from torchelbow.control.trajectory import RecordedTrajectory, TrajectoryError
 
     _check_gain("--gain", args.gain)
     _check_threshold("--threshold", args.threshold)
@@ -451,14 +451,14 @@ def _cmd_stretch(args) -> int:
     out = Path(args.out)
     figs = []
     if not args.no_figures:
-        from torchelbow.figures import stretch_figures
+        from torchelbow.app.figures import stretch_figures
 
         figs = stretch_figures(an, out)
     return _finish(an, args, out, wall, caught, figs, _run_info(args), compact=len(trials) > 40)
 
 
 def _cmd_paper(args) -> int:
-    from torchelbow.protocol import StretchProtocol, paper_trials
+    from torchelbow.experiment.protocol import StretchProtocol, paper_trials
 
     dtype, device, plant, kwargs = _setup(args)
     velocities = parse_velocities(args.velocities or DEFAULT_VELOCITIES)
@@ -471,7 +471,7 @@ def _cmd_paper(args) -> int:
     out = Path(args.out)
     figs, extra = [], {}
     if not args.no_figures:
-        from torchelbow.figures import paper_figures
+        from torchelbow.app.figures import paper_figures
 
         info = paper_figures(an, out)
         figs = info["files"]
@@ -505,10 +505,10 @@ def _cmd_fit(args) -> int:
 
     import torch
 
-    from torchelbow import fitting
-    from torchelbow.figures import plot_fit
-    from torchelbow.protocol import StretchProtocol
-    from torchelbow.reflex import ReflexConfig, spasticity_preset
+    from torchelbow.experiment import fitting
+    from torchelbow.app.figures import plot_fit
+    from torchelbow.experiment.protocol import StretchProtocol
+    from torchelbow.control.reflex import ReflexConfig, spasticity_preset
 
     if len(args.reference) != len(args.velocity):
         raise CLIError(f"give one --velocity per --reference (got {len(args.reference)} references and "
@@ -549,7 +549,7 @@ def _cmd_fit(args) -> int:
                references=[{"file": str(c.source), "velocity_deg_s": c.velocity_deg_s} for c in curves],
                protocol=dict(start_deg=protocol.start_deg, end_deg=protocol.end_deg, normalizers=args.normalizers,
                              reflex_delay_ms=args.reflex_delay_ms, reflex_period_ms=args.reflex_period_ms),
-               reflex_torque_definition="T_s = T_total - T_i - T_v - T_e(theta), see torchelbow.analysis")
+               reflex_torque_definition="T_s = T_total - T_i - T_v - T_e(theta), see torchelbow.experiment.analysis")
     (out / "fit.json").write_text(json.dumps(doc, indent=2))
     best = torch.tensor([[result.params[p.name] for p in params]], dtype=dtype, device=args.device)
     start = torch.tensor([[initial.get(p.name, p.initial) for p in params]], dtype=dtype, device=args.device)
@@ -563,7 +563,7 @@ def _cmd_fit(args) -> int:
 # ---------------------------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``torchelbow`` console script; returns the exit status."""
-    from torchelbow.trajectory import TrajectoryError
+    from torchelbow.control.trajectory import TrajectoryError
 
     parser = build_parser()
     try:

@@ -12,10 +12,12 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from torchelbow.model import MJ_MINVAL, ElbowModel, load_model
-from torchelbow.muscle import activation_rate, muscle_force
-from torchelbow.paths import MusclePaths
-from torchelbow.state import Observation, PlantState
+from torchelbow.conventions import MJ_MINVAL
+from torchelbow.model.mjcf import ElbowModel
+from torchelbow.sim.load import load_model
+from torchelbow.sim.muscle import activation_rate, muscle_force
+from torchelbow.sim.paths import MusclePaths
+from torchelbow.sim.state import Observation, PlantState
 
 __all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl"]
 
@@ -99,7 +101,7 @@ def _t(x, dtype, device) -> torch.Tensor:
 
 
 class ElbowPlant(torch.nn.Module):
-    """Batched MuJoCo-equivalent elbow (DESIGN.md §2), a ``torch.nn.Module`` of buffers.
+    """Batched MuJoCo-equivalent elbow (docs/physics.md §2), a ``torch.nn.Module`` of buffers.
 
     Args:
         model: a parsed model, an MJCF path, or ``None`` for the project's model.
@@ -157,7 +159,7 @@ class ElbowPlant(torch.nn.Module):
         self.register_buffer("gravity_mass", T(model.body_mass[moving]))
         self.register_buffer("gravity_com", T(model.body_com_local[moving]))
         if self.gravity_on and moving:
-            from torchelbow.kinematics import ElbowKinematics
+            from torchelbow.model.kinematics import ElbowKinematics
             self.gravity_kinematics = ElbowKinematics(model, moving + [jnt.body_id], dtype=dtype, device=device)
         else:
             self.gravity_kinematics = None

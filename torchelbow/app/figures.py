@@ -1,4 +1,4 @@
-"""Figures of stretch experiments (matplotlib, PNG), from a :class:`~torchelbow.analysis.StretchAnalysis`.
+"""Figures of stretch experiments (matplotlib, PNG), from a :class:`~torchelbow.experiment.analysis.StretchAnalysis`.
 
 Figures are drawn on :class:`matplotlib.figure.Figure` objects (Agg canvas), never through
 ``pyplot``'s global state, so importing this module does not change the user's backend.
@@ -21,7 +21,7 @@ import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
-from torchelbow.analysis import StretchAnalysis, load_mcpherson_reference, reference_rmse
+from torchelbow.experiment.analysis import StretchAnalysis, load_mcpherson_reference, reference_rmse
 
 __all__ = [
     "velocity_colors",
@@ -220,7 +220,7 @@ def plot_excitation(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong",
 def plot_hybrid_vs_reference(an: StretchAnalysis, path: Path, trial: int, *, reference=None,
                              reference_label: str = "McPherson et al. 2019 (patient)") -> tuple[Path, float, int]:
     """Simulated reflex torque ``T_s`` of ``trial`` vs a reference curve; the legend shows the
-    RMSE at the reference angles (see :func:`~torchelbow.analysis.reference_rmse`).
+    RMSE at the reference angles (see :func:`~torchelbow.experiment.analysis.reference_rmse`).
     Returns ``(path, rmse_nm, points used)``."""
     ref_a, ref_t = load_mcpherson_reference() if reference is None else reference
     a, ts = an.ramp_angle_deg[trial], an.ramp_reflex_torque_nm[trial]
@@ -352,7 +352,7 @@ def plot_fit(curves, fitted, initial, result, path: Path) -> Path:
     """Fitted (and initial) simulated reflex torque ``T_s`` vs angle against the reference curves.
 
     ``fitted``/``initial``: per reference curve, ``(angle_deg, T_s)`` arrays of the best parameter set
-    and of the starting point (from :meth:`torchelbow.fitting.StretchLoss.reflex_curves`)."""
+    and of the starting point (from :meth:`torchelbow.experiment.fitting.StretchLoss.reflex_curves`)."""
     fig = Figure(figsize=(7.0, 4.6), constrained_layout=True)
     ax = fig.subplots()
     colors = velocity_colors([c.velocity_deg_s for c in curves])

@@ -1,7 +1,7 @@
-"""Analysis of stretch experiments (DESIGN.md §5, the paper's §II-C), in numpy.
+"""Analysis of stretch experiments (docs/physics.md §5, the paper's §II-C), in numpy.
 
 The analysis is not differentiated: it works on detached float64 CPU copies of a
-:class:`~torchelbow.protocol.StretchResult`. Differentiable losses belong to the fitting code.
+:class:`~torchelbow.experiment.protocol.StretchResult`. Differentiable losses belong to the fitting code.
 
 Analysis
 --------
@@ -33,7 +33,7 @@ model. So, by default, :func:`analyze` removes the *measured* inertial and visco
   ``subtract_viscous`` the baseline is also freed of its own velocity fluctuations.
 * **Reflex torque** ``T_s = T_total - T_e(theta) - b_v*(dtheta/dt - v_0) - T_i`` on each trial's
   ramp. ``analyze(..., subtract_inertial=False, subtract_viscous=False)`` gives the plain
-  ``T_s = T_total - T_e(theta)`` of DESIGN.md §5 (``T_e`` then taken from ``T_total`` as is).
+  ``T_s = T_total - T_e(theta)`` of docs/physics.md §5 (``T_e`` then taken from ``T_total`` as is).
 * **Per-trial metrics**, on the ramp only (:func:`reflex_metrics`):
 
   - ``peak_reflex_torque_nm``: ``max T_s``; ``angle_at_peak_deg`` / ``time_at_peak_s``: where it
@@ -68,7 +68,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from torchelbow.reflex import ReflexParams, spasticity_preset
+from torchelbow.control.reflex import ReflexParams, spasticity_preset
 
 __all__ = [
     "METRICS",
@@ -280,7 +280,7 @@ class ViscousEstimate:
 
 @dataclass
 class StretchAnalysis:
-    """Everything :func:`analyze` computed for a :class:`~torchelbow.protocol.StretchResult`.
+    """Everything :func:`analyze` computed for a :class:`~torchelbow.experiment.protocol.StretchResult`.
 
     ``ramp_time_s``, ``ramp_angle_deg``, ``ramp_total_torque_nm``, ``ramp_reflex_torque_nm``: per
     trial, the ramp samples in time order. ``metrics``: one :class:`TrialMetrics` per trial.
@@ -366,7 +366,7 @@ def _trial_arrays(result, b: int, inertia: float) -> dict[str, np.ndarray]:
 def run_reflex_off(result, velocities_deg_s: Sequence[float], *, trajectory=None, plant=None):
     """Run reflexes-off trials at ``velocities_deg_s`` (one batch) with ``result``'s protocol,
     backend, dtype and device, and ``trajectory`` when the result came from one."""
-    from torchelbow.protocol import Trial, run_stretch
+    from torchelbow.experiment.protocol import Trial, run_stretch
 
     trials = [Trial(spasticity_preset("none"), float(v), "reflex-off") for v in velocities_deg_s]
     rec = result.record
@@ -383,12 +383,12 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
     """Analyse a batch of stretches (see the module docstring for every definition).
 
     Args:
-        result: a :class:`~torchelbow.protocol.StretchResult`.
+        result: a :class:`~torchelbow.experiment.protocol.StretchResult`.
         baseline: the passive elastic baseline ``T_e`` (used as given); by default the reflexes-off
             trial at the sweep's lowest velocity.
         subtract_inertial: remove the measured inertial torque ``T_i`` from ``T_s`` (and ``T_e``).
         subtract_viscous: remove the fitted viscous torque ``T_v`` from ``T_s`` (and ``T_e``).
-            Both ``False`` gives the plain ``T_s = T_total - T_e`` of DESIGN.md §5.
+            Both ``False`` gives the plain ``T_s = T_total - T_e`` of docs/physics.md §5.
         onset_fraction, min_reflex_torque_nm, rising_window_deg, plateau_fraction: metric settings.
         trajectory: the trajectory the result was run with, if not the protocol's ramp (only
             needed when reflexes-off trials have to be run).
@@ -398,7 +398,7 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
     Reflexes-off trials the analysis needs but the sweep lacks (at the lowest velocity for
     ``T_e``; at every velocity with ``subtract_viscous``) are run in one extra batch.
     """
-    from torchelbow.plant import ElbowPlant
+    from torchelbow.sim.plant import ElbowPlant
 
     trials = result.trials
     B = len(trials)

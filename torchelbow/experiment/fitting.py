@@ -4,7 +4,7 @@ Loss (what is fitted)
 ---------------------
 The *reflex torque* ``T_s`` of the simulated stretch at each reference curve's velocity is compared
 with the reference torque at the reference angles. ``T_s`` is defined exactly as in
-:mod:`torchelbow.analysis` (one definition for analysis, figures and fitting):
+:mod:`torchelbow.experiment.analysis` (one definition for analysis, figures and fitting):
 ``T_s = T_total - T_i - T_v - T_e(θ)`` — resistance torque (positive opposes extension) minus the
 measured inertial torque ``I_eff θ̈``, minus the viscous torque ``b_v (θ̇ - v_0)`` and the passive
 elastic baseline ``T_e(θ)`` of a reflexes-off stretch at ``v_0`` = ``baseline_velocity_deg_s``
@@ -23,7 +23,7 @@ error.
 
 Parameters
 ----------
-Each fitted parameter sets one or more :class:`~torchelbow.reflex.ReflexParams` fields (the hybrid
+Each fitted parameter sets one or more :class:`~torchelbow.control.reflex.ReflexParams` fields (the hybrid
 model ties length and velocity: one gain ``G`` and one threshold ``λ``), shared across the reflex
 muscles or per muscle, or the reflex delay. Values stay in their ranges by reparameterisation
 ``value = lo + (hi - lo) * sigmoid(raw)`` (gains in [0, ``gain_max``], thresholds in [0, 1], delay in
@@ -50,9 +50,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from torchelbow.plant import ElbowPlant
-from torchelbow.protocol import StretchProtocol, Trial, run_stretch
-from torchelbow.reflex import ReflexParams, spasticity_preset
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.control.reflex import ReflexParams, spasticity_preset
 
 __all__ = [
     "ReferenceCurveError",
@@ -260,7 +260,7 @@ class FitDivergedError(RuntimeError):
 @dataclass(frozen=True)
 class PassiveTerms:
     """The reflexes-off terms of the loss, computed once per protocol and set of velocities and not
-    differentiated: ``baseline`` = ``T_e(θ)`` (an :class:`~torchelbow.analysis.PassiveBaseline`),
+    differentiated: ``baseline`` = ``T_e(θ)`` (an :class:`~torchelbow.experiment.analysis.PassiveBaseline`),
     the viscous damping ``b_v`` (N·m·s/rad, 0 when it cannot be estimated, e.g. one velocity),
     the effective inertia ``I_eff`` (kg·m²) and the baseline velocity ``v_0`` (°/s).
 
@@ -340,8 +340,8 @@ class StretchLoss:
 
     def _passive_terms(self, velocity: float) -> PassiveTerms:
         """Reflexes-off runs at ``v_0`` and at every reference velocity → :class:`PassiveTerms`
-        (``T_e``, ``b_v``, ``I_eff`` exactly as :func:`torchelbow.analysis.analyze` computes them)."""
-        from torchelbow.analysis import analyze
+        (``T_e``, ``b_v``, ``I_eff`` exactly as :func:`torchelbow.experiment.analysis.analyze` computes them)."""
+        from torchelbow.experiment.analysis import analyze
 
         self.protocol.check_velocity(velocity)
         velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})

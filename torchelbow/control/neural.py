@@ -1,16 +1,16 @@
-"""Learned stand-ins for the equation reflex (DESIGN.md §3) and a voluntary (supraspinal) policy.
+"""Learned stand-ins for the equation reflex (docs/physics.md §3) and a voluntary (supraspinal) policy.
 
 Neural reflex
 -------------
 :class:`NeuralReflex` maps the delayed feedback of the reflex muscles — length (m), lengthening
 velocity (m/s), tension (N), each (B, R) — to reflex excitation in [0, 1] (B, R), like
-:class:`~torchelbow.reflex.EquationReflex`. One small network is shared by the R muscles (a
+:class:`~torchelbow.control.reflex.EquationReflex`. One small network is shared by the R muscles (a
 one-hot muscle code is an input). It is **conditioned on the reflex parameters** of each trial (the
-six :class:`~torchelbow.reflex.ReflexParams` fields G_l, G_v, G_f, λ_l, λ_v, λ_f, per muscle), so a
+six :class:`~torchelbow.control.reflex.ReflexParams` fields G_l, G_v, G_f, λ_l, λ_v, λ_f, per muscle), so a
 network trained on some gains can be evaluated at others: the gain is an input, not baked in.
 
 Inputs are normalised inside the module with the reflex normalisers (buffers ``l_0``, ``l_r``,
-``v_max``, ``f_max``, from :func:`~torchelbow.reflex.derive_normalizers`):
+``v_max``, ``f_max``, from :func:`~torchelbow.control.reflex.derive_normalizers`):
 ``x_l = (l - l_0)/l_r`` (0 at the stretch's start, 1 at its end), ``x_v = v/v_max``, ``x_f = f/f_max``.
 
 Output: ``clip(raw, 0, 1)`` — exactly 0 (no reflex) and exactly 1 are reachable, as for the
@@ -23,13 +23,13 @@ Two architectures (``NeuralReflexConfig.arch``):
 * ``"mlp"``: memoryless, ``features -> MLP -> (FiLM by the condition) -> linear -> clip``.
 * ``"gru"``: ``features -> MLP encoder -> GRU -> (FiLM) -> linear head -> clip`` (the head also
   sees the encoder features). The GRU advances once per call of the law. The current
-  :class:`~torchelbow.reflex.ReflexLoop` calls the law at every plant step, also with a ZOH
+  :class:`~torchelbow.control.reflex.ReflexLoop` calls the law at every plant step, also with a ZOH
   ``period_s`` (it then uses the output only at the updates), so the GRU's time step is the plant
   step; training data recorded through the same loop (``train.reflex.RecordingLaw``) matches.
 
 Using it as a reflex law
 ------------------------
-:class:`~torchelbow.reflex.ReflexLoop` calls ``law(length, velocity, tension)`` without the trial
+:class:`~torchelbow.control.reflex.ReflexLoop` calls ``law(length, velocity, tension)`` without the trial
 parameters and without a state. So a network is *bound* to the trials first::
 
     net = load_reflex_checkpoint("hybrid.pt")
@@ -71,8 +71,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from torchelbow.reflex import DEFAULT_REFLEX_MUSCLES, ReflexNormalizers, ReflexParams
-from torchelbow.state import Observation
+from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, ReflexNormalizers, ReflexParams
+from torchelbow.sim.state import Observation
 
 __all__ = [
     "PARAM_FIELDS",
@@ -92,7 +92,7 @@ __all__ = [
 ]
 
 PARAM_FIELDS: tuple[str, ...] = ReflexParams.GAINS + ReflexParams.THRESHOLDS  # the condition, in this order
-CHECKPOINT_FORMAT = "torchelbow.neural"
+CHECKPOINT_FORMAT = "torchelbow.control.neural"
 CHECKPOINT_VERSION = 1
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU, "elu": nn.ELU}
 
@@ -205,7 +205,7 @@ def stack_condition(params: ReflexParams | Sequence[ReflexParams] | Sequence[Any
                     dtype=torch.float64, device=None) -> torch.Tensor:
     """Condition tensor (B, R, 6) (or (1, R, 6) for one unbatched ReflexParams) from a ReflexParams
     with values broadcastable to (B, R), a sequence of ReflexParams, or a sequence of
-    :class:`~torchelbow.protocol.Trial` (anything with ``.params``)."""
+    :class:`~torchelbow.experiment.protocol.Trial` (anything with ``.params``)."""
     if isinstance(params, ReflexParams):
         c = _params_tensor(params, dtype, device)
         if c.ndim == 1:
@@ -385,7 +385,7 @@ class BoundNeuralReflex(nn.Module):
 
     GRU state, two ways:
 
-    * attribute (what :class:`~torchelbow.reflex.ReflexLoop` uses today): ``forward`` carries the
+    * attribute (what :class:`~torchelbow.control.reflex.ReflexLoop` uses today): ``forward`` carries the
       hidden state in ``self.hidden`` between calls — one bound law per rollout, or :meth:`reset`
       in between. Not compatible with ``run_stretch(..., checkpoint_every=...)`` (the recomputation
       would replay the steps from the already advanced state);

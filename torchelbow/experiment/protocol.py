@@ -1,4 +1,4 @@
-"""The paper's stretch experiment (DESIGN.md §5): robot + reflex closed loop, all trials one batch.
+"""The paper's stretch experiment (docs/physics.md §5): robot + reflex closed loop, all trials one batch.
 
 A *trial* is one stretch of one virtual patient (a reflex parameter set) at one velocity. Trials
 of different durations share one batch; each trial's own length is kept in
@@ -18,8 +18,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from torchelbow.plant import ElbowPlant
-from torchelbow.reflex import (
+from torchelbow.backends.mujoco import MujocoElbow
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.control.reflex import (
     DEFAULT_REFLEX_MUSCLES,
     PAPER_NORMALIZERS,
     EquationReflex,
@@ -30,10 +31,10 @@ from torchelbow.reflex import (
     derive_normalizers,
     spasticity_preset,
 )
-from torchelbow.robot import PositionController, RobotGains, TorqueProfile
-from torchelbow.rollout import Record, check_record_fields, rollout
-from torchelbow.state import Observation
-from torchelbow.trajectory import RampAndHold, Trajectory, TrajectoryError
+from torchelbow.control.robot import PositionController, RobotGains, TorqueProfile
+from torchelbow.sim.rollout import Record, check_record_fields, rollout
+from torchelbow.sim.state import Observation
+from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError
 
 __all__ = [
     "StretchProtocol",
@@ -122,7 +123,7 @@ class StretchController:
     """Robot on the motor + reflex loop on the muscles → MuJoCo ``ctrl`` (B, U).
 
     Works with any plant exposing ``model``, ``timestep``, ``n_muscles``, ``dtype`` and ``device``
-    (the torch :class:`ElbowPlant` and ``validate.MujocoElbow``).
+    (the torch :class:`ElbowPlant` and :class:`~torchelbow.backends.mujoco.MujocoElbow`).
     """
 
     def __init__(self, plant, robot: PositionController | TorqueProfile, reflex: ReflexLoop | None = None):
@@ -250,15 +251,15 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
     Args:
         trials: parameter set × velocity per batch element (see :func:`paper_trials`, :func:`grid_trials`).
         protocol: angles, holds, gravity, reflex timing, normalisers, robot gains.
-        backend: ``"torch"`` (this package) or ``"mujoco"`` (``validate.MujocoElbow``, float64 CPU).
+        backend: ``"torch"`` (this package) or ``"mujoco"`` (:class:`~torchelbow.backends.mujoco.MujocoElbow`, float64 CPU).
         plant: a torch plant to reuse (its gravity must match the protocol).
         trajectory: replaces the ramp-and-hold (e.g. a ``RecordedTrajectory``); its batch must be
             1 or ``len(trials)``; velocities of the trials are then labels only.
         law: a reflex law replacing the equations (e.g. a neural reflex), same signature as
-            :class:`~torchelbow.reflex.EquationReflex`.
+            :class:`~torchelbow.control.reflex.EquationReflex`.
         drive: supraspinal drive ``C``: ``f(obs) -> (B, M)`` (default relaxed, 0).
-        compile, checkpoint_every: passed to :func:`~torchelbow.rollout.rollout` (torch backend).
-        record: the :data:`~torchelbow.rollout.RECORD_FIELDS` to keep (default all; ``time`` is always
+        compile, checkpoint_every: passed to :func:`~torchelbow.sim.rollout.rollout` (torch backend).
+        record: the :data:`~torchelbow.sim.rollout.RECORD_FIELDS` to keep (default all; ``time`` is always
             kept). Recording less saves memory (a fit's backward keeps every recorded step) and
             time at large batch; the :class:`StretchResult` properties need ``q``, ``qdot`` and
             ``motor_torque``, the analysis also ``qacc``, the excitation plots ``ctrl``.
@@ -296,8 +297,6 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
     if backend == "torch":
         sim = plant
     elif backend == "mujoco":
-        from validate.mujoco_path import MujocoElbow
-
         if plant.dtype != torch.float64 or plant.device.type != "cpu":
             raise ValueError(f"backend 'mujoco' runs in float64 on the CPU; got dtype {plant.dtype} on {plant.device}")
 

@@ -15,16 +15,17 @@ import mujoco
 import numpy as np
 import torch
 
-from torchelbow.model import ElbowModel, load_model
-from torchelbow.plant import check_state
-from torchelbow.rollout import Controller, Record, as_controller, check_record_fields, stack_record
-from torchelbow.state import Observation, PlantState
+from torchelbow.model.mjcf import ElbowModel
+from torchelbow.sim.load import load_model
+from torchelbow.sim.plant import check_state
+from torchelbow.sim.rollout import Controller, Record, as_controller, check_record_fields, stack_record
+from torchelbow.sim.state import Observation, PlantState
 
 __all__ = ["MujocoElbow"]
 
 
 class MujocoElbow:
-    """MuJoCo counterpart of :class:`torchelbow.plant.ElbowPlant` (float64, CPU).
+    """MuJoCo counterpart of :class:`torchelbow.sim.plant.ElbowPlant` (float64, CPU).
 
     Args:
         model: parsed model, MJCF path, or ``None`` for the project's model.
@@ -84,7 +85,7 @@ class MujocoElbow:
     def rollout(self, initial_state: PlantState, controls: torch.Tensor | None = None, *,
                 controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
                 n_steps: int | None = None, start_time: float = 0.0, record: Sequence[str] | None = None) -> Record:
-        """Same contract as :func:`torchelbow.rollout.rollout` (``record``: the fields to keep)."""
+        """Same contract as :func:`torchelbow.sim.rollout.rollout` (``record``: the fields to keep)."""
         if (controls is None) == (controller is None):
             raise ValueError("give exactly one of controls (B, T, U) or controller")
         record = check_record_fields(record)

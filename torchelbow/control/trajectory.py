@@ -1,4 +1,4 @@
-"""Reference trajectories for the robot, in the clinical elbow angle (DESIGN.md §1, §4).
+"""Reference trajectories for the robot, in the clinical elbow angle (docs/physics.md §1, §4).
 
 ``theta_deg = 180 - degrees(q)``: 180° is full extension; a stretch increases ``theta``.
 Every trajectory is batched: ``reference(t)`` with ``t`` (B,) seconds returns

@@ -16,7 +16,7 @@ import pytorch_kinematics as pk
 import torch
 from pytorch_kinematics import mjcf as pk_mjcf
 
-from torchelbow.model import ElbowModel
+from torchelbow.model.mjcf import ElbowModel
 
 __all__ = ["build_chain", "pk_joint_type_workaround_needed", "ElbowKinematics"]
 

@@ -8,8 +8,8 @@ shaped ``(n_muscles,)``; they follow ``mju_muscleGain``, ``mju_muscleBias`` and
 from __future__ import annotations
 
 import torch
+from torchelbow.conventions import MJ_MINVAL
 
-MJ_MINVAL = 1e-15
 
 __all__ = [
     "normalized_length",

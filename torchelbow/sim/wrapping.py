@@ -20,8 +20,8 @@ import math
 from typing import Literal, NamedTuple
 
 import torch
+from torchelbow.conventions import MJ_MINVAL
 
-MJ_MINVAL = 1e-15  # MuJoCo's mjMINVAL
 
 __all__ = ["WrapResult", "wrap", "wrap_local"]
 

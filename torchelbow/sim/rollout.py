@@ -18,7 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 import torch.utils.checkpoint
 
-from torchelbow.state import Observation, PlantState
+from torchelbow.sim.state import Observation, PlantState
 
 __all__ = ["Controller", "Record", "RECORD_FIELDS", "rollout", "as_controller", "check_record_fields", "LimitWarning"]
 
@@ -374,7 +374,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     """Run the torch plant for ``T`` steps.
 
     Args:
-        plant: an :class:`~torchelbow.plant.ElbowPlant`.
+        plant: an :class:`~torchelbow.sim.plant.ElbowPlant`.
         initial_state: :class:`PlantState` with batch ``B``.
         controls: (B, T, U) open-loop controls in actuator order, or ``None`` with ``controller``.
         controller: closed loop: a :class:`Controller` or ``f(obs) -> ctrl (B, U)``; needs ``n_steps``.

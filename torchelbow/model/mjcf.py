@@ -2,7 +2,7 @@
 
 MuJoCo's own compiler reads the file (defaults, includes, ``euler=``, ``lengthrange``), so the
 numbers here are exactly the ones MuJoCo simulates with; this module only checks that the
-model is one torchelbow can reproduce (DESIGN.md §2) and lays the numbers out per concept.
+model is one torchelbow can reproduce (docs/physics.md §2) and lays the numbers out per concept.
 One source of truth: everything downstream (torch plant, MuJoCo path) is built from an
 :class:`ElbowModel`.
 """
@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from torchelbow.assets import default_model_path
+from torchelbow.conventions import MJ_MINVAL
 
 __all__ = [
     "ModelError",
@@ -26,11 +27,10 @@ __all__ = [
     "PathSpan",
     "TendonPath",
     "ElbowModel",
-    "load_model",
+    "parse_model",
     "default_model_path",
 ]
 
-MJ_MINVAL = 1e-15  # MuJoCo's mjMINVAL, used in the same places MuJoCo uses it
 
 
 class ModelError(ValueError):
@@ -350,7 +350,7 @@ def _parse_actuators(m: mujoco.MjModel, tendon_rows: dict[int, int]) -> tuple[Mu
 
 
 def model_from_mjmodel(m: mujoco.MjModel, path: Path | None = None) -> ElbowModel:
-    """Check and lay out a compiled MuJoCo model (see :func:`load_model`)."""
+    """Check and lay out a compiled MuJoCo model (see :func:`parse_model`)."""
     if int(m.opt.integrator) != int(mujoco.mjtIntegrator.mjINT_EULER):
         raise ModelError(f"integrator must be Euler (MuJoCo's default), got {mujoco.mjtIntegrator(m.opt.integrator).name}")
     if m.neq or m.nflex or m.nplugin:
@@ -392,15 +392,12 @@ def model_from_mjmodel(m: mujoco.MjModel, path: Path | None = None) -> ElbowMode
         geom_quat=np.array(m.geom_quat, dtype=np.float64),
         geom_size=np.array(m.geom_size, dtype=np.float64),
     )
-    # the torch muscle paths must reproduce MuJoCo's on this model (see check_paths_against_mujoco)
-    from torchelbow.paths import check_paths_against_mujoco
-
-    check_paths_against_mujoco(model)
     return model
 
 
-def load_model(path: str | Path | None = None, *, xml: str | None = None) -> ElbowModel:
-    """Compile an elbow MJCF with MuJoCo and parse it once.
+def parse_model(path: str | Path | None = None, *, xml: str | None = None) -> ElbowModel:
+    """Compile an elbow MJCF with MuJoCo and parse it once (structure only; :func:`torchelbow.load_model`
+    also checks that the torch muscle paths reproduce MuJoCo's on it).
 
     Args:
         path: MJCF file; ``None`` → the project's own model (:func:`default_model_path`).
@@ -408,9 +405,7 @@ def load_model(path: str | Path | None = None, *, xml: str | None = None) -> Elb
 
     Raises:
         ModelError: the file is missing, does not compile, or is not a compatible 1-DoF elbow
-            (one hinge, spatial tendons with site/sphere/cylinder wrapping, muscles and joint motors,
-            muscle paths that torchelbow reproduces: checked against MuJoCo over the joint range by
-            :func:`torchelbow.paths.check_paths_against_mujoco`).
+            (one hinge, spatial tendons with site/sphere/cylinder wrapping, muscles and joint motors).
     """
     if xml is not None:
         if path is not None:

@@ -20,8 +20,8 @@ import mujoco
 import numpy as np
 import torch
 
-from torchelbow.model import ElbowModel, ModelError
-from torchelbow.wrapping import MJ_MINVAL, _dot, _norm, _sub, wrap_local
+from torchelbow.model.mjcf import ElbowModel, ModelError
+from torchelbow.sim.wrapping import MJ_MINVAL, _dot, _norm, _sub, wrap_local
 
 __all__ = ["MusclePaths", "check_paths_against_mujoco"]
 
@@ -157,7 +157,7 @@ class MusclePaths(torch.nn.Module):
     def _constant_lengths(model: ElbowModel, const) -> torch.Tensor:
         import mujoco
 
-        from torchelbow.wrapping import wrap as _wrap
+        from torchelbow.sim.wrapping import wrap as _wrap
 
         m = model.mj_model
         d = mujoco.MjData(m)
@@ -238,9 +238,9 @@ class MusclePaths(torch.nn.Module):
 def check_paths_against_mujoco(model: ElbowModel, n_grid: int = 1441, tol_length: float = 1e-8,
                                tol_moment: float = 1e-8) -> tuple[float, float]:
     """Compare :class:`MusclePaths` (float64) with MuJoCo's ``ten_length`` / ``ten_J`` on a grid over
-    the joint range and raise :class:`~torchelbow.model.ModelError` where they differ.
+    the joint range and raise :class:`~torchelbow.model.mjcf.ModelError` where they differ.
 
-    :mod:`torchelbow.wrapping` follows MuJoCo's published ``mju_wrap``; MuJoCo 4.0.1 picks a
+    :mod:`torchelbow.sim.wrapping` follows MuJoCo's published ``mju_wrap``; MuJoCo 4.0.1 picks a
     different tangent solution (or no wrap) for some placements of a side site relative to the two
     path sites (found with random single-wrap test models; the MyoSuite elbow is not affected).
     Such a model cannot be reproduced, so it is refused at load time instead of being simulated

@@ -1,7 +1,7 @@
-"""The rehabilitation robot ("Exo" motor): cascaded position control or a torque profile (DESIGN.md §4).
+"""The rehabilitation robot ("Exo" motor): cascaded position control or a torque profile (docs/physics.md §4).
 
 Both controllers output the robot's joint torque (B,) in N·m, MuJoCo sign (positive = towards
-flexion); :class:`torchelbow.protocol.StretchController` turns it into the motor's ``ctrl``.
+flexion); :class:`torchelbow.experiment.protocol.StretchController` turns it into the motor's ``ctrl``.
 They are batched, pure functions of the observation and their own state, hence differentiable
 in their gains.
 """
@@ -15,15 +15,15 @@ from typing import NamedTuple
 
 import torch
 
-from torchelbow.state import Observation
-from torchelbow.trajectory import Trajectory
+from torchelbow.sim.state import Observation
+from torchelbow.control.trajectory import Trajectory
 
 __all__ = ["RobotGains", "PositionController", "PositionControllerState", "TorqueProfile", "pulse_train"]
 
 
 @dataclass(frozen=True)
 class RobotGains:
-    """Cascaded PI(D) gains and limits (defaults: the published controller, DESIGN.md §4).
+    """Cascaded PI(D) gains and limits (defaults: the published controller, docs/physics.md §4).
 
     Outer loop (angle error, rad → velocity set-point, rad/s): ``outer_kp`` 1/s, ``outer_ki`` 1/s²,
     ``outer_kd`` (dimensionless). Inner loop (velocity error, rad/s → torque, N·m): ``inner_kp``
@@ -67,7 +67,7 @@ class PositionControllerState(NamedTuple):
 
 
 class PositionController:
-    """Cascaded position controller following a :class:`~torchelbow.trajectory.Trajectory`.
+    """Cascaded position controller following a :class:`~torchelbow.control.trajectory.Trajectory`.
 
     ``__call__(obs, state)`` → ``(torque_nm (B,), next_state)``; ``timestep`` is the control period
     (the plant step). Gains may be given as floats or tensors broadcastable to (B,).

@@ -1,8 +1,8 @@
-"""Stretch-reflex controller of the spastic flexors (DESIGN.md §3, the paper's Eq. 1–8 = E5–E9).
+"""Stretch-reflex controller of the spastic flexors (docs/physics.md §3, the paper's Eq. 1–8 = E5–E9).
 
 Split in two so that a learned reflex can replace the equations:
 
-* a *reflex law* — :class:`EquationReflex` here, or a neural module (``torchelbow.neural``) —
+* a *reflex law* — :class:`EquationReflex` here, or a neural module (``torchelbow.control.neural``) —
   maps delayed length, velocity and force of the reflex muscles, each (B, R), to excitation (B, R);
 * :class:`ReflexLoop` owns the delay line (a true delay, default 30 ms, fractional delays by
   linear interpolation so that the delay is differentiable), the update period with zero-order
@@ -18,7 +18,7 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from torchelbow.state import Observation
+from torchelbow.sim.state import Observation
 
 __all__ = [
     "DEFAULT_REFLEX_MUSCLES",
@@ -54,7 +54,7 @@ class ReflexNormalizers:
         return tuple(torch.as_tensor(getattr(self, k), dtype=dtype, device=device) for k in ("l_0", "l_r", "v_max", "f_max"))
 
 
-# The paper's table (DESIGN.md §3), for reproducing the published numbers exactly.
+# The paper's table (docs/physics.md §3), for reproducing the published numbers exactly.
 PAPER_NORMALIZERS = ReflexNormalizers(
     muscles=DEFAULT_REFLEX_MUSCLES,
     l_0=(0.36, 0.28, 0.12),
@@ -66,7 +66,7 @@ PAPER_NORMALIZERS = ReflexNormalizers(
 
 def derive_normalizers(plant, muscles: Sequence[str] = DEFAULT_REFLEX_MUSCLES,
                        start_deg: float | torch.Tensor = 80.0, end_deg: float | torch.Tensor = 160.0) -> ReflexNormalizers:
-    """Normalisers from the model and the protocol (DESIGN.md §3): ``l_0`` = muscle length at the
+    """Normalisers from the model and the protocol (docs/physics.md §3): ``l_0`` = muscle length at the
     start angle, ``l_r`` = |length change| from start to end angle, ``v_max = 1.5 L0`` per s (L0 =
     MuJoCo's optimal length), ``f_max = 1.2 F0``. Scalar angles give (R,) values, (B,) angles (B, R)."""
     idx = [plant.model.muscles.index(m) for m in muscles]

@@ -1,7 +1,7 @@
 """Files written by a stretch run (see :func:`write_outputs`).
 
 * ``summary.csv`` — one row per trial: the parameter set, the velocity and every
-  :class:`~torchelbow.analysis.TrialMetrics` field (units in the column names; ``nan`` = not
+  :class:`~torchelbow.experiment.analysis.TrialMetrics` field (units in the column names; ``nan`` = not
   defined, e.g. no reflex). Per-muscle parameters, if they differ, are ``;``-joined.
 * ``timeseries.parquet`` — the full time series, long format, one row per valid step of each trial
   (steps after a trial's end are not written), one row group per trial. Columns: ``trial`` (the
@@ -13,7 +13,7 @@
   ``<m>_velocity_m_s`` (+ = lengthening), ``<m>_force_n`` (tension, + = pulling, i.e. ``-``MuJoCo's
   ``actuator_force``), ``<m>_excitation``, ``<m>_activation``.
 * ``velocity_dependence.csv`` — per parameter set, slope (per °/s), intercept and Pearson r of each
-  metric against velocity (:func:`~torchelbow.analysis.velocity_dependence`).
+  metric against velocity (:func:`~torchelbow.experiment.analysis.velocity_dependence`).
 * ``viscous.csv`` — the viscous estimate ``T_v`` per velocity.
 * ``summary.txt`` — the summary table as text (what the CLI prints).
 """
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchelbow.analysis import METRICS, StretchAnalysis, preset_gain_threshold
+from torchelbow.experiment.analysis import METRICS, StretchAnalysis, preset_gain_threshold
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -119,7 +119,7 @@ def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zst
     per_muscle = {"length_m": _np(rec.muscle_length), "velocity_m_s": _np(rec.muscle_velocity),
                   "force_n": -_np(rec.muscle_force), "excitation": _np(r.excitation), "activation": _np(rec.act)}
     writer = None
-    meta = {"description": "torchelbow stretch time series; see torchelbow.outputs for column definitions",
+    meta = {"description": "torchelbow stretch time series; see torchelbow.app.outputs for column definitions",
             "muscles": ",".join(names), "force_sign": "tension, positive = pulling (-MuJoCo actuator_force)",
             "angle": "clinical elbow angle, 180 deg = full extension",
             "torque_sign": "exo_torque_nm: MuJoCo sign (+ towards flexion); "

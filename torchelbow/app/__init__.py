@@ -1,0 +1,1 @@
+"""The command-line application: ``torchelbow`` subcommands, output files and figures (top layer)."""
