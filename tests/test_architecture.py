@@ -3,7 +3,6 @@ a new import cycle between layers or an upward import fails the build."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,10 +13,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_layer_contract_holds():
-    exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
-    if not Path(exe).exists():
-        pytest.fail("lint-imports (import-linter, a test extra) is not installed")
-    out = subprocess.run([exe, "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True, text=True)
+    import importlinter  # noqa: F401  (a test extra: a missing install fails, never skips)
+
+    # this interpreter's import-linter (its console script may belong to another environment)
+    cmd = [sys.executable, "-c", "import sys; from importlinter.cli import lint_imports_command; "
+           "sys.exit(lint_imports_command())", "--config", str(ROOT / "pyproject.toml")]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "1 kept, 0 broken" in out.stdout, out.stdout
 
