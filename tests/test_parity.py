@@ -26,7 +26,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import torchelbow
@@ -273,3 +273,85 @@ def test_validate_cli_writes_exact_keys(tmp_path, capsys):
     assert all(isinstance(data[k], float) for k in PARITY_KEYS)
     printed = capsys.readouterr().out
     assert all(k in printed for k in PARITY_KEYS) and "max |torch - mujoco|" in printed
+
+
+# --------------------------------------------------------------------------- closed-loop stretches
+# Whole trials (holds included) of the stretch experiment, every model in one batch, torch vs the
+# MuJoCo backend, over random protocols. Velocities of 10, 20, 40, 50, 80 °/s over 10–80° spans put
+# the ramp's end exactly on the 2 ms grid, where a clock that drifts by one ulp ends the ramp one
+# step late (issue 11: 4.05 N·m at step 1400 of the 40 °/s default stretch).
+# Measured max over the examples below (mujoco 4.0.1, torch 2.13): torque 2.4e-12 N·m, q 3.1e-14 rad.
+TOL_STRETCH = {"torque_nm": 1e-9, "q_rad": 1e-11, "excitation": 1e-9}
+STRETCH_MODELS = [("none", 0.0, None), ("length", 2.0, None), ("velocity", 2.0, None), ("force", 3.0, None),
+                  ("hybrid", 2.0, 0.35)]
+GRID_VELOCITIES = [10.0, 20.0, 40.0, 50.0, 80.0]
+
+
+@st.composite
+def stretch_protocols(draw):
+    from torchelbow.control.reflex import ReflexConfig
+    from torchelbow.experiment.protocol import StretchProtocol
+
+    velocity = draw(st.sampled_from(GRID_VELOCITIES) | st.floats(5.0, 120.0, **finite))
+    spans = [s for s in (10.0, 20.0, 40.0, 80.0) if s / velocity <= 0.8] or [0.8 * velocity]
+    span = draw(st.sampled_from(spans))
+    start = draw(st.sampled_from([80.0, 90.0]) | st.floats(70.0, 100.0, **finite))
+    hold_before = draw(st.sampled_from([0.0, 0.1, 0.2]) | st.floats(0.0, 0.25, **finite))
+    hold_after = draw(st.sampled_from([0.0, 0.1]) | st.floats(0.0, 0.15, **finite))
+    delay = draw(st.sampled_from([0.0, 0.03]) | st.floats(0.0, 0.05, **finite))
+    period_steps = draw(st.sampled_from([None, 10]) | st.integers(1, 12))
+    reflex = ReflexConfig(delay_s=delay, period_s=None if period_steps is None else period_steps * 0.002)
+    protocol = StretchProtocol(start_deg=start, end_deg=start + span, hold_before_s=hold_before,
+                               hold_after_s=hold_after, reflex=reflex)
+    recorded = draw(st.booleans())
+    return protocol, velocity, recorded
+
+
+def _recorded_ramp(protocol, velocity):
+    """The protocol's ramp as a recording sampled every 2 ms (times printed with 4 decimals, as in the
+    shipped robot recordings): the ramp's corners then fall on grid times parsed from text."""
+    from torchelbow.control.trajectory import RecordedTrajectory
+
+    duration = protocol.hold_before_s + (protocol.end_deg - protocol.start_deg) / velocity + protocol.hold_after_s
+    times = [float(f"{k * 0.002:.4f}") for k in range(int(duration / 0.002) + 2)]
+    ramp_start = protocol.hold_before_s
+    angles = [protocol.start_deg + velocity * min(max(t - ramp_start, 0.0), (protocol.end_deg - protocol.start_deg)
+                                                 / velocity) for t in times]
+    return RecordedTrajectory(tuple(times), tuple(angles))
+
+
+def _grid_case(hold_before, span, velocity, recorded, **reflex):
+    from torchelbow.control.reflex import ReflexConfig
+    from torchelbow.experiment.protocol import StretchProtocol
+
+    return (StretchProtocol(start_deg=80.0, end_deg=80.0 + span, hold_before_s=hold_before, hold_after_s=0.1,
+                            reflex=ReflexConfig(**reflex)), velocity, recorded)
+
+
+@settings(max_examples=8, deadline=None, derandomize=True, print_blob=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(case=stretch_protocols())
+# ramp ends at 0.3 s and 0.6 s = steps 150 and 300, where MuJoCo's accumulated clock (d.time += h)
+# is one ulp early: the old clock failed both by 5.06 N·m (robot torque, step 150 / 300)
+@example(case=_grid_case(0.1, 10.0, 50.0, False))
+@example(case=_grid_case(0.2, 20.0, 50.0, False, delay_s=0.0, period_s=0.02))
+def test_closed_loop_stretch_whole_trials_agree(plant, mujocos, case):
+    from torchelbow.control.reflex import spasticity_preset
+    from torchelbow.experiment.protocol import Trial, run_stretch
+
+    protocol, velocity, recorded = case
+    trials = [Trial(spasticity_preset(m, g, lam), velocity) for m, g, lam in STRETCH_MODELS]
+    trajectory = _recorded_ramp(protocol, velocity) if recorded else None
+    with torch.no_grad():
+        a = run_stretch(trials, protocol, plant=plant, trajectory=trajectory)
+    b = run_stretch(trials, protocol, plant=plant, trajectory=trajectory, backend="mujoco")
+    assert torch.equal(a.n_steps, b.n_steps) and torch.equal(a.time_s, b.time_s)  # one clock
+    keep = ~(a.record.left_joint_range | b.record.left_joint_range)
+    assert bool(keep[0])  # the reflexes-off trial always stays in range
+    valid = a.valid & keep.unsqueeze(1)
+    errors = {"torque_nm": _max_err(a.resistance_torque_nm[valid], b.resistance_torque_nm[valid]),
+              "q_rad": _max_err(a.record.q[valid], b.record.q[valid]),
+              "excitation": _max_err(a.excitation[valid], b.excitation[valid])}
+    print(f"closed-loop stretch {velocity:g} deg/s, recorded={recorded}: "
+          + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    _assert_within(errors, TOL_STRETCH, f"closed-loop stretch at {velocity} deg/s ({protocol})")

@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import torch
 
+from torchelbow.conventions import step_time_s
 from torchelbow.model.mjcf import ElbowModel
 from torchelbow.sim.load import load_model
 from torchelbow.sim.plant import check_state
@@ -109,11 +110,15 @@ class MujocoElbow:
         ctl = as_controller(controller) if controller is not None else None
         ctl_state = ctl.initial_state(B, self.dtype, self.device) if ctl is not None else None
         datas = self._datas(initial_state)
-        for d in datas:
-            d.time = start_time
         m = self.mj_model
         obs_list, steps = [], []
         for k in range(int(n_steps)):
+            # the clock is step index × timestep (torchelbow.conventions), never MuJoCo's accumulated
+            # ``d.time += h``: that drifts (2.7999999999999132 after 1400 steps of 2 ms) and moves
+            # a ramp's end, on the 2 ms grid, one step away from the torch plant's
+            t_k = start_time + step_time_s(k, self.timestep)
+            for d in datas:
+                d.time = t_k
             obs, _ = self._observe(datas)
             if ctl is not None:
                 ctrl_t, ctl_state = ctl(obs, ctl_state)
@@ -124,7 +129,7 @@ class MujocoElbow:
                 if not np.isfinite(ctrl_k).all():
                     b = int(np.flatnonzero(~np.isfinite(ctrl_k).all(axis=1))[0])
                     raise ValueError(f"the controller returned NaN/inf at step {k} "
-                                     f"(t = {start_time + k * self.timestep:.4f} s), batch {b}")
+                                     f"(t = {t_k:.4f} s), batch {b}")
             else:
                 ctrl_k = ctrl_np[:, k]
             out = np.empty((B, 2 * self.n_actuators + 3))
