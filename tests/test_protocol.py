@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from torchelbow import ElbowPlant
-from torchelbow.experiment.protocol import StretchProtocol, Trial, grid_trials, paper_trials, run_stretch
+from torchelbow.experiment.protocol import (StretchProtocol, Trial, WorkLimits, grid_trials, paper_trials,
+                                           protocol_profile, run_stretch)
 from torchelbow.control.reflex import ReflexConfig, ReflexParams, spasticity_preset
 from torchelbow.control.robot import RobotGains, TorqueProfile, pulse_train
 from torchelbow.control.trajectory import RecordedTrajectory
@@ -82,12 +83,38 @@ def test_trials_of_different_lengths_equal_their_solo_runs(plant):
         assert diff < 1e-12  # batched and solo runs do the same arithmetic up to round-off
 
 
-def test_paper_trials_cover_table_one():
-    trials = paper_trials()
-    assert len(trials) == (4 * 3 + 1 + 1) * 9
+@pytest.mark.parametrize("profile, force_lambda", [("published", 0.0), ("physiological", 0.1)])
+def test_paper_trials_cover_table_one_and_fig5(profile, force_lambda):
+    trials = paper_trials(profile=profile)
+    assert len(trials) == (4 * 3 + 3 + 1) * 9  # Table I, the three Fig. 5 hybrids, reflexes off
     assert sorted({t.velocity_deg_s for t in trials}) == [10.0 * k for k in range(1, 10)]
     hybrids = {(t.params.gain_length, t.params.threshold_length) for t in trials if t.params.model == "hybrid"}
-    assert hybrids == {(1.0, 0.1), (2.0, 0.1), (3.0, 0.1), (2.0, 0.35)}
+    assert hybrids == {(1.0, 0.1), (2.0, 0.1), (3.0, 0.1), (1.0, 0.2), (1.0, 0.35), (2.0, 0.35)}
+    forces = {(t.params.gain_force, t.params.threshold_force) for t in trials if t.params.model == "force"}
+    assert forces == {(1.0, force_lambda), (2.0, force_lambda), (3.0, force_lambda)}
+
+
+def test_profiles_settings():
+    """The two named profiles (issue 12): the published code's settings and the paper's text."""
+    pub = StretchProtocol.published()
+    assert pub.profile == "published" and protocol_profile("published") == pub
+    assert (pub.reflex.delay_s, pub.reflex.period_s) == (0.0, 0.020)  # every 20 ms, zero-order hold, no delay
+    assert pub.normalizers == "paper" and pub.force_threshold == 0.0 and pub.ramp == "recorded"
+    assert pub.passive_compensation == "model" and pub.reflex_torque == "reflex-off difference"
+    phy = StretchProtocol.physiological()
+    assert phy.profile == "physiological" and protocol_profile("physiological") == phy
+    assert (phy.reflex.delay_s, phy.reflex.period_s) == (0.030, None)  # 30 ms delay, every step
+    assert phy.ramp == "smooth" and phy.passive_compensation is None and phy.force_threshold == 0.1
+    assert phy.reflex_torque == "decomposition" and phy.normalizers == "derived"
+    # the geometry is the paper's for both, and overrides keep the name but are listed
+    for p in (pub, phy):
+        assert (p.start_deg, p.end_deg, p.gravity) == (80.0, 160.0, False)
+        assert p.profile_deviations() == {}
+    moved = StretchProtocol.published(reflex=ReflexConfig(delay_s=0.03, period_s=0.02), start_deg=85.0)
+    assert moved.profile == "published" and list(moved.profile_deviations()) == ["reflex.delay_s"]
+    assert StretchProtocol().profile == "custom" and StretchProtocol().ramp == "step"
+    with pytest.raises(ValueError, match=r"profile='paper' must be one of \['published', 'physiological'\]"):
+        protocol_profile("paper")
 
 
 @pytest.mark.parametrize("protocol, velocity, match", [
@@ -176,3 +203,98 @@ def test_record_keeps_only_the_asked_fields(plant, backend):
     assert torch.equal(res.resistance_torque_nm, full.resistance_torque_nm)
     with pytest.raises(ValueError, match=r"unknown field\(s\) \['torque'\].*motor_torque"):
         run_stretch(trials, SHORT, plant=plant, backend=backend, record=("q", "torque"))
+
+
+class _NeverRun:
+    """A Simulator that fails the test if anything is simulated: errors must come before any work."""
+
+    name = "never"
+
+    def __init__(self, plant):
+        self.timestep, self.dtype, self.device = plant.timestep, plant.dtype, plant.device
+        self.n_muscles, self.n_actuators, self.model = plant.n_muscles, plant.n_actuators, plant.model
+
+    def rollout(self, *args, **kwargs):
+        raise AssertionError("the simulator was called before the input was refused")
+
+
+@pytest.mark.parametrize("protocol, velocity, match", [
+    # issue 11 item 7: work that cannot finish, named with the number and the option
+    (StretchProtocol(), 0.01, r"trial 0 lasts 8001.3 s = 4,000,651 steps of 2 ms, above the limit of 500,000 "
+                              r"steps per trial \(StretchProtocol.limits.max_steps_per_trial\); set by velocity 0.01"),
+    (StretchProtocol(hold_before_s=1e5), 30.0, r"= 50,001,\d+ steps .*hold_before_s=100000"),
+    (StretchProtocol(limits=WorkLimits(max_record_bytes=10**5)), 30.0,
+     r"record of 1 trials × 1,985 steps would take .* GiB, above the limit .*max_record_bytes"),
+    # item 7/8: reflex periods
+    (StretchProtocol(reflex=ReflexConfig(period_s=0.003)), 30.0,
+     r"reflex period_s=0.003 s must be a positive multiple of the plant timestep 0.002 s"),
+    (StretchProtocol(reflex=ReflexConfig(period_s=100.0)), 30.0,
+     r"reflex period_s=100 s is longer than the stretch of trial 0 \(2.66\d* s\)"),
+    # item 10: a 0.01° stretch, refused before the analysis trips over it
+    (StretchProtocol(start_deg=80.0, end_deg=80.01), 90.0, r"lasts 0.111 ms, under 3 plant steps of 2 ms"),
+    (StretchProtocol(ramp="ideal"), 30.0, r"ramp='ideal' must be one of \['recorded', 'smooth', 'step'\]"),
+    (StretchProtocol(accel_time_s=-1.0), 30.0, r"accel_time_s must be > 0 s or None"),
+    (StretchProtocol(force_threshold=1.5), 30.0, r"force_threshold \(λ_f\) must lie in \[0, 1\]"),
+    (StretchProtocol(reflex_torque="plain"), 30.0, r"reflex_torque='plain' must be one of"),
+    (StretchProtocol(passive_compensation="/nonexistent/table.csv"), 30.0, "passive_compensation: file not found"),
+    (StretchProtocol(passive_compensation="yes"), 30.0, r"passive_compensation='yes': use None, 'model'"),
+])
+def test_options_are_refused_before_any_simulation(plant, protocol, velocity, match):
+    with pytest.raises(ValueError, match=match):
+        run_stretch([Trial(spasticity_preset("length", 1), velocity)], protocol, plant=plant,
+                    simulator=_NeverRun(plant))
+
+
+def test_a_trajectory_faster_than_the_robot_is_refused(plant, tmp_path):
+    from torchelbow.control.trajectory import TrajectoryError
+
+    traj = RecordedTrajectory((0.0, 0.1, 0.102, 0.3), (80.0, 80.0, 160.0, 160.0))  # 80° in 2 ms: 40,000 °/s
+    with pytest.raises(TrajectoryError, match=r"moves at up to 40000 deg/s .*max_velocity_deg_s=180"):
+        run_stretch([Trial(spasticity_preset("none"), 30.0)], SHORT, plant=plant, trajectory=traj,
+                    simulator=_NeverRun(plant))
+    long = RecordedTrajectory((0.0, 1e5), (80.0, 81.0))  # a 100,000 s trajectory
+    with pytest.raises(ValueError, match=r"50,000,001 steps .*max_steps_per_trial.*trajectory's length"):
+        run_stretch([Trial(spasticity_preset("none"), 30.0)], SHORT, plant=plant, trajectory=long,
+                    simulator=_NeverRun(plant))
+
+
+def test_limits_are_documented_numbers_and_can_be_raised(plant):
+    assert WorkLimits().max_steps_per_trial == 500_000 and WorkLimits().max_record_bytes == 16 * 2**30
+    with pytest.raises(ValueError, match=r"WorkLimits.max_steps_per_trial must be a positive integer"):
+        WorkLimits(max_steps_per_trial=0)
+    from torchelbow.experiment.protocol import validate_stretch
+
+    est = validate_stretch([Trial(spasticity_preset("none"), 30.0)] * 2, StretchProtocol(), plant)
+    # 0.8 + 80/30 + 0.5 s = 3.9667 s → ceil(1983.3) + 1 = 1985 steps; 56 series values + the reference, 8 B each
+    assert (est.n_trials, est.max_steps_per_trial, est.total_steps) == (2, 1985, 3970)
+    assert est.record_bytes == 1985 * 2 * (6 + 6 * 6 + 2 * 7 + 1) * 8
+
+
+@pytest.mark.parametrize("device, match", [
+    ("foo", r"device='foo' is not a device; choose 'cpu' or 'cuda'"),
+    ("mps", r"device='mps': torchelbow runs on 'cpu' or 'cuda' only"),
+    ("xpu", r"device='xpu': torchelbow runs on 'cpu' or 'cuda' only"),
+    ("meta", r"device='meta': torchelbow runs on 'cpu' or 'cuda' only"),
+])
+def test_device_is_checked_in_one_library_function(device, match):
+    from torchelbow.conventions import resolve_device
+
+    with pytest.raises(ValueError, match=match):
+        resolve_device(device)
+    with pytest.raises(ValueError, match=match):
+        run_stretch([Trial(spasticity_preset("none"), 30.0)], SHORT, device=device)
+    assert resolve_device(None) == torch.device("cpu") and resolve_device("cpu") == torch.device("cpu")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only message")
+def test_cuda_on_a_cpu_only_torch_is_refused():
+    from torchelbow.conventions import resolve_device
+
+    with pytest.raises(ValueError, match=r"device='cuda'.*(built without CUDA|no CUDA device is visible)"):
+        resolve_device("cuda")
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int64, torch.complex128])
+def test_unsupported_dtypes_are_refused(dtype):
+    with pytest.raises(TypeError, match=r"dtype=torch\.\w+ is not supported; choose torch.float32 or torch.float64"):
+        run_stretch([Trial(spasticity_preset("none"), 30.0)], SHORT, dtype=dtype)

@@ -26,12 +26,17 @@ __all__ = ["MujocoElbow"]
 
 
 class MujocoElbow:
-    """MuJoCo counterpart of :class:`torchelbow.sim.plant.ElbowPlant` (float64, CPU).
+    """MuJoCo counterpart of :class:`torchelbow.sim.plant.ElbowPlant` (float64, CPU); a
+    :class:`~torchelbow.backends.simulator.Simulator`.
 
     Args:
         model: parsed model, MJCF path, or ``None`` for the project's model.
         gravity: as for the torch plant (``None`` keeps the file's setting).
     """
+
+    name = "mujoco"
+    #: steps between two ``progress`` calls
+    progress_every = 100
 
     def __init__(self, model: ElbowModel | str | None = None, *, gravity: bool | None = None):
         if not isinstance(model, ElbowModel):
@@ -85,8 +90,10 @@ class MujocoElbow:
 
     def rollout(self, initial_state: PlantState, controls: torch.Tensor | None = None, *,
                 controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
-                n_steps: int | None = None, start_time: float = 0.0, record: Sequence[str] | None = None) -> Record:
-        """Same contract as :func:`torchelbow.sim.rollout.rollout` (``record``: the fields to keep)."""
+                n_steps: int | None = None, start_time: float = 0.0, record: Sequence[str] | None = None,
+                progress: Callable[[int, int], None] | None = None) -> Record:
+        """Same contract as :func:`torchelbow.sim.rollout.rollout` (``record``: the fields to keep;
+        ``progress(steps_done, n_steps)`` after every :attr:`progress_every` steps and at the end)."""
         if (controls is None) == (controller is None):
             raise ValueError("give exactly one of controls (B, T, U) or controller")
         record = check_record_fields(record)
@@ -149,6 +156,8 @@ class MujocoElbow:
             steps.append({"ctrl": t[:, :U], "actuator_force": t[:, U:2 * U], "motor_torque": t[:, 2 * U],
                           "joint_torque": t[:, 2 * U + 1], "qacc": t[:, 2 * U + 2]})
             obs_list.append(obs)
+            if progress is not None and ((k + 1) % self.progress_every == 0 or k + 1 == int(n_steps)):
+                progress(k + 1, int(n_steps))
         final = PlantState(torch.tensor([d.qpos[0] for d in datas]), torch.tensor([d.qvel[0] for d in datas]),
                            torch.tensor(np.array([d.act.copy() for d in datas])))
         return stack_record(obs_list, steps, final, self.q_range, record)
