@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from torchelbow.experiment.analysis import (
+    METRICS,
     PassiveBaseline,
     analyze,
     is_reflex_off,
@@ -177,9 +178,37 @@ def test_hybrid_peak_increases_with_velocity_and_velocity_dependence(sweep):
     h = rows["hybrid"]
     expected = (fast.peak_reflex_torque_nm - slow.peak_reflex_torque_nm) / 30.0
     assert h["peak_reflex_torque_nm_slope_per_deg_s"] == pytest.approx(expected)
-    assert h["peak_reflex_torque_nm_pearson_r"] == pytest.approx(1.0)
+    # (two velocities: Pearson r is ±1 by construction and checks nothing; see the synthetic test below)
     assert math.isnan(rows["none"]["onset_angle_deg_slope_per_deg_s"])  # no finite points
     assert rows["none"]["onset_angle_deg_n"] == 0
+
+
+def test_linear_fit_and_velocity_dependence_match_numpy_on_noisy_data():
+    """Slope, intercept and Pearson r against numpy's own polyfit and corrcoef (independent
+    implementations) on five noisy velocities, and NaN metrics left out of the fit."""
+    from torchelbow.experiment.analysis import TrialMetrics
+
+    rng = np.random.default_rng(7)
+    v = np.array([10.0, 30.0, 50.0, 70.0, 90.0])
+    peak = 0.05 * v + 1.0 + rng.normal(0.0, 0.4, v.size)
+    slope, intercept, r = linear_fit(v, peak)
+    ref_slope, ref_intercept = np.polyfit(v, peak, 1)
+    assert slope == pytest.approx(ref_slope, rel=1e-12) and intercept == pytest.approx(ref_intercept, rel=1e-12)
+    assert r == pytest.approx(np.corrcoef(v, peak)[0, 1], rel=1e-12) and 0.5 < r < 1.0
+    base = dict(label="x", model="length", gain_length=1.0, gain_velocity=0.0, gain_force=0.0, threshold_length=0.1,
+                threshold_velocity=0.0, threshold_force=0.0, reflex_off=False, angle_at_peak_deg=120.0,
+                time_at_peak_s=1.0, onset_angle_deg=100.0, onset_time_s=0.5, reflex_stiffness_nm_per_deg=0.1,
+                end_reflex_torque_nm=1.0, shape_after_peak="plateau", saturated=False, left_joint_range=False,
+                stalled=False, clonus=False, reason="", peak_resistance_torque_nm=5.0, max_abs_exo_torque_nm=5.0,
+                viscous_torque_nm=0.0, n_ramp_samples=10)
+    rows = [TrialMetrics(trial=i, velocity_deg_s=float(v[i]), peak_reflex_torque_nm=float(peak[i]), **base)
+            for i in range(v.size)]
+    rows.append(TrialMetrics(trial=5, velocity_deg_s=110.0, peak_reflex_torque_nm=float("nan"),
+                             **{**base, "saturated": True, "reason": "saturated"}))
+    row = velocity_dependence(rows)[0]
+    assert row["peak_reflex_torque_nm_slope_per_deg_s"] == pytest.approx(ref_slope, rel=1e-12)
+    assert row["peak_reflex_torque_nm_pearson_r"] == pytest.approx(np.corrcoef(v, peak)[0, 1], rel=1e-12)
+    assert row["peak_reflex_torque_nm_n"] == 5 and row["excluded_velocities_deg_s"] == "110"
 
 
 def test_velocity_dependence_groups_by_parameter_set(sweep):
@@ -209,16 +238,23 @@ def test_recorded_trajectory_without_baseline_needs_the_trajectory(plant):
     assert an.metrics[0].peak_reflex_torque_nm > 0.5 and an.settings["extra_reflex_off_runs"] == 1
 
 
-def test_saturated_trial_is_flagged_and_finite(plant):
+def test_saturated_trial_has_empty_metrics_with_a_reason(plant):
+    """Issue 12: a reflex torque the robot could not apply is no plain number: NaN metrics, a
+    reason, out of the velocity-dependence fits; the series stay finite for plotting."""
     weak = StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.1, hold_after_s=0.1,
-                           robot=RobotGains(torque_limit_nm=3.0))
-    res = run_stretch(grid_trials([spasticity_preset("hybrid", 2.0), spasticity_preset("none")], [90.0]), weak,
-                      plant=plant)
+                           robot=RobotGains(torque_limit_nm=20.0))  # measured peaks: hybrid 17.7 / 28.1 N·m
+    res = run_stretch(grid_trials([spasticity_preset("hybrid", 2.0), spasticity_preset("none")], [60.0, 90.0]),
+                      weak, plant=plant)
     an = analyze(res, plant=plant)
-    m = an.metrics[0]
-    assert m.saturated and m.max_abs_exo_torque_nm == pytest.approx(3.0)
-    assert math.isfinite(m.peak_reflex_torque_nm) and math.isfinite(m.onset_angle_deg)
-    for b in range(2):
+    m = an.metrics[1]  # hybrid at 90 °/s
+    assert m.saturated and m.max_abs_exo_torque_nm == pytest.approx(20.0)
+    assert m.reason.startswith("saturated: the robot's feedback torque reached its 20 N·m limit")
+    assert all(math.isnan(getattr(m, k)) for k in METRICS) and m.shape_after_peak == "excluded"
+    slow = an.metrics[0]  # hybrid at 60 °/s: within the limit, reported
+    assert not slow.saturated and slow.reason == "" and math.isfinite(slow.peak_reflex_torque_nm)
+    row = an.velocity_dependence[0]
+    assert row["excluded_velocities_deg_s"] == "90" and row["peak_reflex_torque_nm_n"] == 1
+    for b in range(4):
         _, ts = an.reflex_torque_series(b)
         assert np.isfinite(ts).all()
 

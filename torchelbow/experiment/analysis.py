@@ -31,8 +31,17 @@ model. So, by default, :func:`analyze` removes the *measured* inertial and visco
   ``b_v`` (N·m·s/rad) is the least-squares slope of ``T_v`` against ``v - v_0`` (rad/s) through
   the origin; the instantaneous viscous torque is ``b_v * (dtheta/dt - v_0)``. With
   ``subtract_viscous`` the baseline is also freed of its own velocity fluctuations.
-* **Reflex torque** ``T_s = T_total - T_e(theta) - b_v*(dtheta/dt - v_0) - T_i`` on each trial's
-  ramp. ``analyze(..., subtract_inertial=False, subtract_viscous=False)`` gives the plain
+* **Reflex torque** — ONE definition, :func:`reflex_torque` (used by :func:`analyze`, the figures,
+  ``StretchAnalysis.reflex_torque_series`` and the fit loss), with the terms it subtracts computed
+  once by :func:`reflex_torque_terms` (:class:`ReflexTorqueTerms`). The protocol's
+  ``reflex_torque`` names the method:
+
+  - ``"decomposition"`` (default; physiological profile): ``T_s = T_total - T_e(theta) -
+    b_v*(dtheta/dt - v_0) - T_i`` at every step (meaningful on the ramp).
+  - ``"reflex-off difference"`` (published profile, as the published figures): ``T_s = T_fb -
+    T_fb,off``, the robot's feedback (PID) torque minus that of the same run with reflexes off
+    (same velocity, same trajectory), step by step; the passive-torque feed-forward is in neither.
+ ``analyze(..., subtract_inertial=False, subtract_viscous=False)`` gives the plain
   ``T_s = T_total - T_e(theta)`` of docs/physics.md §5 (``T_e`` then taken from ``T_total`` as is).
 * **Per-trial metrics**, on the ramp only (:func:`reflex_metrics`):
 
@@ -52,6 +61,13 @@ model. So, by default, :func:`analyze` removes the *measured* inertial and visco
   - ``saturated``: the robot hit its torque limit in the trial (``StretchResult.saturated``);
     ``left_joint_range``: ``q`` left the joint range (the torch plant is then not MuJoCo-exact).
 
+* **Honest metrics** — a trial whose numbers would mislead gets NaN metrics (empty in the CSV), a
+  ``reason`` and is left out of the velocity-dependence fits (listed as excluded there):
+  ``saturated`` (the robot's feedback torque reached its limit: the reflex torque is what it could
+  apply, not what the reflex asked for), ``left_joint_range``, ``stalled`` (the measured angle stayed
+  more than ``stall_tolerance_deg`` = 2° short of the reference's peak) and ``clonus`` (on the ramp
+  and the hold after it the joint velocity reversed ≥ ``clonus_reversals`` = 3 times beyond
+  ±``clonus_velocity_fraction`` = 25 % of the trial's peak reference velocity).
 * **Velocity dependence** (:func:`velocity_dependence`): for every parameter set (model, gains,
   thresholds), the least-squares slope (per °/s), intercept and Pearson ``r`` of each numeric
   metric against the stretch velocity, over the velocities where the metric is finite (NaN with
@@ -63,7 +79,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -72,6 +88,13 @@ from torchelbow.control.reflex import ReflexParams, spasticity_preset
 
 __all__ = [
     "METRICS",
+    "ReflexTorqueTerms",
+    "reflex_torque",
+    "reflex_torque_terms",
+    "trial_exclusions",
+    "McPhersonComparison",
+    "mcpherson_comparison",
+    "MCPHERSON_VELOCITY_DEG_S",
     "PassiveBaseline",
     "TrialMetrics",
     "ViscousEstimate",
@@ -152,16 +175,6 @@ class PassiveBaseline:
     def __call__(self, angle_deg) -> np.ndarray:
         """``T_e`` at ``angle_deg`` (N·m, positive opposes extension); constant outside the range."""
         return np.interp(np.asarray(angle_deg, dtype=np.float64), self.angle_deg, self.torque_nm)
-
-
-def _check_ramp_protocol(result) -> None:
-    """Raise if ``result`` did not come from the protocol's ramp-and-hold (then a trajectory is needed)."""
-    p = result.protocol
-    v = np.array([t.velocity_deg_s for t in result.trials], dtype=np.float64)
-    expected = p.hold_before_s + abs(p.end_deg - p.start_deg) / v
-    if not (abs(result.ramp_start_s - p.hold_before_s) < 1e-9 and np.allclose(_np(result.ramp_end_s), expected)):
-        raise ValueError("the result has no reflexes-off trial at its lowest velocity and did not come from the "
-                         "protocol's ramp-and-hold: pass trajectory= (the one it was run with) or baseline=")
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -257,10 +270,14 @@ class TrialMetrics:
     shape_after_peak: str
     saturated: bool
     left_joint_range: bool
+    stalled: bool
+    clonus: bool
+    reason: str  # why the reflex metrics are empty ("" when they are reported)
     peak_resistance_torque_nm: float
     max_abs_exo_torque_nm: float
     viscous_torque_nm: float
     n_ramp_samples: int
+    trajectory_source: str = ""
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -300,21 +317,19 @@ class StretchAnalysis:
     settings: dict[str, object] = field(default_factory=dict)
     inertial_scale: float = 0.0  # I_eff when T_i is subtracted, else 0
     viscous_scale: float = 0.0  # fitted damping when T_v is subtracted, else 0
+    terms: ReflexTorqueTerms | None = None  # what reflex_torque subtracted
+    reflex_torque_nm: np.ndarray | None = None  # (B, T) reflex_torque(result, terms) at every step
 
     @property
     def trials(self):
         return self.result.trials
 
     def reflex_torque_series(self, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(time_s, T_s)`` over every valid step of trial ``b``: the ramp's formula
-        ``T_total - T_e(theta) [- T_v] [- T_i]`` applied to each step (meaningful on the ramp)."""
+        """``(time_s, T_s)`` over every valid step of trial ``b``: :func:`reflex_torque` (meaningful
+        on the ramp / stretch)."""
         r = self.result
         n = int(r.n_steps[b])
-        angle = _np(r.angle_deg[b])[:n]
-        w = -_np(r.record.qdot[b])[:n]
-        ti = -self.inertial_scale * _np(r.record.qacc[b])[:n]
-        tv = self.viscous_scale * (w - math.radians(self.baseline.velocity_deg_s))
-        return _np(r.time_s[b])[:n], _np(r.resistance_torque_nm[b])[:n] - self.baseline(angle) - tv - ti
+        return _np(r.time_s[b])[:n], self.reflex_torque_nm[b, :n]
 
     def find(self, model: str | None = None, velocity_deg_s: float | None = None, gain: float | None = None,
              threshold: float | None = None) -> list[int]:
@@ -365,41 +380,103 @@ def _trial_arrays(result, b: int, inertia: float) -> dict[str, np.ndarray]:
 
 def run_reflex_off(result, velocities_deg_s: Sequence[float], *, trajectory=None, plant=None):
     """Run reflexes-off trials at ``velocities_deg_s`` (one batch) with ``result``'s protocol,
-    backend, dtype and device, and ``trajectory`` when the result came from one."""
+    simulator, dtype and device, and ``trajectory`` when the result came from one."""
     from torchelbow.experiment.protocol import Trial, run_stretch
 
     trials = [Trial(spasticity_preset("none"), float(v), "reflex-off") for v in velocities_deg_s]
     rec = result.record
     if plant is not None and (plant.dtype != rec.q.dtype or plant.device != rec.q.device):
         plant = None
-    return run_stretch(trials, result.protocol, backend=result.backend, plant=plant, trajectory=trajectory,
+    protocol = result.protocol
+    if getattr(result, "compensation", None) is not None:  # reuse the resolved table: same feed-forward
+        protocol = replace(protocol, passive_compensation=result.compensation)
+    return run_stretch(trials, protocol, backend=result.backend, plant=plant, trajectory=trajectory,
                        dtype=rec.q.dtype, device=rec.q.device)
 
 
-def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertial: bool = True,
-            subtract_viscous: bool = True, onset_fraction: float = 0.1, min_reflex_torque_nm: float = 0.1,
-            rising_window_deg: float = 2.0, plateau_fraction: float = 0.9, trajectory=None,
-            plant=None) -> StretchAnalysis:
-    """Analyse a batch of stretches (see the module docstring for every definition).
+# ---------------------------------------------------------------------------------------------- T_s
+@dataclass(frozen=True)
+class ReflexTorqueTerms:
+    """What the reflex torque subtracts, computed once (from reflexes-off runs) and not differentiated.
 
-    Args:
-        result: a :class:`~torchelbow.experiment.protocol.StretchResult`.
-        baseline: the passive elastic baseline ``T_e`` (used as given); by default the reflexes-off
-            trial at the sweep's lowest velocity.
-        subtract_inertial: remove the measured inertial torque ``T_i`` from ``T_s`` (and ``T_e``).
-        subtract_viscous: remove the fitted viscous torque ``T_v`` from ``T_s`` (and ``T_e``).
-            Both ``False`` gives the plain ``T_s = T_total - T_e`` of docs/physics.md §5.
-        onset_fraction, min_reflex_torque_nm, rising_window_deg, plateau_fraction: metric settings.
-        trajectory: the trajectory the result was run with, if not the protocol's ramp (only
-            needed when reflexes-off trials have to be run).
-        plant: the plant the result was run with (for the inertia, and reused for extra runs);
-            default: the project's model.
-
-    Reflexes-off trials the analysis needs but the sweep lacks (at the lowest velocity for
-    ``T_e``; at every velocity with ``subtract_viscous``) are run in one extra batch.
+    ``definition``: ``"decomposition"`` or ``"reflex-off difference"`` (module docstring).
+    Decomposition terms: ``baseline`` ``T_e(θ)``, ``viscous_damping_nm_s_per_rad`` ``b_v`` and
+    ``effective_inertia_kg_m2`` ``I_eff`` (0 = not subtracted), ``baseline_velocity_deg_s`` ``v_0``.
+    Reflex-off difference terms: ``reflex_off_feedback_nm``, per (velocity °/s, trajectory source),
+    the feedback torque (T,) of the reflexes-off run (paper sign, float64 CPU).
     """
+
+    definition: str
+    baseline: PassiveBaseline | None
+    viscous_damping_nm_s_per_rad: float = 0.0
+    effective_inertia_kg_m2: float = 0.0
+    baseline_velocity_deg_s: float = float("nan")
+    reflex_off_feedback_nm: tuple[tuple[float, str, torch.Tensor], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.definition not in ("decomposition", "reflex-off difference"):
+            raise ValueError(f"definition={self.definition!r} must be 'decomposition' or 'reflex-off difference'")
+        if self.definition == "decomposition" and self.baseline is None:
+            raise ValueError("the decomposition needs the passive baseline T_e")
+
+    def reflex_off_series(self, velocity_deg_s: float, source: str) -> torch.Tensor:
+        for v, src, series in self.reflex_off_feedback_nm:
+            if math.isclose(v, velocity_deg_s, abs_tol=1e-9) and src == source:
+                return series
+        have = [(v, src) for v, src, _ in self.reflex_off_feedback_nm]
+        raise ValueError(f"no reflexes-off run at {velocity_deg_s:g} deg/s ({source}) among the terms' {have}")
+
+
+def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """``np.interp`` in torch (constant outside ``xp``), differentiable in ``x`` and ``fp``."""
+    idx = torch.searchsorted(xp, x.detach().contiguous(), right=True).clamp(1, xp.numel() - 1)
+    x0, x1, f0, f1 = xp[idx - 1], xp[idx], fp[idx - 1], fp[idx]
+    w = ((x - x0) / torch.clamp(x1 - x0, min=1e-300)).clamp(0.0, 1.0)
+    return f0 + w * (f1 - f0)
+
+
+def reflex_torque(result, terms: ReflexTorqueTerms) -> torch.Tensor:
+    """THE reflex torque ``T_s`` (B, T) of every step of every trial, N·m, + opposes extension
+    (docs/physics.md §5; module docstring), differentiable in the result's tensors:
+
+    * ``"decomposition"``: ``T_total - T_i - T_v - T_e(θ)`` with ``T_i = I_eff θ̈``,
+      ``T_v = b_v (θ̇ - v_0)`` and ``T_e`` interpolated at the measured angle;
+    * ``"reflex-off difference"``: ``T_fb - T_fb,off``, the feedback torque minus the reflexes-off
+      run's at the same velocity and trajectory, step by step (padded with its last value).
+
+    Meaningful on each trial's ramp / stretch (``on_ramp``, ``stretch_mask``)."""
+    rec = result.record
+    dt, dev = rec.motor_torque.dtype, rec.motor_torque.device
+    if terms.definition == "decomposition":
+        ts = result.resistance_torque_nm
+        if terms.effective_inertia_kg_m2:
+            ts = ts + terms.effective_inertia_kg_m2 * rec.qacc  # - T_i, T_i = -I_eff q̈ (paper sign)
+        if terms.viscous_damping_nm_s_per_rad:
+            w0 = math.radians(terms.baseline_velocity_deg_s)
+            ts = ts - terms.viscous_damping_nm_s_per_rad * (-rec.qdot - w0)
+        xp = torch.as_tensor(terms.baseline.angle_deg, dtype=dt, device=dev)
+        fp = torch.as_tensor(terms.baseline.torque_nm, dtype=dt, device=dev)
+        return ts - _interp(result.angle_deg, xp, fp)
+    T = rec.motor_torque.shape[1]
+    sources = list(getattr(result, "trajectory_source", []) or ["user"] * len(result.trials))
+    rows = []
+    for trial, src in zip(result.trials, sources):
+        off = terms.reflex_off_series(trial.velocity_deg_s, src).to(dtype=dt, device=dev)
+        off = off[:T] if off.numel() >= T else torch.cat([off, off[-1:].expand(T - off.numel())])
+        rows.append(off)
+    return result.feedback_torque_nm - torch.stack(rows)
+
+
+def reflex_torque_terms(result, *, definition: str | None = None, baseline: PassiveBaseline | None = None,
+                        subtract_inertial: bool = True, subtract_viscous: bool = True, trajectory=None,
+                        plant=None) -> tuple[ReflexTorqueTerms, list[ViscousEstimate], dict[str, object]]:
+    """The terms :func:`reflex_torque` subtracts for ``result`` (module docstring), from its
+    reflexes-off trials, running those it lacks in one extra batch (same protocol, simulator and
+    trajectory). Returns ``(terms, viscous estimates per velocity, settings)``; ``definition``
+    defaults to the protocol's ``reflex_torque``."""
     from torchelbow.sim.plant import ElbowPlant
 
+    definition = definition or getattr(result.protocol, "reflex_torque", "decomposition")
     trials = result.trials
     B = len(trials)
     if plant is None:
@@ -408,26 +485,44 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
     _check_balance(result, inertia, damping)
     ti_scale = inertia if subtract_inertial else 0.0
     velocities = np.array([t.velocity_deg_s for t in trials], dtype=np.float64)
+    sources = list(getattr(result, "trajectory_source", []) or ["user"] * B)
     off = [is_reflex_off(t.params) for t in trials]
     v_base = float(velocities.min()) if baseline is None else baseline.velocity_deg_s
 
-    data = [_trial_arrays(result, b, ti_scale) for b in range(B)]
     off_data: dict[float, tuple[dict[str, np.ndarray], int | None]] = {}
     for b in range(B):
-        if off[b] and float(velocities[b]) not in off_data and data[b]["t"].size >= 2:
-            off_data[float(velocities[b])] = (data[b], b)
+        if off[b] and float(velocities[b]) not in off_data:
+            d = _trial_arrays(result, b, ti_scale)
+            if d["t"].size >= 2:
+                off_data[float(velocities[b])] = (d, b)
     need = set(np.unique(velocities).tolist()) if subtract_viscous else set()
     if baseline is None:
         need.add(v_base)
     missing = sorted(v for v in need if not any(math.isclose(v, u, abs_tol=1e-9) for u in off_data))
+    # reflex-off difference: a reflexes-off run per (velocity, trajectory source) of the result
+    keys = sorted({(float(velocities[b]), sources[b]) for b in range(B)})
+    off_fb: dict[tuple[float, str], torch.Tensor] = {}
+    if definition == "reflex-off difference":
+        for b in range(B):
+            key = (float(velocities[b]), sources[b])
+            if off[b] and key not in off_fb:
+                off_fb[key] = result.feedback_torque_nm[b, :int(result.n_steps[b])].detach().to("cpu", torch.float64)
+    missing_fb = sorted({k[0] for k in keys if k not in off_fb}) if definition == "reflex-off difference" else []
+    to_run = sorted(set(missing) | set(missing_fb))
     extra_runs = 0
-    if missing:
-        if trajectory is None:
-            _check_ramp_protocol(result)
-        extra = run_reflex_off(result, missing, trajectory=trajectory, plant=plant)
-        extra_runs = len(missing)
-        for k, v in enumerate(missing):
-            off_data[float(v)] = (_trial_arrays(extra, k, ti_scale), None)
+    if to_run:
+        if trajectory is None and "user" in sources:
+            raise ValueError("the result has no reflexes-off trial at the velocities the analysis needs "
+                             f"({to_run} deg/s) and came from a user trajectory: pass trajectory= (the one it was "
+                             "run with) or baseline=")
+        extra = run_reflex_off(result, to_run, trajectory=trajectory, plant=plant)
+        extra_runs = len(to_run)
+        for k, v in enumerate(to_run):
+            if v in missing:
+                off_data[float(v)] = (_trial_arrays(extra, k, ti_scale), None)
+            key = (float(v), extra.trajectory_source[k] if extra.trajectory_source else "user")
+            if definition == "reflex-off difference" and key not in off_fb:
+                off_fb[key] = extra.feedback_torque_nm[k, :int(extra.n_steps[k])].detach().to("cpu", torch.float64)
 
     # T_e, first without the viscous correction
     if baseline is None:
@@ -451,12 +546,93 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
         te = PassiveBaseline.from_samples(d0["a"], d0["T"] - d0["Ti"] - b_v * (d0["w"] - w_base), v_base, te0.trial)
     else:
         te = te0
-    tv_scale = b_v if use_tv else 0.0
+    terms = ReflexTorqueTerms(definition, te, b_v if use_tv else 0.0, ti_scale, v_base,
+                              tuple((v, src, off_fb[(v, src)]) for v, src in sorted(off_fb)))
+    settings = dict(reflex_torque_definition=definition, baseline_velocity_deg_s=v_base,
+                    subtract_inertial=subtract_inertial, subtract_viscous=use_tv,
+                    viscous_damping_nm_s_per_rad=b_v, effective_inertia_kg_m2=inertia, extra_reflex_off_runs=extra_runs)
+    return terms, viscous, settings
 
-    reflexes = [d["T"] - d["Ti"] - te(d["a"]) - tv_scale * (d["w"] - w_base) for d in data]
-    tv_at = {e.velocity_deg_s: e.viscous_torque_nm for e in viscous}
+
+# ---------------------------------------------------------------------------------------------- exclusions
+def trial_exclusions(result, *, stall_tolerance_deg: float = 2.0, clonus_reversals: int = 3,
+                     clonus_velocity_fraction: float = 0.25) -> list[dict[str, object]]:
+    """Per trial: ``saturated``, ``left_joint_range``, ``stalled``, ``clonus`` (module docstring) and
+    ``reason`` (``""`` when none applies, else the conditions with their numbers, ``"; "``-joined)."""
     sat = _np(result.saturated).astype(bool)
     left = _np(result.record.left_joint_range).astype(bool)
+    angle, ref = _np(result.angle_deg), _np(result.reference_deg)
+    vel = _np(result.velocity_deg_s)
+    ramp_or_after = _np(result.valid & ~result.before_ramp).astype(bool)
+    n_steps = _np(result.n_steps).astype(int)
+    h = float(result.time_s[0, 1] - result.time_s[0, 0]) if result.time_s.shape[1] > 1 else 1.0
+    out = []
+    for b in range(len(result.trials)):
+        n = n_steps[b]
+        reasons = []
+        if sat[b]:
+            reasons.append(f"saturated: the robot's feedback torque reached its {result.torque_limit_nm:g} N·m limit")
+        if left[b]:
+            reasons.append("left the joint range")
+        peak_ref, peak = float(ref[b, :n].max()), float(angle[b, :n].max())
+        stalled = peak < peak_ref - stall_tolerance_deg
+        if stalled:
+            reasons.append(f"stalled at {peak:.1f} deg, short of the reference's {peak_ref:.1f} deg")
+        ref_speed = float(np.abs(np.diff(ref[b, :n])).max() / h) if n > 1 else 0.0
+        thr = clonus_velocity_fraction * ref_speed
+        v = vel[b][ramp_or_after[b]]
+        sign = np.where(v > thr, 1, np.where(v < -thr, -1, 0))
+        sign = sign[sign != 0]
+        reversals = int(np.count_nonzero(np.diff(sign) != 0)) if sign.size > 1 else 0
+        clonus = reversals >= clonus_reversals
+        if clonus:
+            reasons.append(f"clonus: the joint velocity reversed {reversals} times beyond ±{thr:.3g} deg/s")
+        out.append(dict(saturated=bool(sat[b]), left_joint_range=bool(left[b]), stalled=bool(stalled),
+                        clonus=bool(clonus), reason="; ".join(reasons)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- analyze
+def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertial: bool = True,
+            subtract_viscous: bool = True, onset_fraction: float = 0.1, min_reflex_torque_nm: float = 0.1,
+            rising_window_deg: float = 2.0, plateau_fraction: float = 0.9, trajectory=None,
+            plant=None, definition: str | None = None) -> StretchAnalysis:
+    """Analyse a batch of stretches (see the module docstring for every definition).
+
+    Args:
+        result: a :class:`~torchelbow.experiment.protocol.StretchResult`.
+        baseline: the passive elastic baseline ``T_e`` (used as given); by default the reflexes-off
+            trial at the sweep's lowest velocity.
+        subtract_inertial: remove the measured inertial torque ``T_i`` from ``T_s`` (and ``T_e``).
+        subtract_viscous: remove the fitted viscous torque ``T_v`` from ``T_s`` (and ``T_e``).
+            Both ``False`` gives the plain ``T_s = T_total - T_e`` of docs/physics.md §5.
+        onset_fraction, min_reflex_torque_nm, rising_window_deg, plateau_fraction: metric settings.
+        trajectory: the trajectory the result was run with, if not the protocol's ramp (only
+            needed when reflexes-off trials have to be run).
+        plant: the plant the result was run with (for the inertia, and reused for extra runs);
+            default: the project's model.
+        definition: the reflex-torque definition (default: the protocol's ``reflex_torque``).
+
+    Reflexes-off trials the analysis needs but the sweep lacks (at the lowest velocity for
+    ``T_e``; at every velocity with ``subtract_viscous``; per velocity and trajectory for the
+    reflex-off difference) are run in one extra batch.
+    """
+    trials = result.trials
+    B = len(trials)
+    terms, viscous, settings = reflex_torque_terms(result, definition=definition, baseline=baseline,
+                                                   subtract_inertial=subtract_inertial,
+                                                   subtract_viscous=subtract_viscous, trajectory=trajectory,
+                                                   plant=plant)
+    ti_scale = terms.effective_inertia_kg_m2
+    velocities = np.array([t.velocity_deg_s for t in trials], dtype=np.float64)
+    off = [is_reflex_off(t.params) for t in trials]
+    with torch.no_grad():
+        ts_all = _np(reflex_torque(result, terms))
+    ramp = _np(result.on_ramp).astype(bool)
+    data = [_trial_arrays(result, b, ti_scale) for b in range(B)]
+    reflexes = [ts_all[b][ramp[b]] for b in range(B)]
+    tv_at = {e.velocity_deg_s: e.viscous_torque_nm for e in viscous}
+    excl = trial_exclusions(result)
     motor = _np(result.record.motor_torque)
     n_steps = _np(result.n_steps).astype(int)
     metrics = []
@@ -465,21 +641,24 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
         m = reflex_metrics(d["a"], reflexes[b], d["t"], onset_fraction=onset_fraction,
                            min_reflex_torque_nm=min_reflex_torque_nm, rising_window_deg=rising_window_deg,
                            plateau_fraction=plateau_fraction)
+        if excl[b]["reason"]:  # not a plain number: empty, with the reason
+            m.update({k: float("nan") for k in m if k not in ("shape_after_peak", "n_ramp_samples")})
+            m["shape_after_peak"] = "excluded"
         metrics.append(TrialMetrics(
             trial=b, label=trial.label, model=trial.params.model, **param_values(trial.params),
-            velocity_deg_s=float(velocities[b]), reflex_off=off[b], **m, saturated=bool(sat[b]),
-            left_joint_range=bool(left[b]),
+            velocity_deg_s=float(velocities[b]), reflex_off=off[b], **m, **excl[b],
             peak_resistance_torque_nm=float(d["T"].max()) if d["T"].size else float("nan"),
             max_abs_exo_torque_nm=float(np.abs(motor[b, :n_steps[b]]).max()),
-            viscous_torque_nm=float(tv_at.get(float(velocities[b]), float("nan")))))
+            viscous_torque_nm=float(tv_at.get(float(velocities[b]), float("nan"))),
+            trajectory_source=(list(result.trajectory_source)[b] if getattr(result, "trajectory_source", None)
+                               else "user")))
     settings = dict(onset_fraction=onset_fraction, min_reflex_torque_nm=min_reflex_torque_nm,
-                    rising_window_deg=rising_window_deg, plateau_fraction=plateau_fraction,
-                    baseline_velocity_deg_s=v_base, subtract_inertial=subtract_inertial,
-                    subtract_viscous=use_tv, viscous_damping_nm_s_per_rad=b_v, effective_inertia_kg_m2=inertia,
-                    extra_reflex_off_runs=extra_runs)
-    return StretchAnalysis(result, te, [d["t"] for d in data], [d["a"] for d in data], [d["T"] for d in data],
-                           reflexes, metrics, viscous, velocity_dependence(metrics), settings,
-                           inertial_scale=ti_scale, viscous_scale=tv_scale)
+                    rising_window_deg=rising_window_deg, plateau_fraction=plateau_fraction, **settings,
+                    profile=getattr(result.protocol, "profile", "custom"))
+    return StretchAnalysis(result, terms.baseline, [d["t"] for d in data], [d["a"] for d in data],
+                           [d["T"] for d in data], reflexes, metrics, viscous, velocity_dependence(metrics), settings,
+                           inertial_scale=ti_scale, viscous_scale=terms.viscous_damping_nm_s_per_rad, terms=terms,
+                           reflex_torque_nm=ts_all)
 
 
 def _check_balance(result, inertia: float, damping: float) -> None:
@@ -498,7 +677,8 @@ def _check_balance(result, inertia: float, damping: float) -> None:
 def velocity_dependence(metrics: Sequence[TrialMetrics]) -> list[dict[str, object]]:
     """Per parameter set (in first-appearance order): slope (per °/s), intercept and Pearson ``r``
     of each numeric metric in :data:`METRICS` against the stretch velocity, plus the velocities,
-    the shapes after the peak per velocity and the saturated velocities."""
+    the shapes after the peak per velocity, the saturated velocities and the excluded ones (trials
+    with a ``reason``: their metrics are NaN and so left out of the fits)."""
     groups: dict[tuple, list[TrialMetrics]] = {}
     for m in metrics:
         key = (m.model, *(getattr(m, k) for k in ReflexParams.GAINS + ReflexParams.THRESHOLDS))
@@ -520,6 +700,8 @@ def velocity_dependence(metrics: Sequence[TrialMetrics]) -> list[dict[str, objec
             row[f"{name}_n"] = int(np.isfinite(y).sum())
         row["shape_by_velocity"] = ";".join(f"{m.velocity_deg_s:g}:{m.shape_after_peak}" for m in ms)
         row["saturated_velocities_deg_s"] = ";".join(f"{m.velocity_deg_s:g}" for m in ms if m.saturated)
+        # trials with a reason (saturated, stalled, clonus, left the range) have empty metrics: not fitted
+        row["excluded_velocities_deg_s"] = ";".join(f"{m.velocity_deg_s:g}" for m in ms if m.reason)
         rows.append(row)
     return rows
 
@@ -559,3 +741,43 @@ def reference_rmse(sim_angle_deg, sim_torque_nm, ref_angle_deg, ref_torque_nm) -
         return float("nan"), 0
     err = np.interp(ra[inside], sa, st) - rt[inside]
     return float(np.sqrt(np.mean(err**2))), int(inside.sum())
+
+
+# ---------------------------------------------------------------------------------------------- McPherson
+#: McPherson et al. 2019 measured their reflex torque curve at this stretch velocity.
+MCPHERSON_VELOCITY_DEG_S = 90.0
+
+
+@dataclass(frozen=True)
+class McPhersonComparison:
+    """The hybrid G = 2, λ = 0.35 trial at 90 °/s against McPherson et al. 2019: ``rmse_nm`` at the
+    reference angles (:func:`reference_rmse`) and ``n_points``, or ``None`` with a ``reason``."""
+
+    rmse_nm: float | None
+    n_points: int
+    trial: int | None
+    reason: str = ""
+
+
+def mcpherson_comparison(an: StretchAnalysis, *, gain: float = 2.0, threshold: float = 0.35,
+                         reference: tuple[np.ndarray, np.ndarray] | None = None) -> McPhersonComparison:
+    """Compare the hybrid trial (``gain``, ``threshold``) at 90 °/s — McPherson's velocity, and only
+    there — with the reference curve (default the shipped McPherson 2019 curve). Without such a
+    trial, or when its metrics are excluded (saturated, stalled, …), ``rmse_nm`` is ``None`` and
+    ``reason`` says why."""
+    v = MCPHERSON_VELOCITY_DEG_S
+    idx = an.find(model="hybrid", gain=gain, threshold=threshold, velocity_deg_s=v)
+    if not idx:
+        have = sorted({m.velocity_deg_s for m in an.metrics})
+        why = (f"no {v:g} deg/s trial (velocities {', '.join(f'{x:g}' for x in have)})" if v not in have
+               else f"no hybrid G={gain:g} λ={threshold:g} trial at {v:g} deg/s")
+        return McPhersonComparison(None, 0, None, f"McPherson et al. 2019 measured at {v:g} deg/s: {why}; skipped")
+    b = idx[0]
+    if an.metrics[b].reason:
+        return McPhersonComparison(None, 0, b, f"trial {b} is excluded ({an.metrics[b].reason}); skipped")
+    ref_a, ref_t = load_mcpherson_reference() if reference is None else reference
+    mask = _np(an.result.stretch_mask[b]).astype(bool)
+    rmse, n = reference_rmse(_np(an.result.angle_deg[b])[mask], an.reflex_torque_nm[b][mask], ref_a, ref_t)
+    if n == 0:
+        return McPhersonComparison(None, 0, b, "the stretch does not overlap the reference's angles; skipped")
+    return McPhersonComparison(rmse, n, b)
