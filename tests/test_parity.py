@@ -280,7 +280,8 @@ def test_validate_cli_writes_exact_keys(tmp_path, capsys):
 # MuJoCo backend, over random protocols. Velocities of 10, 20, 40, 50, 80 °/s over 10–80° spans put
 # the ramp's end exactly on the 2 ms grid, where a clock that drifts by one ulp ends the ramp one
 # step late (issue 11: 4.05 N·m at step 1400 of the 40 °/s default stretch).
-# Measured max over the examples below (mujoco 4.0.1, torch 2.13): torque 2.4e-12 N·m, q 3.1e-14 rad.
+# Measured max over the examples below (mujoco 4.0.1, torch 2.13.0+cpu): torque 6.5e-13 N·m, q 6.7e-16 rad,
+# excitation 1.8e-14 (published 75.5 °/s, smooth ramp); 133 s for the 12 examples on 2 busy cores.
 TOL_STRETCH = {"torque_nm": 1e-9, "q_rad": 1e-11, "excitation": 1e-9}
 STRETCH_MODELS = [("none", 0.0, None), ("length", 2.0, None), ("velocity", 2.0, None), ("force", 3.0, None),
                   ("hybrid", 2.0, 0.35)]
@@ -289,9 +290,18 @@ GRID_VELOCITIES = [10.0, 20.0, 40.0, 50.0, 80.0]
 
 @st.composite
 def stretch_protocols(draw):
+    """(protocol, velocity, recorded): a custom protocol (step ramp, or the same ramp as a recording
+    when ``recorded``), the physiological profile (smooth ramp) or the published one (the shipped
+    90 °/s recording, or the smooth ramp at a velocity without one; feed-forward on, 20 ms hold),
+    with random angles, holds, delays and update periods."""
     from torchelbow.control.reflex import ReflexConfig
     from torchelbow.experiment.protocol import StretchProtocol
 
+    profile = draw(st.sampled_from(["custom", "custom", "physiological", "published"]))
+    if profile == "published":
+        velocity = draw(st.sampled_from([90.0, 75.5]))
+        hold_after = draw(st.floats(0.0, 0.1, **finite))
+        return StretchProtocol.published(hold_before_s=0.1, hold_after_s=hold_after), velocity, False
     velocity = draw(st.sampled_from(GRID_VELOCITIES) | st.floats(5.0, 120.0, **finite))
     spans = [s for s in (10.0, 20.0, 40.0, 80.0) if s / velocity <= 0.8] or [0.8 * velocity]
     span = draw(st.sampled_from(spans))
@@ -299,12 +309,15 @@ def stretch_protocols(draw):
     hold_before = draw(st.sampled_from([0.0, 0.1, 0.2]) | st.floats(0.0, 0.25, **finite))
     hold_after = draw(st.sampled_from([0.0, 0.1]) | st.floats(0.0, 0.15, **finite))
     delay = draw(st.sampled_from([0.0, 0.03]) | st.floats(0.0, 0.05, **finite))
-    period_steps = draw(st.sampled_from([None, 10]) | st.integers(1, 12))
+    ramp_steps = int(span / velocity / 0.002)
+    period_steps = draw(st.sampled_from([None, min(10, ramp_steps)]) | st.integers(1, min(12, ramp_steps)))
     reflex = ReflexConfig(delay_s=delay, period_s=None if period_steps is None else period_steps * 0.002)
-    protocol = StretchProtocol(start_deg=start, end_deg=start + span, hold_before_s=hold_before,
-                               hold_after_s=hold_after, reflex=reflex)
-    recorded = draw(st.booleans())
-    return protocol, velocity, recorded
+    geometry = dict(start_deg=start, end_deg=start + span, hold_before_s=hold_before, hold_after_s=hold_after,
+                    reflex=reflex)
+    if profile == "physiological":
+        accel = draw(st.none() | st.floats(0.01, span / velocity, **finite))
+        return StretchProtocol.physiological(**geometry, accel_time_s=accel), velocity, False
+    return StretchProtocol(**geometry), velocity, draw(st.booleans())
 
 
 def _recorded_ramp(protocol, velocity):
@@ -328,7 +341,7 @@ def _grid_case(hold_before, span, velocity, recorded, **reflex):
                             reflex=ReflexConfig(**reflex)), velocity, recorded)
 
 
-@settings(max_examples=8, deadline=None, derandomize=True, print_blob=True, database=None,
+@settings(max_examples=10, deadline=None, derandomize=True, print_blob=True, database=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(case=stretch_protocols())
 # ramp ends at 0.3 s and 0.6 s = steps 150 and 300, where MuJoCo's accumulated clock (d.time += h)
@@ -349,9 +362,10 @@ def test_closed_loop_stretch_whole_trials_agree(plant, mujocos, case):
     keep = ~(a.record.left_joint_range | b.record.left_joint_range)
     assert bool(keep[0])  # the reflexes-off trial always stays in range
     valid = a.valid & keep.unsqueeze(1)
-    errors = {"torque_nm": _max_err(a.resistance_torque_nm[valid], b.resistance_torque_nm[valid]),
+    errors = {"torque_nm": max(_max_err(a.resistance_torque_nm[valid], b.resistance_torque_nm[valid]),
+                               _max_err(a.feedback_torque_nm[valid], b.feedback_torque_nm[valid])),
               "q_rad": _max_err(a.record.q[valid], b.record.q[valid]),
               "excitation": _max_err(a.excitation[valid], b.excitation[valid])}
-    print(f"closed-loop stretch {velocity:g} deg/s, recorded={recorded}: "
+    print(f"closed-loop stretch {protocol.profile} {velocity:g} deg/s ({a.trajectory_source[0]}): "
           + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     _assert_within(errors, TOL_STRETCH, f"closed-loop stretch at {velocity} deg/s ({protocol})")

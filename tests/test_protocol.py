@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 
 import pytest
 import torch
@@ -298,3 +299,75 @@ def test_cuda_on_a_cpu_only_torch_is_refused():
 def test_unsupported_dtypes_are_refused(dtype):
     with pytest.raises(TypeError, match=r"dtype=torch\.\w+ is not supported; choose torch.float32 or torch.float64"):
         run_stretch([Trial(spasticity_preset("none"), 30.0)], SHORT, dtype=dtype)
+
+
+# ---------------------------------------------------------------------------------------------- published profile
+PUBLISHED_SHORT = dict(hold_before_s=0.1, hold_after_s=0.1)
+
+
+def test_passive_calibration_matches_a_slow_reflexes_off_stretch(plant):
+    """The model calibration (quasi-static limit of a slow stretch) against an actual slow
+    stretch at 5 °/s: the robot's torque on the ramp minus the joint damping's b·θ̇."""
+    from torchelbow.experiment.protocol import calibrate_passive_compensation
+
+    proto = StretchProtocol(start_deg=120.0, end_deg=130.0, hold_before_s=0.2, hold_after_s=0.0, ramp="smooth",
+                            accel_time_s=0.2)
+    table = calibrate_passive_compensation(plant, proto)
+    assert table.angle_range_deg == (115.0, 135.0)
+    with torch.no_grad():
+        slow = run_stretch([Trial(spasticity_preset("none"), 5.0)], proto, plant=plant)
+    ramp = slow.on_ramp[0] & (slow.time_s[0] > 0.6)  # the plateau at 5 °/s
+    measured = slow.resistance_torque_nm[0][ramp] - plant.damping * torch.deg2rad(slow.velocity_deg_s[0][ramp])
+    err = (measured - table(slow.angle_deg[0][ramp])).abs().max().item()
+    assert err < 0.1, err  # measured 0.050 N·m (the PI loop's ripple around the slow ramp; T_e here ≈ 1–3 N·m)
+
+
+def test_compensation_moves_the_passive_torque_into_the_feedforward(plant):
+    """Compensation changes neither the movement nor the reflex torque of a reflexes-off stretch
+    beyond the stated tolerance; it takes the elastic torque off the feedback (PID) part."""
+    from torchelbow.experiment.analysis import reflex_torque, reflex_torque_terms
+
+    trials = grid_trials([spasticity_preset("none")], [30.0, 90.0])
+    base = StretchProtocol.physiological(**PUBLISHED_SHORT)
+    with torch.no_grad():
+        off = run_stretch(trials, base, plant=plant)
+        comp = run_stretch(trials, replace(base, passive_compensation="model"), plant=plant)
+    assert off.compensation is None and comp.compensation is not None
+    torch.testing.assert_close(comp.feedforward_torque_nm + comp.feedback_torque_nm, comp.resistance_torque_nm)
+    ramp = off.on_ramp
+    # on the ramp the movement is the same within the PI loop's changed tracking (measured 0.049°);
+    # before it, compensation removes the start transient (the arm is held from t = 0: 0.47° less sag)
+    assert (off.angle_deg - comp.angle_deg)[ramp].abs().max().item() < 0.1
+    ts_off = reflex_torque(off, reflex_torque_terms(off, plant=plant)[0])
+    ts_comp = reflex_torque(comp, reflex_torque_terms(comp, plant=plant)[0])
+    # T_s of a reflexes-off stretch (≈ 0.11 N·m at 90 °/s, 0 at the baseline's 30 °/s) is unchanged:
+    # measured max difference 1.6e-3 N·m
+    assert (ts_off - ts_comp)[ramp].abs().max().item() < 0.01
+    # the feedback part no longer carries the passive elastic torque: measured max 3.8 → 0.50 / 0.97 N·m
+    for b in range(2):
+        fb_off, fb_comp = (r.feedback_torque_nm[b][ramp[b]].abs().max().item() for r in (off, comp))
+        assert fb_comp < 0.3 * fb_off, (b, fb_comp, fb_off)
+
+
+def test_published_profile_replays_the_recordings_and_agrees_with_mujoco(plant):
+    """Published profile (recorded 90 °/s trajectory, passive feed-forward, reflex every 20 ms with
+    no delay): the torch plant and MuJoCo agree to round-off over the whole trial, every model."""
+    proto = StretchProtocol.published()
+    trials = grid_trials(MODELS, [90.0]) + [Trial(spasticity_preset("hybrid", 2.0, 0.35), 45.0)]
+    with torch.no_grad():
+        a = run_stretch(trials, proto, plant=plant)
+    b = run_stretch(trials, proto, plant=plant, simulator="mujoco")
+    assert a.profile == b.profile == "published"
+    assert a.trajectory_source[:5] == ["recorded:stretch_90_deg_s.csv"] * 5 and a.trajectory_source[5] == "smooth ramp"
+    assert torch.equal(a.time_s, b.time_s)
+    valid = a.valid & ~(a.record.left_joint_range | b.record.left_joint_range).unsqueeze(1)
+    for name in ("resistance_torque_nm", "feedback_torque_nm", "feedforward_torque_nm"):
+        err = (getattr(a, name) - getattr(b, name))[valid].abs().max().item()
+        assert err < 1e-9, (name, err)  # measured 2.7e-13 N·m (force G = 3, which runs to the limit)
+    # the reflex is held for 20 ms (10 steps): excitation changes only at multiples of 10 steps
+    exc = a.excitation[1, :, a.muscle_names.index("BIClong")]
+    changes = torch.nonzero(exc[1:] != exc[:-1])[:, 0] + 1
+    assert changes.numel() > 0 and bool((changes % 10 == 0).all())
+    # recorded: holds at 80.17°, peaks near 160.5°
+    assert a.reference_deg[0, 0].item() == pytest.approx(80.168, abs=1e-3)
+    assert a.reference_deg[0, : int(a.n_steps[0])].max().item() == pytest.approx(160.5, abs=0.3)

@@ -88,6 +88,7 @@ from torchelbow.control.reflex import ReflexParams, spasticity_preset
 
 __all__ = [
     "METRICS",
+    "check_analysis_settings",
     "ReflexTorqueTerms",
     "reflex_torque",
     "reflex_torque_terms",
@@ -178,6 +179,18 @@ class PassiveBaseline:
 
 
 # ---------------------------------------------------------------------------------------------- metrics
+def check_analysis_settings(*, onset_fraction: float = 0.1, min_reflex_torque_nm: float = 0.1,
+                            rising_window_deg: float = 2.0, plateau_fraction: float = 0.9) -> None:
+    """Raise ``ValueError`` naming the setting and its range (call before any simulation)."""
+    checks = (("onset_fraction", onset_fraction, lambda x: 0 < x <= 1, "(0, 1]"),
+              ("min_reflex_torque_nm", min_reflex_torque_nm, lambda x: x >= 0, "[0, inf) N·m"),
+              ("rising_window_deg", rising_window_deg, lambda x: x >= 0, "[0, inf) deg"),
+              ("plateau_fraction", plateau_fraction, lambda x: 0 < x <= 1, "(0, 1]"))
+    for name, value, ok, allowed in checks:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+            raise ValueError(f"{name} must lie in {allowed}, got {value!r}")
+
+
 def reflex_metrics(angle_deg, reflex_torque_nm, time_s=None, *, onset_fraction: float = 0.1,
                    min_reflex_torque_nm: float = 0.1, rising_window_deg: float = 2.0,
                    plateau_fraction: float = 0.9) -> dict[str, float | str]:
@@ -187,10 +200,8 @@ def reflex_metrics(angle_deg, reflex_torque_nm, time_s=None, *, onset_fraction: 
     ``angle_at_peak_deg``, ``time_at_peak_s``, ``onset_angle_deg``, ``onset_time_s``,
     ``reflex_stiffness_nm_per_deg``, ``end_reflex_torque_nm``, ``shape_after_peak``, ``n_ramp_samples``.
     """
-    if not 0 < onset_fraction <= 1:
-        raise ValueError(f"onset_fraction must lie in (0, 1], got {onset_fraction}")
-    if not min_reflex_torque_nm >= 0:
-        raise ValueError(f"min_reflex_torque_nm must be ≥ 0 N·m, got {min_reflex_torque_nm}")
+    check_analysis_settings(onset_fraction=onset_fraction, min_reflex_torque_nm=min_reflex_torque_nm,
+                            rising_window_deg=rising_window_deg, plateau_fraction=plateau_fraction)
     a = np.asarray(angle_deg, dtype=np.float64).ravel()
     ts = np.asarray(reflex_torque_nm, dtype=np.float64).ravel()
     t = np.full_like(a, np.nan) if time_s is None else np.asarray(time_s, dtype=np.float64).ravel()
@@ -617,6 +628,8 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
     ``T_e``; at every velocity with ``subtract_viscous``; per velocity and trajectory for the
     reflex-off difference) are run in one extra batch.
     """
+    check_analysis_settings(onset_fraction=onset_fraction, min_reflex_torque_nm=min_reflex_torque_nm,
+                            rising_window_deg=rising_window_deg, plateau_fraction=plateau_fraction)
     trials = result.trials
     B = len(trials)
     terms, viscous, settings = reflex_torque_terms(result, definition=definition, baseline=baseline,

@@ -616,7 +616,7 @@ def calibrate_passive_compensation(plant: ElbowPlant | None = None, protocol: St
     state = plant.initial_state(clinical_deg_to_joint_rad(angles), 0.0, 0.0)
     obs = plant.observe(state)
     torque = obs.muscle_torque.sum(dim=1) + obs.passive_torque  # joint torque the robot must cancel
-    return PassiveCompensation(angles, torque)
+    return PassiveCompensation(angles, torque, source="model: slow reflexes-off stretch (quasi-static)")
 
 
 def _resolve_compensation(protocol: StretchProtocol, plant: ElbowPlant):
@@ -775,9 +775,10 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
             model, the timestep and (for the derived normalisers and the calibration) the geometry.
         trajectory: replaces the protocol's ramps (e.g. a ``RecordedTrajectory``); its batch must be
             1 or ``len(trials)``; velocities of the trials are then labels only.
-        law: a reflex law replacing the equations (e.g. a neural reflex), same signature as
-            :class:`~torchelbow.control.reflex.EquationReflex`.
-        drive: supraspinal drive ``C``: ``f(obs) -> (B, M)`` (default relaxed, 0).
+        law: a reflex law replacing the equations (e.g. a neural reflex): a ``ReflexLaw`` or a
+            ``ConditionedReflexLaw`` (bound to the trials).
+        drive: supraspinal drive ``C``: a Controller ``(obs, state) -> (B, M)`` or ``f(obs) -> (B, M)``
+            (default relaxed, 0).
         dtype, device: of the torch plant built here (float32/float64; ``cpu`` or ``cuda``).
         compile, checkpoint_every: passed to :func:`~torchelbow.sim.rollout.rollout` (torch simulator).
         record: the :data:`~torchelbow.sim.rollout.RECORD_FIELDS` to keep (default all; ``time`` is always
@@ -817,8 +818,7 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
     if isinstance(trajectory, RampAndHold):
         ramp_starts = torch.full((B,), protocol.hold_before_s, dtype=plant.dtype, device=plant.device)
         ramp_end = ramp_starts + trajectory.ramp_duration_s(plant.dtype, plant.device)
-    elif sources == ["user"] * B and protocol.ramp == "step" and not hasattr(trajectory, "accel_time_s"):
-        # a user's recording: the whole of it (as before profiles existed)
+    elif sources == ["user"] * B:  # a user's trajectory: the whole of it is the ramp
         ramp_starts = torch.zeros(B, dtype=plant.dtype, device=plant.device)
         ramp_end = trajectory.duration_s(plant.dtype, plant.device).expand(B)
     else:
