@@ -9,8 +9,8 @@ derivative of the length: autograd dL/dq and a central finite difference.
 Measured (mujoco 4.0.1, torch 2.13, x86-64, float64) -- the tolerances below are ~10x these:
 
 * wrap switches of the project model: BRA leaves ``TRI_wrap`` at q = 0.781952 rad (wraps below),
-  the three triceps start wrapping it at q = 1.242825 rad (wrap above); docs/physics.md's "about 1.1"
-  and "about 1.4" are rough.
+  the three triceps start wrapping it at q = 1.242825 rad (wrap above); docs/physics.md §2 (E1) quotes
+  these values.
 * far from a switch (> 1e-2 rad): |dL| <= 6.4e-16 m, |dJ| <= 3.9e-16 m/rad.
 * close to a switch the wrap arc is tiny and MuJoCo's ``acos`` of a cosine near 1 loses digits
   (in MuJoCo and in torch alike, with different round-off): the length error grows like

@@ -7,7 +7,7 @@ setting), half of every part each:
 * one step from ``n_states`` random states spread uniformly over the joint range (random
   ``qdot``, activation and control, muscle controls partly outside ``ctrlrange`` so that the clamp
   is exercised): tendon length and moment (E1) against ``d.ten_length`` / ``d.ten_J``, every
-  actuator force (E2) and the acceleration the Euler step used (E3, E4);
+  actuator force (E2) and the acceleration the Euler step used (E4);
 * ``n_rollouts`` open-loop rollouts of ``n_steps`` steps under random smooth controls
   (:func:`smooth_controls`). A rollout whose joint angle leaves the joint range (where MuJoCo's
   soft joint limit acts, which the torch plant does not model) is screened out on the MuJoCo

@@ -124,7 +124,7 @@ def _common(p: argparse.ArgumentParser, *, out_default: str, normalizers_default
     a.add_argument("--min-reflex-torque-nm", type=float, default=0.1,
                    help="a trial has a reflex when its peak T_s reaches this, N·m (default 0.1)")
     a.add_argument("--plain-reflex-torque", action="store_true",
-                   help="T_s = T_total - T_e only (DESIGN §5), without removing the measured viscous and "
+                   help="T_s = T_total - T_e only (docs/physics.md §5.2), without removing the measured viscous and "
                         "inertial torques")
     a.add_argument("--no-timeseries", action="store_true", help="do not write timeseries.parquet")
     a.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
