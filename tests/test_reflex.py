@@ -14,17 +14,31 @@ from torchelbow.control.reflex import (
     PAPER_NORMALIZERS,
     EquationReflex,
     ReflexConfig,
+    ReflexLaw,
     ReflexLoop,
     ReflexParams,
+    bind_reflex_law,
     derive_normalizers,
+    memoryless,
     spasticity_preset,
 )
+from torchelbow.control.neural import NeuralReflex, NeuralReflexConfig
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
 from torchelbow.sim.state import Observation
 
 
 @pytest.fixture(scope="module")
 def plant() -> ElbowPlant:
     return ElbowPlant(gravity=False)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small ops: one intra-op thread is fastest (and much faster on a shared 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def test_derived_normalizers_match_paper_table_within_5_percent(plant):
@@ -34,6 +48,35 @@ def test_derived_normalizers_match_paper_table_within_5_percent(plant):
             assert abs(ours - paper) <= 0.05 * paper, f"{muscle} {key}: derived {ours:.4g} vs paper {paper}"
     # docs/physics.md: BIClong's v_max derives to 0.174 m/s where the paper wrote 0.18
     assert derived.v_max[0] == pytest.approx(0.174, abs=5e-4)
+
+
+def test_derived_normalizers_of_every_muscle_equal_mujocos_own_values(plant):
+    """Every reflex muscle, every normaliser, against values computed by MuJoCo itself from the shipped
+    model (independent of the torch geometry and MJCF parser): l_0 and l_r from MuJoCo's
+    actuator_length at 80° and 160°, v_max = 1.5 L0 with L0 = lengthrange span / range span, f_max =
+    1.2 F0 with F0 MuJoCo's compiled force (gainprm[2])."""
+    import mujoco
+
+    from torchelbow.assets import default_model_path
+
+    m = mujoco.MjModel.from_xml_path(str(default_model_path()))
+    d = mujoco.MjData(m)
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name) for name in PAPER_NORMALIZERS.muscles]
+
+    def lengths(theta_deg):
+        d.qpos[0] = math.radians(180.0 - theta_deg)
+        mujoco.mj_forward(m, d)
+        return d.actuator_length[ids].copy()
+
+    at_start, at_end = lengths(80.0), lengths(160.0)
+    span = m.actuator_lengthrange[ids, 1] - m.actuator_lengthrange[ids, 0]
+    expected = {"l_0": at_start, "l_r": abs(at_end - at_start),
+                "v_max": 1.5 * span / (m.actuator_gainprm[ids, 1] - m.actuator_gainprm[ids, 0]),
+                "f_max": 1.2 * m.actuator_gainprm[ids, 2]}
+    derived = derive_normalizers(plant, start_deg=80.0, end_deg=160.0)
+    for key, values in expected.items():
+        for r, muscle in enumerate(PAPER_NORMALIZERS.muscles):
+            assert getattr(derived, key)[r] == pytest.approx(float(values[r]), rel=1e-12), f"{muscle} {key}"
 
 
 def test_normalizers_follow_the_protocol_angles(plant):
@@ -49,7 +92,7 @@ def test_unknown_muscle_name_is_an_error(plant):
     with pytest.raises(KeyError, match="unknown muscle 'BRD'.*BIClong"):
         derive_normalizers(plant, muscles=("BIClong", "BRD"))
     with pytest.raises(KeyError, match="unknown muscle"):
-        ReflexLoop(plant, lambda l, v, f: l, ReflexConfig(muscles=("biceps",)))
+        ReflexLoop(plant, memoryless(lambda l, v, f: l), ReflexConfig(muscles=("biceps",)))
 
 
 @pytest.mark.parametrize("name, value, match", [
@@ -75,7 +118,7 @@ def test_bad_reflex_config(kwargs, match):
 
 def test_period_must_be_multiple_of_timestep(plant):
     with pytest.raises(ValueError, match="multiple of the plant timestep"):
-        ReflexLoop(plant, lambda l, v, f: l, ReflexConfig(period_s=0.003))
+        ReflexLoop(plant, memoryless(lambda l, v, f: l), ReflexConfig(period_s=0.003))
 
 
 def test_presets_table_one():
@@ -88,23 +131,37 @@ def test_presets_table_one():
         spasticity_preset("spring", 1)
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(gain=3), r"'none' \(reflexes off\) takes no gain or threshold, got gain=3"),
+    (dict(threshold=0.2), r"takes no gain or threshold, got threshold=0.2"),
+    (dict(gain=1.0, threshold=0.35), r"got gain=1.0, threshold=0.35"),
+])
+def test_reflexes_off_refuses_a_gain_instead_of_ignoring_it(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        spasticity_preset("none", **kwargs)
+    assert spasticity_preset("none").as_dict()["gain_length"] == 0.0  # without one it is the reflex-off set
+
+
 @settings(max_examples=60, deadline=None)
 @given(l=st.floats(0.2, 0.5), v=st.floats(-0.5, 0.5), f=st.floats(0.0, 1500.0),
        g=st.tuples(st.floats(0, 3), st.floats(0, 3), st.floats(0, 3)),
        lam=st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1)))
 def test_equation_reflex_matches_scalar_equations(l, v, f, g, lam):
-    """E5–E9 written out with Python floats for BIClong with the paper constants."""
+    """E5–E9 written out with Python floats for every reflex muscle with the paper's table constants."""
     params = ReflexParams(*g, *lam)
     law = EquationReflex(params, PAPER_NORMALIZERS)
     t = lambda x: torch.full((1, 3), x, dtype=torch.float64)  # noqa: E731
-    out = law(t(l), t(v), t(f))[0, 0].item()
-    l0, lr, vmax, fmax = 0.36, 0.054, 0.18, 729.0
-    A = 3 * lr / (l0 + lr)
-    lt, vt, ft = l0 + lam[0] * lr, lam[1] * vmax, lam[2] * fmax
-    r_l = (l - lt) / (l0 + lr) if l >= lt else 0.0
-    r_v = A * (v - vt) / vmax if v >= vt else 0.0
-    r_f = A * (f - ft) / fmax if f >= ft else 0.0
-    assert out == pytest.approx(g[0] * r_l + g[1] * r_v + g[2] * r_f, rel=1e-12, abs=1e-12)
+    out = law(t(l), t(v), t(f), None)[0][0].tolist()
+    table = {"BIClong": (0.36, 0.054, 0.18, 729.0), "BICshort": (0.28, 0.054, 0.20, 508.0),
+             "BRA": (0.12, 0.024, 0.13, 1171.0)}  # docs/physics.md §3, typed in from the paper
+    for r, muscle in enumerate(PAPER_NORMALIZERS.muscles):
+        l0, lr, vmax, fmax = table[muscle]
+        A = 3 * lr / (l0 + lr)
+        lt, vt, ft = l0 + lam[0] * lr, lam[1] * vmax, lam[2] * fmax
+        r_l = (l - lt) / (l0 + lr) if l >= lt else 0.0
+        r_v = A * (v - vt) / vmax if v >= vt else 0.0
+        r_f = A * (f - ft) / fmax if f >= ft else 0.0
+        assert out[r] == pytest.approx(g[0] * r_l + g[1] * r_v + g[2] * r_f, rel=1e-12, abs=1e-12), muscle
 
 
 def _obs_sequence(plant, values):
@@ -123,7 +180,7 @@ def _obs_sequence(plant, values):
 def test_delay_line_is_a_true_delay(plant, delay_s, expected_lag):
     """The law sees the length ``delay`` seconds ago; fractional delays interpolate linearly; the
     samples before t0 are the plant at t0."""
-    law = lambda l, v, f: l * 1e-3  # noqa: E731  (excitation = length/1000, stays inside [0, 1])
+    law = memoryless(lambda l, v, f: l * 1e-3)  # excitation = length/1000, stays inside [0, 1]
     loop = ReflexLoop(plant, law, ReflexConfig(delay_s=delay_s))
     state = loop.initial_state(1, torch.float64, "cpu")
     lengths = [100.0 + k for k in range(40)]
@@ -136,7 +193,7 @@ def test_delay_line_is_a_true_delay(plant, delay_s, expected_lag):
 
 
 def test_update_period_holds_between_updates(plant):
-    law = lambda l, v, f: l * 1e-3  # noqa: E731
+    law = memoryless(lambda l, v, f: l * 1e-3)
     loop = ReflexLoop(plant, law, ReflexConfig(delay_s=0.0, period_s=0.020))
     state = loop.initial_state(1, torch.float64, "cpu")
     seen = []
@@ -147,7 +204,7 @@ def test_update_period_holds_between_updates(plant):
 
 
 def test_excitation_is_clipped_and_only_reflex_muscles_get_reflex(plant):
-    loop = ReflexLoop(plant, lambda l, v, f: l, ReflexConfig(delay_s=0.0),
+    loop = ReflexLoop(plant, memoryless(lambda l, v, f: l), ReflexConfig(delay_s=0.0),
                       drive=lambda obs: torch.full_like(obs.act, 0.2))
     state = loop.initial_state(1, torch.float64, "cpu")
     exc, _ = loop(_obs_sequence(plant, [5.0])[0], state)
@@ -163,7 +220,75 @@ def test_gradcheck_equation_reflex():
 
     def fn(g, lam):
         law = EquationReflex(ReflexParams(g[0], g[1], g[2], lam[0], lam[1], lam[2]), PAPER_NORMALIZERS)
-        return law(l, v, f)
+        return law(l, v, f, None)[0]
 
     assert torch.autograd.gradcheck(fn, (g, lam))
     assert math.isfinite(fn(g, lam).sum().item())
+
+
+# ----------------------------------------------------------------------------- the reflex-law contract
+def test_reflex_law_contract_errors(plant):
+    with pytest.raises(TypeError, match=r"law must be a ReflexLaw.*memoryless\(f\)"):
+        ReflexLoop(plant, lambda l, v, f: l)  # a plain f(l, v, f) must be wrapped: memoryless(f)
+    net = NeuralReflex(NeuralReflexConfig(hidden=4, layers=1), PAPER_NORMALIZERS)
+    with pytest.raises(TypeError, match="bind the NeuralReflex to the trials first"):
+        ReflexLoop(plant, net)
+    law = EquationReflex(spasticity_preset("length", 1.0), PAPER_NORMALIZERS)
+    assert isinstance(law, ReflexLaw) and bind_reflex_law(law, [spasticity_preset("velocity", 2.0)]) is law
+    bound = bind_reflex_law(net, [spasticity_preset("length", 1.0), spasticity_preset("length", 2.0)])
+    assert isinstance(bound, ReflexLaw) and bound.condition.shape == (2, 3, 6)
+    with pytest.raises(TypeError, match="got int"):
+        bind_reflex_law(3, [])
+
+
+class _CountingDrive:
+    """A stateful drive (a plant-level Controller): C = 0.01 × (steps taken so far) on every muscle."""
+
+    def initial_state(self, batch_size, dtype, device):
+        return torch.zeros(batch_size, dtype=dtype, device=device)
+
+    def __call__(self, obs, state):
+        return 0.01 * state.unsqueeze(1).expand_as(obs.act), state + 1
+
+
+def test_drive_is_a_controller_whose_state_travels_in_the_loop_state(plant):
+    loop = ReflexLoop(plant, memoryless(lambda l, v, f: 0 * l), ReflexConfig(delay_s=0.0), drive=_CountingDrive())
+    state = loop.initial_state(2, torch.float64, "cpu")
+    seen = []
+    for obs in _obs_sequence(plant, [0.0] * 4):
+        obs = Observation(*(x.expand(2, *x.shape[1:]) for x in obs))
+        exc, state = loop(obs, state)
+        seen.append(exc[:, 0].tolist())
+    assert seen == [[0.0, 0.0], [0.01, 0.01], [0.02, 0.02], [0.03, 0.03]]
+    assert state.drive.tolist() == [4.0, 4.0]
+
+
+def _gru_stretch_grads(plant, net, trials, protocol, checkpoint_every):
+    net.zero_grad()
+    result = run_stretch(trials, protocol, plant=plant, law=net, checkpoint_every=checkpoint_every)
+    loss = (result.resistance_torque_nm ** 2).mean()
+    loss.backward()
+    return loss.detach(), [p.grad.clone() for p in net.parameters()]
+
+
+def test_gru_law_with_checkpointing_gives_the_same_gradients(plant):
+    """The GRU's hidden state travels in the loop state: a checkpointed rollout recomputes each chunk
+    from its saved state, and its gradients equal the plain rollout's."""
+    protocol = StretchProtocol(start_deg=80.0, end_deg=84.0, hold_before_s=0.01, hold_after_s=0.01,
+                               normalizers=PAPER_NORMALIZERS, reflex=ReflexConfig(delay_s=0.004))
+    torch.manual_seed(0)
+    net = NeuralReflex(NeuralReflexConfig(arch="gru", hidden=8, layers=1, gru_hidden=4), PAPER_NORMALIZERS)
+    with torch.no_grad():
+        net.head.bias.add_(0.2)  # an active reflex, so that the torque depends on the network
+    trials = [Trial(spasticity_preset("hybrid", 2.0), 90.0), Trial(spasticity_preset("length", 1.0), 60.0)]
+    loss, grads = _gru_stretch_grads(plant, net, trials, protocol, None)
+    loss_ck, grads_ck = _gru_stretch_grads(plant, net, trials, protocol, 8)
+    assert float(loss) > 0 and torch.equal(loss, loss_ck)
+    assert all(float(g.abs().max()) > 0 for g in grads[-2:])  # the head's gradient is live
+    for g, g_ck in zip(grads, grads_ck):
+        torch.testing.assert_close(g_ck, g, rtol=1e-12, atol=1e-15)
+    # the same bound law runs a second rollout from a zero hidden state: identical torque
+    law = net.bind(trials)
+    with torch.no_grad():
+        first, second = (run_stretch(trials, protocol, plant=plant, law=law).resistance_torque_nm for _ in range(2))
+    assert torch.equal(first, second)

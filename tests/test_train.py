@@ -89,16 +89,14 @@ def test_output_is_in_unit_interval_and_zero_is_reachable(norms, arch):
     net = _net(norms, arch)
     law = net.bind([spasticity_preset("hybrid", 2.0)] * 5)
     x = torch.randn(5, 3, dtype=torch.float64)
-    out = law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs())
+    out, _ = law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs(), law.initial_state(5))
     assert out.shape == (5, 3) and bool(((out >= 0) & (out <= 1)).all())
     with torch.no_grad():
         net.head.bias.fill_(-100.0)
-    law.reset()
-    assert bool((law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs()) == 0).all())  # exactly no reflex
+    assert bool((law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs(), law.initial_state(5))[0] == 0).all())  # exactly no reflex
     with torch.no_grad():
         net.head.bias.fill_(100.0)
-    law.reset()
-    assert bool((law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs()) == 1).all())
+    assert bool((law(0.3 + 0.05 * x, 0.2 * x, 300 * x.abs(), law.initial_state(5))[0] == 1).all())
 
 
 def test_gru_step_calls_equal_the_sequence_form(norms):
@@ -107,23 +105,26 @@ def test_gru_step_calls_equal_the_sequence_form(norms):
     law = net.bind(trials)
     g = torch.Generator().manual_seed(1)
     l, v, f = (torch.rand(2, 7, 3, generator=g, dtype=torch.float64) for _ in range(3))
-    steps = torch.stack([law(l[:, k], v[:, k], 500 * f[:, k]) for k in range(7)], dim=1)
+    state, outs = law.initial_state(2), []
+    for k in range(7):
+        out, state = law(l[:, k], v[:, k], 500 * f[:, k], state)
+        outs.append(out)
+    steps = torch.stack(outs, dim=1)
     seq, _ = net.sequence(l, v, 500 * f, law.condition)
     assert torch.allclose(steps, seq, atol=1e-14, rtol=0)
-    law.reset()
-    assert law.hidden is None
-    state = law.initial_state(2)  # functional form: same outputs, self.hidden untouched
+    # the law keeps no state of its own: run again from the initial state, same outputs
+    state = law.initial_state(2)
     for k in range(7):
-        out, state = law.step(l[:, k], v[:, k], 500 * f[:, k], state)
+        out, state = law(l[:, k], v[:, k], 500 * f[:, k], state)
         assert torch.allclose(out, steps[:, k], atol=1e-14, rtol=0)
-    assert law.hidden is None
+    assert not hasattr(law, "hidden")
 
 
 def test_bound_law_rejects_a_wrong_batch(norms):
     law = _net(norms).bind([spasticity_preset("length", 1.0)] * 3)
     x = torch.zeros(4, 3, dtype=torch.float64)
     with pytest.raises(ValueError, match="bound to 3 trials"):
-        law(x, x, x)
+        law(x, x, x, None)
 
 
 # ----------------------------------------------------------------------------------- training
@@ -200,9 +201,11 @@ def test_reflex_checkpoint_round_trip(tmp_path, norms, arch):
     trials = [Trial(spasticity_preset("hybrid", g), 50.0) for g in (1.0, 2.5)]
     g = torch.Generator().manual_seed(2)
     la, lb = net.bind(trials), loaded.bind(trials)
+    sa, sb = la.initial_state(2), lb.initial_state(2)
     for _ in range(3):
         l, v, f = (torch.rand(2, 3, generator=g, dtype=torch.float64) for _ in range(3))
-        assert torch.equal(la(0.3 + 0.05 * l, v, 400 * f), lb(0.3 + 0.05 * l, v, 400 * f))
+        (ea, sa), (eb, sb) = la(0.3 + 0.05 * l, v, 400 * f, sa), lb(0.3 + 0.05 * l, v, 400 * f, sb)
+        assert torch.equal(ea, eb)
     assert loaded.normalizers() == net.normalizers()
 
 

@@ -205,18 +205,22 @@ def equation_law(condition: torch.Tensor, norms: ReflexNormalizers) -> EquationR
 
 
 class RecordingLaw(nn.Module):
-    """Wraps a reflex law and stores every call's inputs and output (detached): after a rollout,
-    :meth:`stacked` gives (B, calls, R) tensors of length, velocity, force and excitation."""
+    """Wraps a reflex law (a :class:`~torchelbow.control.reflex.ReflexLaw`, and one itself) and stores
+    every call's inputs and output (detached): after a rollout, :meth:`stacked` gives (B, calls, R)
+    tensors of length, velocity, force and excitation."""
 
     def __init__(self, law):
         super().__init__()
         self.law = law
         self.calls: list[tuple[torch.Tensor, ...]] = []
 
-    def forward(self, length, velocity, force):
-        out = self.law(length, velocity, force)
+    def initial_state(self, batch_size, dtype, device):
+        return self.law.initial_state(batch_size, dtype, device)
+
+    def forward(self, length, velocity, force, state):
+        out, state = self.law(length, velocity, force, state)
         self.calls.append(tuple(x.detach() for x in (length, velocity, force, out)))
-        return out
+        return out, state
 
     def stacked(self) -> dict[str, torch.Tensor]:
         if not self.calls:
@@ -405,7 +409,7 @@ def train_imitation(net: NeuralReflex, data: ImitationData, norms: ReflexNormali
             if gains is not None:
                 ck = _regain(ck, gains, g)
             law_c = ck if not net.recurrent else ck.unsqueeze(1)
-            yk = equation_law(law_c, norms)(lk, vk, fk).clamp(0.0, 1.0)
+            yk = equation_law(law_c, norms).excitation(lk, vk, fk).clamp(0.0, 1.0)
             l, v, f = torch.cat([lk, l[k:]]), torch.cat([vk, v[k:]]), torch.cat([fk, f[k:]])
             y, c = torch.cat([yk, y[k:]]), torch.cat([ck, c[k:]])
         if not net.recurrent:

@@ -22,28 +22,28 @@ Two architectures (``NeuralReflexConfig.arch``):
 
 * ``"mlp"``: memoryless, ``features -> MLP -> (FiLM by the condition) -> linear -> clip``.
 * ``"gru"``: ``features -> MLP encoder -> GRU -> (FiLM) -> linear head -> clip`` (the head also
-  sees the encoder features). The GRU advances once per call of the law. The current
+  sees the encoder features). The GRU advances once per call of the law. The
   :class:`~torchelbow.control.reflex.ReflexLoop` calls the law at every plant step, also with a ZOH
   ``period_s`` (it then uses the output only at the updates), so the GRU's time step is the plant
   step; training data recorded through the same loop (``train.reflex.RecordingLaw``) matches.
 
 Using it as a reflex law
 ------------------------
-:class:`~torchelbow.control.reflex.ReflexLoop` calls ``law(length, velocity, tension)`` without the trial
-parameters and without a state. So a network is *bound* to the trials first::
+A :class:`NeuralReflex` is a :class:`~torchelbow.control.reflex.ConditionedReflexLaw`: its
+:meth:`~NeuralReflex.bind` gives, for a batch of trials, a
+:class:`~torchelbow.control.reflex.ReflexLaw` — a :class:`BoundNeuralReflex` holding the (B, R, 6)
+condition::
 
     net = load_reflex_checkpoint("hybrid.pt")
-    law = net.bind(trials)            # or net.bind(stacked ReflexParams)
-    run_stretch(trials, protocol, law=law)             # or backend="mujoco"
+    run_stretch(trials, protocol, law=net)             # bound to the trials' parameters, or backend="mujoco"
+    law = net.bind(trials)                             # the same, by hand
+    state = law.initial_state(len(trials), torch.float64, "cpu")
+    excitation, state = law(length, velocity, force, state)
 
-:meth:`NeuralReflex.bind` returns a :class:`BoundNeuralReflex`, an ``nn.Module`` with exactly the
-EquationReflex signature. It holds the (B, R, 6) condition and, for the GRU, the hidden state,
-which starts at zero on the first call and is carried between calls: **use one bound law per
-rollout** (bind again, or call :meth:`BoundNeuralReflex.reset`, before the next rollout — reusing
-it would start the next rollout from the previous one's final hidden state; and do not combine a
-GRU law with ``checkpoint_every``). The MLP is stateless and a bound MLP law may be reused, also
-with ``compile=True`` and ``checkpoint_every``. :meth:`BoundNeuralReflex.initial_state` /
-:meth:`BoundNeuralReflex.step` give the GRU in functional form for a loop that owns the state.
+The GRU's hidden state (B, R, gru_hidden) is the law's state: it starts at zero
+(:meth:`BoundNeuralReflex.initial_state`) and is carried in the rollout's loop state, not on the
+object — so a bound law may be reused across rollouts, and GRU laws work with ``checkpoint_every``
+(the recomputed chunks start from their saved state). The MLP's state is ``None``.
 
 Checkpoints
 -----------
@@ -71,7 +71,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, ReflexNormalizers, ReflexParams
+from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, ReflexLaw, ReflexNormalizers, ReflexParams
 from torchelbow.sim.state import Observation
 
 __all__ = [
@@ -365,7 +365,8 @@ class NeuralReflex(nn.Module):
         return self._head(torch.cat([out, e], dim=-1), condition, clip), hn.reshape(B, R, -1)
 
     def bind(self, params: ReflexParams | Sequence[Any]) -> BoundNeuralReflex:
-        """A reflex law with the EquationReflex signature for these trials (see the module docstring).
+        """The :class:`~torchelbow.control.reflex.ReflexLaw` of this network for a batch of trials
+        (the :class:`~torchelbow.control.reflex.ConditionedReflexLaw` contract).
 
         ``params``: the trials (anything with ``.params``), ReflexParams per trial, or one
         ReflexParams broadcastable to (B, R). Warns when the trials' spasticity model differs from
@@ -380,27 +381,19 @@ class NeuralReflex(nn.Module):
 
 
 class BoundNeuralReflex(nn.Module):
-    """``law(length, velocity, tension) -> excitation`` (B, R) in [0, 1]: a :class:`NeuralReflex`
-    bound to a (B, R, 6) condition. Its parameters are the network's (shared, not copied).
+    """A :class:`NeuralReflex` bound to a (B, R, 6) condition: a
+    :class:`~torchelbow.control.reflex.ReflexLaw` ``law(length, velocity, tension, state) ->
+    (excitation (B, R) in [0, 1], state)``. Its parameters are the network's (shared, not copied).
 
-    GRU state, two ways:
-
-    * attribute (what :class:`~torchelbow.control.reflex.ReflexLoop` uses today): ``forward`` carries the
-      hidden state in ``self.hidden`` between calls — one bound law per rollout, or :meth:`reset`
-      in between. Not compatible with ``run_stretch(..., checkpoint_every=...)`` (the recomputation
-      would replay the steps from the already advanced state);
-    * functional: ``initial_state(batch_size, dtype, device)`` and
-      ``step(length, velocity, force, state) -> (excitation, state)``, for a loop that keeps the
-      law's state in its own state (proposed for ReflexLoop; compatible with checkpointing/compile).
-
-    The MLP is stateless: its bound law may be reused across rollouts.
+    The state is the GRU's hidden state (B, R, gru_hidden) (``None`` for the MLP), from
+    :meth:`initial_state`; the module keeps none itself, so one bound law serves any number of
+    rollouts, checkpointed or compiled.
     """
 
     def __init__(self, net: NeuralReflex, condition: torch.Tensor):
         super().__init__()
         self.net = net
         self.condition = condition
-        self.hidden: torch.Tensor | None = None
 
     @property
     def muscles(self) -> tuple[str, ...]:
@@ -410,10 +403,6 @@ class BoundNeuralReflex(nn.Module):
     def stateful(self) -> bool:
         return self.net.recurrent
 
-    def reset(self) -> None:
-        """Forget the hidden state (the next call starts from zero, as at a rollout's start)."""
-        self.hidden = None
-
     def _condition(self, B: int) -> torch.Tensor:
         cond = self.condition
         if cond.shape[0] not in (1, B):
@@ -422,48 +411,52 @@ class BoundNeuralReflex(nn.Module):
 
     def initial_state(self, batch_size: int, dtype: torch.dtype | None = None, device=None) -> torch.Tensor | None:
         """Zero hidden state (B, R, gru_hidden) for the GRU, ``None`` for the MLP."""
+        self._condition(batch_size)
         if not self.net.recurrent:
             return None
         return torch.zeros(batch_size, self.net.n_muscles, self.net.config.gru_hidden,
                            dtype=dtype or self.net.dtype, device=device or self.net.l_0.device)
 
-    def step(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor,
-             state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Functional form: excitation and the next state; ``self.hidden`` is not touched."""
-        return self.net(length, velocity, force, self._condition(length.shape[0]), state)
-
-    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
+    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor,
+                state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One step: excitation (B, R) and the next state (GRU hidden, or ``None``)."""
         B = length.shape[0]
-        if self.hidden is not None and self.hidden.shape[0] != B:
-            raise ValueError(f"batch size changed from {self.hidden.shape[0]} to {B} without reset(); "
-                             "bind the network again for a new rollout")
-        out, hidden = self.net(length, velocity, force, self._condition(B), self.hidden)
-        if self.net.recurrent:
-            self.hidden = hidden
-        return out
+        if state is not None and state.shape[0] != B:
+            raise ValueError(f"the state is for a batch of {state.shape[0]}, the feedback for {B}")
+        if self.net.recurrent and state is None:
+            raise ValueError("a GRU law needs its state: start from initial_state(batch_size, dtype, device)")
+        return self.net(length, velocity, force, self._condition(B), state)
 
 
 class ConcatLaw(nn.Module):
     """Several reflex laws side by side on consecutive batch slices (e.g. one network per
-    spasticity model type in one rollout): ``sizes[i]`` batch rows go to ``laws[i]``."""
+    spasticity model type in one rollout): ``sizes[i]`` batch rows go to ``laws[i]``. A
+    :class:`~torchelbow.control.reflex.ReflexLaw` whose state is the tuple of the laws' states."""
 
     def __init__(self, laws: Sequence[nn.Module], sizes: Sequence[int]):
         super().__init__()
         if len(laws) != len(sizes) or not laws:
             raise ValueError("ConcatLaw needs one size per law (and at least one law)")
+        bad = [i for i, law in enumerate(laws) if not isinstance(law, ReflexLaw)]
+        if bad:
+            raise TypeError(f"ConcatLaw: law(s) {bad} are not ReflexLaws (initial_state, __call__(length, velocity, "
+                            "force, state)); bind a NeuralReflex to its trials first")
         self.laws = nn.ModuleList(laws)
         self.sizes = [int(s) for s in sizes]
 
-    def reset(self) -> None:
-        for law in self.laws:
-            if hasattr(law, "reset"):
-                law.reset()
+    def _check(self, B: int) -> None:
+        if B != sum(self.sizes):
+            raise ValueError(f"ConcatLaw expects a batch of {sum(self.sizes)}, got {B}")
 
-    def forward(self, length, velocity, force):
-        if length.shape[0] != sum(self.sizes):
-            raise ValueError(f"ConcatLaw expects a batch of {sum(self.sizes)}, got {length.shape[0]}")
-        parts = zip(length.split(self.sizes), velocity.split(self.sizes), force.split(self.sizes))
-        return torch.cat([law(l, v, f) for law, (l, v, f) in zip(self.laws, parts)], dim=0)
+    def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> tuple:
+        self._check(batch_size)
+        return tuple(law.initial_state(n, dtype, device) for law, n in zip(self.laws, self.sizes))
+
+    def forward(self, length, velocity, force, state: tuple) -> tuple[torch.Tensor, tuple]:
+        self._check(length.shape[0])
+        parts = zip(length.split(self.sizes), velocity.split(self.sizes), force.split(self.sizes), state)
+        outs = [law(l, v, f, s) for law, (l, v, f, s) in zip(self.laws, parts)]
+        return torch.cat([o[0] for o in outs], dim=0), tuple(o[1] for o in outs)
 
 
 # --------------------------------------------------------------------------------------- policy

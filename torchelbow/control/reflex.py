@@ -2,11 +2,32 @@
 
 Split in two so that a learned reflex can replace the equations:
 
-* a *reflex law* — :class:`EquationReflex` here, or a neural module (``torchelbow.control.neural``) —
-  maps delayed length, velocity and force of the reflex muscles, each (B, R), to excitation (B, R);
-* :class:`ReflexLoop` owns the delay line (a true delay, default 30 ms, fractional delays by
-  linear interpolation so that the delay is differentiable), the update period with zero-order
-  hold, the supraspinal drive ``C`` and the placement into the plant's muscle vector.
+* a *reflex law* (the :class:`ReflexLaw` contract) — :class:`EquationReflex` here, or a neural law
+  (``torchelbow.control.neural``) — maps delayed length, velocity and force of the reflex muscles,
+  each (B, R), and its own state to excitation (B, R) and its next state;
+* :class:`ReflexLoop` (a plant-level :class:`~torchelbow.sim.rollout.Controller`) owns the delay line
+  (a true delay, default 30 ms, fractional delays by linear interpolation so that the delay is
+  differentiable), the update period with zero-order hold, the supraspinal drive ``C`` and the
+  placement into the plant's muscle vector. The law's state travels inside the loop's state, which
+  travels inside the rollout's loop state: nothing is kept on the objects between steps, so a
+  rollout may be checkpointed, compiled, or run again with the same objects.
+
+The reflex-law contract
+-----------------------
+:class:`ReflexLaw`: ``initial_state(batch_size, dtype, device) -> state`` (any pytree of tensors,
+``None`` for a memoryless law) and ``__call__(length, velocity, force, state) -> (excitation, state)``,
+excitation (B, R) not yet clipped. A plain memoryless ``f(length, velocity, force)`` becomes one
+with :func:`memoryless`.
+
+:class:`ConditionedReflexLaw`: a family of laws indexed by the reflex parameters (a neural reflex
+conditioned on G and λ): ``bind(params) -> ReflexLaw`` for a batch of trials, one
+:class:`ReflexParams` per trial. :func:`bind_reflex_law` is the one place where a law given by the
+user meets the trials (``run_stretch(..., law=...)``): a conditioned law is bound to the trials'
+parameters, a ready law is used as it is.
+
+The supraspinal drive ``C`` is a plant-level :class:`~torchelbow.sim.rollout.Controller` whose
+output is the excitation of every muscle (B, M) (a plain ``f(obs) -> (B, M)`` is wrapped by
+:func:`~torchelbow.sim.rollout.as_controller`); its state also travels in the loop's state.
 """
 
 from __future__ import annotations
@@ -14,10 +35,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, Protocol, runtime_checkable
 
 import torch
 
+from torchelbow.sim.rollout import Controller, as_controller
 from torchelbow.sim.state import Observation
 
 __all__ = [
@@ -28,6 +50,10 @@ __all__ = [
     "ReflexParams",
     "SPASTICITY_MODELS",
     "spasticity_preset",
+    "ReflexLaw",
+    "ConditionedReflexLaw",
+    "bind_reflex_law",
+    "memoryless",
     "EquationReflex",
     "ReflexConfig",
     "ReflexLoop",
@@ -131,20 +157,98 @@ def spasticity_preset(model: Literal["none", "length", "velocity", "force", "hyb
                       threshold: float | None = None) -> ReflexParams:
     """The paper's Table I models. ``gain`` G and ``threshold`` λ (default 0.1; the hybrid model uses
     the same G and λ for length and velocity, the paper's ranges are G 1–3, hybrid G 1–2, λ 0.1–0.4).
-    Values outside the paper's ranges are allowed within the physical ones (G ≥ 0, λ ∈ [0, 1])."""
-    lam = 0.1 if threshold is None else float(threshold)
+    Values outside the paper's ranges are allowed within the physical ones (G ≥ 0, λ ∈ [0, 1]).
+    ``"none"`` (reflexes off) takes neither a gain nor a threshold: giving one is an error, not ignored."""
+    if model not in SPASTICITY_MODELS:
+        raise ValueError(f"unknown spasticity model {model!r}; choose one of {SPASTICITY_MODELS}")
     if model == "none":
+        if gain != 0 or threshold is not None:
+            given = ", ".join(f"{k}={v!r}" for k, v in (("gain", gain), ("threshold", threshold))
+                              if (k == "gain" and v != 0) or (k == "threshold" and v is not None))
+            raise ValueError(f"spasticity model 'none' (reflexes off) takes no gain or threshold, got {given}; "
+                             f"choose a reflex model from {SPASTICITY_MODELS[1:]} to use them")
         return ReflexParams(model="none")
+    lam = 0.1 if threshold is None else float(threshold)
     if model == "length":
         return ReflexParams(gain_length=gain, threshold_length=lam, model=model)
     if model == "velocity":
         return ReflexParams(gain_velocity=gain, threshold_velocity=lam, model=model)
     if model == "force":
         return ReflexParams(gain_force=gain, threshold_force=lam, model=model)
-    if model == "hybrid":
-        return ReflexParams(gain_length=gain, gain_velocity=gain, threshold_length=lam, threshold_velocity=lam,
-                            model=model)
-    raise ValueError(f"unknown spasticity model {model!r}; choose one of {SPASTICITY_MODELS}")
+    return ReflexParams(gain_length=gain, gain_velocity=gain, threshold_length=lam, threshold_velocity=lam,
+                        model=model)
+
+
+# ----------------------------------------------------------------------------- the reflex-law contract
+@runtime_checkable
+class ReflexLaw(Protocol):
+    """Delayed feedback of the R reflex muscles → reflex excitation (B, R), with explicit state.
+
+    ``initial_state(batch_size, dtype, device)`` → the law's state at a rollout's start: any pytree
+    of tensors (e.g. a GRU's hidden state (B, R, H)), ``None`` for a memoryless law.
+    ``__call__(length, velocity, force, state)`` → ``(excitation, next_state)``: length (m),
+    lengthening velocity (m/s) and tension (N, ≥ 0), each (B, R) in the order of the loop's reflex
+    muscles; excitation (B, R) before the clip to [0, 1] (the loop adds the drive and clips, E5).
+    The law keeps nothing between calls: the state it returns is all it remembers.
+    """
+
+    def initial_state(self, batch_size: int, dtype: torch.dtype, device: torch.device | str | None) -> Any: ...
+
+    def __call__(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor,
+                 state: Any) -> tuple[torch.Tensor, Any]: ...
+
+
+@runtime_checkable
+class ConditionedReflexLaw(Protocol):
+    """A family of reflex laws indexed by the reflex parameters (e.g. a neural reflex conditioned on
+    G and λ): ``bind(params)`` → the :class:`ReflexLaw` for a batch of trials, ``params`` one
+    :class:`ReflexParams` per trial in batch order (or one ReflexParams broadcastable to (B, R))."""
+
+    def bind(self, params: Sequence[ReflexParams] | ReflexParams) -> ReflexLaw: ...
+
+
+def bind_reflex_law(law: ReflexLaw | ConditionedReflexLaw, params: Sequence[ReflexParams]) -> ReflexLaw:
+    """The law for a batch of trials with reflex parameters ``params`` (one per trial): a
+    :class:`ConditionedReflexLaw` is bound to them, a :class:`ReflexLaw` is used as it is (its own
+    parameters hold; the trials' are then labels). Anything else is a ``TypeError``."""
+    is_law, is_family = isinstance(law, ReflexLaw), isinstance(law, ConditionedReflexLaw)
+    if is_law and is_family:
+        raise TypeError(f"{type(law).__name__} implements both ReflexLaw (initial_state, __call__) and "
+                        "ConditionedReflexLaw (bind): it is ambiguous whether to bind it to the trials")
+    if is_family:
+        bound = law.bind(list(params))
+        if not isinstance(bound, ReflexLaw):
+            raise TypeError(f"{type(law).__name__}.bind returned a {type(bound).__name__}, not a ReflexLaw "
+                            "(initial_state(batch_size, dtype, device), __call__(length, velocity, force, state))")
+        return bound
+    if is_law:
+        return law
+    raise TypeError(f"law must be a ReflexLaw (initial_state(batch_size, dtype, device) and "
+                    f"__call__(length, velocity, force, state) -> (excitation, state)) or a ConditionedReflexLaw "
+                    f"(bind(params) -> ReflexLaw), got {type(law).__name__}; wrap a memoryless "
+                    "f(length, velocity, force) with torchelbow.control.reflex.memoryless(f)")
+
+
+class _MemorylessLaw(torch.nn.Module):
+    """A memoryless ``f(length, velocity, force) -> (B, R)`` as a :class:`ReflexLaw` (state ``None``)."""
+
+    def __init__(self, fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]):
+        super().__init__()
+        self.fn = fn  # an nn.Module is registered as a submodule: its parameters are the law's
+
+    def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> None:
+        return None
+
+    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor,
+                state: None) -> tuple[torch.Tensor, None]:
+        return self.fn(length, velocity, force), None
+
+
+def memoryless(fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]) -> ReflexLaw:
+    """The :class:`ReflexLaw` of a memoryless ``fn(length, velocity, force) -> excitation`` (B, R)."""
+    if not callable(fn):
+        raise TypeError(f"memoryless needs a callable f(length, velocity, force), got {type(fn).__name__}")
+    return _MemorylessLaw(fn)
 
 
 def _batch_last(x: torch.Tensor) -> torch.Tensor:
@@ -153,10 +257,12 @@ def _batch_last(x: torch.Tensor) -> torch.Tensor:
 
 
 class EquationReflex(torch.nn.Module):
-    """The equation reflex law E5–E9 (without the drive ``C``, added by :class:`ReflexLoop`).
+    """The equation reflex law E5–E9 (without the drive ``C``, added by :class:`ReflexLoop`), a
+    memoryless :class:`ReflexLaw` (state ``None``).
 
-    ``forward(length, velocity, force)``, each (B, R) with force = tension ≥ 0 (N), returns the reflex
-    excitation ``G_l R_l + G_v R_v + G_f R_f`` (B, R), not yet clipped.
+    ``excitation(length, velocity, force)``, each (B, R) with force = tension ≥ 0 (N), is the reflex
+    excitation ``G_l R_l + G_v R_v + G_f R_f`` (B, R), not yet clipped; ``law(length, velocity,
+    force, state)`` returns it with the (``None``) state.
     """
 
     def __init__(self, params: ReflexParams, normalizers: ReflexNormalizers, dtype=torch.float64, device=None):
@@ -170,7 +276,10 @@ class EquationReflex(torch.nn.Module):
         self.thresholds = {k: p[k] for k in ReflexParams.THRESHOLDS}
         self.l_0, self.l_r, self.v_max, self.f_max = (_batch_last(x) for x in normalizers.tensors(dtype, device))
 
-    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
+    def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> None:
+        return None
+
+    def excitation(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
         l_0, l_r, v_max, f_max = self.l_0, self.l_r, self.v_max, self.f_max
         scale = 3 * l_r / (l_0 + l_r)  # E9: A
         l_t = l_0 + self.thresholds["threshold_length"] * l_r  # E6
@@ -181,6 +290,10 @@ class EquationReflex(torch.nn.Module):
         r_f = scale * torch.relu(force - f_t) / f_max
         return (self.gains["gain_length"] * r_l + self.gains["gain_velocity"] * r_v
                 + self.gains["gain_force"] * r_f)  # E5 without C
+
+    def forward(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor,
+                state: None) -> tuple[torch.Tensor, None]:
+        return self.excitation(length, velocity, force), state
 
 
 @dataclass(frozen=True)
@@ -208,37 +321,54 @@ class ReflexConfig:
 
 
 class ReflexLoopState(NamedTuple):
-    """Batch-last (the batch innermost, so that a compiled step vectorises along it).
+    """The loop's state; its own tensors batch-last (the batch innermost, so that a compiled step
+    vectorises along it).
 
     ``history`` (H, 3, R, B): a ring buffer of the last H samples of (length, velocity, tension),
     the sample of step k in slot ``k % H`` (one slot written per step, nothing shifted);
     ``first`` (3, R, B): the sample of step 0, which stands for every sample before t0;
     ``held`` (R, B): the reflex excitation held between updates; ``step`` () long, steps taken (a
-    tensor, so that compiled steps do not specialise on it).
+    tensor, so that compiled steps do not specialise on it); ``law`` the reflex law's state (its
+    :meth:`ReflexLaw.initial_state` layout, ``None`` for a memoryless law); ``drive`` the drive's
+    state (``None`` without a drive or for a stateless one).
     """
 
     history: torch.Tensor
     first: torch.Tensor
     held: torch.Tensor
     step: torch.Tensor
+    law: Any = None
+    drive: Any = None
 
 
 class ReflexLoop:
     """Delay line + update period + reflex law + drive → muscle excitation (B, M) for the plant.
 
+    A plant-level :class:`~torchelbow.sim.rollout.Controller`: ``initial_state(batch_size, dtype,
+    device)`` and ``__call__(obs, state) -> (excitation (B, M), state)``.
+
     Args:
         plant: the plant (for muscle indices, dtype, device, timestep).
-        law: ``nn.Module``/callable ``(length, velocity, tension) -> excitation`` (B, R) (unclipped).
+        law: a :class:`ReflexLaw` ``(length, velocity, tension, state) -> (excitation, state)``, (B, R),
+            excitation unclipped. It is called at every plant step (also with a ZOH ``period_s``,
+            whose updates then use its output every period), so a recurrent law's time step is the
+            plant step.
         config: timing and muscles.
-        drive: supraspinal drive ``C``: ``None`` (relaxed, 0) or ``f(obs) -> (B, M)`` excitation of
-            every muscle; the reflex muscles get ``C + reflex``, the others ``C``; all clipped to [0, 1].
+        drive: supraspinal drive ``C``: ``None`` (relaxed, 0), a :class:`~torchelbow.sim.rollout.Controller`
+            ``(obs, state) -> (excitation (B, M), state)`` or a plain ``f(obs) -> (B, M)``: the
+            excitation of every muscle; the reflex muscles get ``C + reflex``, the others ``C``; all
+            clipped to [0, 1] (E5).
     """
 
-    def __init__(self, plant, law: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
-                 config: ReflexConfig | None = None, drive: Callable[[Observation], torch.Tensor] | None = None):
+    def __init__(self, plant, law: ReflexLaw, config: ReflexConfig | None = None,
+                 drive: Controller | Callable[[Observation], torch.Tensor] | None = None):
         self.config = config or ReflexConfig()
+        if isinstance(law, ConditionedReflexLaw) and not isinstance(law, ReflexLaw):
+            raise TypeError(f"ReflexLoop needs a ReflexLaw; bind the {type(law).__name__} to the trials first "
+                            "(its bind(params), or bind_reflex_law(law, params))")
+        law = bind_reflex_law(law, [])  # a ReflexLaw as it is; anything else: the contract's TypeError
         self.law = law
-        self.drive = drive
+        self.drive = None if drive is None else as_controller(drive)
         self.n_muscles = plant.n_muscles
         ids = [plant.model.muscles.index(m) for m in self.config.muscles]
         self.index = torch.tensor(ids, device=plant.device)
@@ -270,10 +400,12 @@ class ReflexLoop:
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> ReflexLoopState:
         R = len(self.index)
+        drive = self.drive.initial_state(batch_size, dtype, device) if self.drive is not None else None
         return ReflexLoopState(torch.zeros(self.history_len, 3, R, batch_size, dtype=dtype, device=device),
                                torch.zeros(3, R, batch_size, dtype=dtype, device=device),
                                torch.zeros(R, batch_size, dtype=dtype, device=device),
-                               torch.zeros((), dtype=torch.long, device=device))
+                               torch.zeros((), dtype=torch.long, device=device),
+                               self.law.initial_state(batch_size, dtype, device), drive)
 
     def delayed(self, state: ReflexLoopState) -> torch.Tensor:
         """Feedback ``delay_steps`` before the newest sample of ``state`` (whose ``step`` counts the
@@ -301,8 +433,9 @@ class ReflexLoop:
         history = state.history.index_copy(0, (step % self.history_len).reshape(1), fb.unsqueeze(0))
         written = ReflexLoopState(history, first, state.held, step + 1)
         delayed = self.delayed(written)
-        reflex = self.law(delayed[0].T, delayed[1].T, delayed[2].T).T  # the law is batch-first: (B, R)
-        reflex = reflex.expand(len(self.index), obs.q.shape[0])
+        # the law is batch-first: (B, R)
+        reflex, law_state = self.law(delayed[0].T, delayed[1].T, delayed[2].T, state.law)
+        reflex = reflex.T.expand(len(self.index), obs.q.shape[0])
         if self.period_steps != 1:  # zero-order hold: the law is evaluated every step, its output used every period
             update = (state.step % self.period_steps) == 0
             reflex = torch.where(update, reflex, state.held)
@@ -311,5 +444,11 @@ class ReflexLoop:
         else:
             placed = torch.zeros(self.n_muscles, reflex.shape[1], dtype=reflex.dtype,
                                  device=reflex.device).index_add(0, self.index, reflex)
-        excitation = placed if self.drive is None else self.drive(obs).T + placed
-        return excitation.clamp(0.0, 1.0).T, ReflexLoopState(history, first, reflex, step + 1)  # E5 clip to [0, 1]
+        drive_state = state.drive
+        if self.drive is None:
+            excitation = placed
+        else:
+            drive, drive_state = self.drive(obs, state.drive)
+            excitation = drive.T + placed
+        return excitation.clamp(0.0, 1.0).T, ReflexLoopState(history, first, reflex, step + 1, law_state,
+                                                             drive_state)  # E5 clip to [0, 1]

@@ -25,7 +25,10 @@ from torchelbow.control.reflex import (
     PAPER_NORMALIZERS,
     EquationReflex,
     ReflexConfig,
+    ConditionedReflexLaw,
+    ReflexLaw,
     ReflexLoop,
+    bind_reflex_law,
     ReflexNormalizers,
     ReflexParams,
     derive_normalizers,
@@ -214,7 +217,7 @@ class StretchResult:
 
 
 def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], protocol: StretchProtocol,
-                      trajectory: Trajectory, law: Callable | None, drive):
+                      trajectory: Trajectory, law: ReflexLaw | ConditionedReflexLaw | None, drive):
     dtype, device = ref_plant.dtype, ref_plant.device
     robot = PositionController(trajectory, plant.timestep, protocol.robot)
     cfg = protocol.reflex
@@ -229,9 +232,9 @@ def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], pro
         norms = derive_normalizers(ref_plant, cfg.muscles, protocol.start_deg, protocol.end_deg)
     else:
         raise ValueError(f"normalizers must be 'derived', 'paper' or ReflexNormalizers, got {protocol.normalizers!r}")
-    if law is not None and hasattr(law, "bind"):  # a conditioned neural reflex: bind it to these trials
-        law = law.bind([t.params for t in trials])
-    if law is None:
+    if law is not None:  # a conditioned law (a neural reflex) is bound to these trials, a ReflexLaw used as is
+        law = bind_reflex_law(law, [t.params for t in trials])
+    else:
         if all(t.params.model == "none" for t in trials) and drive is None:
             return StretchController(plant, robot, None)
         params = _stack_params(trials, len(cfg.muscles), dtype, device)
