@@ -4,21 +4,30 @@ Both controllers output the robot's joint torque (B,) in N·m, MuJoCo sign (posi
 flexion); :class:`torchelbow.experiment.protocol.StretchController` turns it into the motor's ``ctrl``.
 They are batched, pure functions of the observation and their own state, hence differentiable
 in their gains.
+
+The position controller may add a passive-torque feed-forward (:class:`PassiveCompensation`), as
+the published robot did: a calibration of the relaxed arm's passive resistance versus angle,
+interpolated at the current angle; the torque limit clips the PID part only and the feed-forward
+is added after it.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
+from torchelbow.control.csvtable import read_numeric_columns
+from torchelbow.control.trajectory import Trajectory, q_to_theta
 from torchelbow.sim.state import Observation
-from torchelbow.control.trajectory import Trajectory
 
-__all__ = ["RobotGains", "PositionController", "PositionControllerState", "TorqueProfile", "pulse_train"]
+__all__ = ["RobotGains", "PassiveCompensation", "PositionController", "PositionControllerState", "TorqueProfile",
+           "pulse_train"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +65,67 @@ class RobotGains:
             raise ValueError(f"RobotGains.torque_limit_nm must be > 0 N·m, got {self.torque_limit_nm}")
 
 
+class PassiveCompensation:
+    """Calibration table of the relaxed arm's passive resistance torque versus the clinical elbow angle,
+    for the robot's feed-forward.
+
+    ``angle_deg`` (N,) clinical angles (180 = extended), any order, no duplicates; ``torque_nm`` (N,)
+    the passive resistance torque there in the paper's sign (positive opposes extension), a sequence
+    or a tensor (it may require grad: the compensation is differentiable in the table).
+    ``compensation(theta_deg)`` (any shape) interpolates linearly between the table's points and
+    holds the end values outside them (the table should cover the stretch; :attr:`angle_range_deg`
+    says what it covers).
+    """
+
+    def __init__(self, angle_deg: Sequence[float] | np.ndarray | torch.Tensor,
+                 torque_nm: Sequence[float] | np.ndarray | torch.Tensor, source: str | None = None):
+        angle = torch.as_tensor(angle_deg, dtype=torch.float64).detach().cpu()
+        torque = torque_nm if isinstance(torque_nm, torch.Tensor) else torch.as_tensor(torque_nm, dtype=torch.float64)
+        where = f"{source}: " if source else ""
+        if angle.ndim != 1 or torque.ndim != 1 or angle.shape != torque.shape:
+            raise ValueError(f"{where}PassiveCompensation needs 1-D angle_deg and torque_nm of equal length, got "
+                             f"shapes {tuple(angle.shape)} and {tuple(torque.shape)}")
+        if angle.shape[0] < 2:
+            raise ValueError(f"{where}PassiveCompensation needs at least 2 (angle_deg, torque_nm) points, got "
+                             f"{angle.shape[0]}")
+        if not (bool(torch.isfinite(angle).all()) and bool(torch.isfinite(torque.detach()).all())):
+            raise ValueError(f"{where}PassiveCompensation angle_deg and torque_nm must be finite (no NaN or inf)")
+        order = torch.argsort(angle)
+        angle = angle[order]
+        same = torch.diff(angle) == 0
+        if bool(same.any()):
+            raise ValueError(f"{where}PassiveCompensation angle_deg holds {float(angle[1:][same][0]):g} deg more than "
+                             "once; give one torque per angle")
+        self.angle_deg = angle
+        self.torque_nm = torque[order.to(torque.device)]
+        self.source = source
+
+    @classmethod
+    def from_csv(cls, path: str | Path) -> PassiveCompensation:
+        """Read a table with header columns ``angle_deg,torque_nm`` (``#`` comment lines allowed, a UTF-8
+        BOM accepted; errors name the file and the line)."""
+        cols = read_numeric_columns(path, ("angle_deg", "torque_nm"), ValueError, "passive-compensation table")
+        return cls(cols["angle_deg"], cols["torque_nm"], source=str(path))
+
+    @property
+    def angle_range_deg(self) -> tuple[float, float]:
+        return float(self.angle_deg[0]), float(self.angle_deg[-1])
+
+    def __call__(self, theta_deg: torch.Tensor) -> torch.Tensor:
+        """Passive resistance torque (paper sign, N·m) at ``theta_deg``, same shape."""
+        angle = self.angle_deg.to(dtype=theta_deg.dtype, device=theta_deg.device)
+        torque = self.torque_nm.to(dtype=theta_deg.dtype, device=theta_deg.device)
+        x = theta_deg.clamp(angle[0], angle[-1])  # hold the end values outside the table
+        idx = torch.searchsorted(angle, x.detach().contiguous(), right=True).clamp(1, angle.shape[0] - 1)
+        a0, a1, t0, t1 = angle[idx - 1], angle[idx], torque[idx - 1], torque[idx]
+        return t0 + (t1 - t0) * (x - a0) / (a1 - a0)
+
+    def feedforward_nm(self, q: torch.Tensor) -> torch.Tensor:
+        """The robot's feed-forward at joint angle ``q`` (rad), MuJoCo sign (positive = towards flexion):
+        it supplies the passive resistance, so it is the table value with the opposite sign."""
+        return -self(q_to_theta(q))
+
+
 class PositionControllerState(NamedTuple):
     outer_integral: torch.Tensor  # (B,) rad·s
     inner_integral: torch.Tensor  # (B,) rad
@@ -71,12 +141,27 @@ class PositionController:
 
     ``__call__(obs, state)`` → ``(torque_nm (B,), next_state)``; ``timestep`` is the control period
     (the plant step). Gains may be given as floats or tensors broadcastable to (B,).
+
+    ``compensation``: a :class:`PassiveCompensation` or ``None``. With one, the robot torque is
+    ``clip(PID, ±torque_limit_nm) + feedforward(q)`` — the limit clips the PID (feedback) part, the
+    feed-forward (:meth:`feedforward_torque_nm`) is added after it, as the published robot did; the
+    anti-windup looks at the PID part only.
     """
 
-    def __init__(self, trajectory: Trajectory, timestep: float, gains: RobotGains | None = None):
+    def __init__(self, trajectory: Trajectory, timestep: float, gains: RobotGains | None = None,
+                 compensation: PassiveCompensation | None = None):
+        if compensation is not None and not isinstance(compensation, PassiveCompensation):
+            raise TypeError(f"compensation must be a PassiveCompensation or None, got {type(compensation).__name__}")
         self.trajectory = trajectory
         self.timestep = float(timestep)
         self.gains = gains or RobotGains()
+        self.compensation = compensation
+
+    def feedforward_torque_nm(self, q: torch.Tensor) -> torch.Tensor:
+        """The feed-forward part of the robot torque at joint angle(s) ``q`` (rad), MuJoCo sign, same
+        shape (zeros without compensation). ``motor_torque - feedforward_torque_nm(q)`` of a record is
+        the PID (feedback) part, the torque the paper plots."""
+        return torch.zeros_like(q) if self.compensation is None else self.compensation.feedforward_nm(q)
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device: torch.device) -> PositionControllerState:
         z = torch.zeros(batch_size, dtype=dtype, device=device)
@@ -111,6 +196,8 @@ class PositionController:
         i_v = torch.where(winding, state.inner_integral, i_v_try)
         raw = g.inner_kp * e_v + g.inner_ki * i_v + g.inner_kd * d_v
         torque = torch.clamp(raw, -limit, limit)
+        if self.compensation is not None:  # added after the clip: the limit is the PID part's
+            torque = torque + self.compensation.feedforward_nm(obs.q)
         return torque, PositionControllerState(i_q, i_v, e_q, e_v, d_q, d_v, torch.tensor(True, device=e_q.device))
 
 

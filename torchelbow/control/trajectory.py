@@ -8,7 +8,6 @@ its last value afterwards).
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,9 +16,14 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from torchelbow.control.csvtable import read_numeric_columns
+
 __all__ = [
     "Trajectory",
     "RampAndHold",
+    "SmoothRampAndHold",
+    "default_accel_time_s",
+    "check_speed_limit",
     "MinimumJerk",
     "RecordedTrajectory",
     "theta_to_q",
@@ -47,12 +51,52 @@ def q_to_theta(q: torch.Tensor | float) -> torch.Tensor | float:
 
 
 class Trajectory(Protocol):
+    """``reference(t (B,)) -> (theta_deg (B,), theta_dot_deg_s (B,))``; ``duration_s(dtype, device)``
+    (B,) (the last value holds afterwards); ``batch_size``. The trajectories of this module also
+    report ``peak_speed_deg_s()`` (B,), the largest |theta_dot| they ask the robot to track (see
+    :func:`check_speed_limit`)."""
+
     def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
 
     def duration_s(self, dtype: torch.dtype, device: torch.device | str | None) -> torch.Tensor: ...
 
     @property
     def batch_size(self) -> int: ...
+
+
+def _sampled_peak_speed(trajectory: Trajectory, timestep: float) -> np.ndarray:
+    """(B,) the largest reference speed on the step grid: |theta_dot| at the steps and the angle change
+    between consecutive steps over the step."""
+    duration = trajectory.duration_s(torch.float64, None)
+    n = int(math.ceil(float(duration.max()) / timestep - 1e-9)) + 1
+    t = (timestep * torch.arange(n, dtype=torch.float64)).unsqueeze(1).expand(n, trajectory.batch_size)
+    theta, theta_dot = trajectory.reference(t.contiguous())
+    steps = (torch.diff(theta, dim=0).abs() / timestep).amax(0) if n > 1 else torch.zeros(trajectory.batch_size)
+    return torch.maximum(theta_dot.abs().amax(0), steps).numpy()
+
+
+def check_speed_limit(trajectory: Trajectory, max_velocity_deg_s: float, timestep: float | None = None,
+                      option: str = "StretchProtocol.max_velocity_deg_s") -> None:
+    """Refuse a trajectory that asks the robot for more than ``max_velocity_deg_s`` (the protocol's
+    cap on what the robot can track): ``TrajectoryError`` with the peak speed, the trial and the
+    ``option`` that raises the cap. The peak is the trajectory's own ``peak_speed_deg_s()`` (this
+    module's trajectories, exact), or for any other trajectory its reference sampled every
+    ``timestep`` s (required then)."""
+    if not (math.isfinite(max_velocity_deg_s) and max_velocity_deg_s > 0):
+        raise TrajectoryError(f"{option} must be a finite speed > 0 deg/s, got {max_velocity_deg_s}")
+    if isinstance(trajectory, (RampAndHold, SmoothRampAndHold, MinimumJerk, RecordedTrajectory)):
+        peak = trajectory.peak_speed_deg_s()
+    elif timestep is None:
+        raise TypeError(f"check_speed_limit needs the timestep to sample a {type(trajectory).__name__}")
+    else:
+        peak = _sampled_peak_speed(trajectory, float(timestep))
+    peak = np.asarray(peak, dtype=np.float64).reshape(-1)
+    if peak.size and float(peak.max()) > max_velocity_deg_s:
+        b = int(np.argmax(peak))
+        where = getattr(trajectory, "source", None)
+        raise TrajectoryError(f"the trajectory{f' {where}' if where else ''} asks the robot for {peak[b]:.6g} deg/s "
+                              f"(trial {b}), above the cap {option}={max_velocity_deg_s:g} deg/s; raise "
+                              f"{option} to allow it")
 
 
 def _as_batch(x, name: str) -> np.ndarray:
@@ -110,6 +154,9 @@ class RampAndHold:
         s, e, v = self._arrays(dtype, device)
         return (e - s).abs() / v
 
+    def peak_speed_deg_s(self) -> np.ndarray:
+        return np.asarray(self._values[2], dtype=np.float64)
+
     def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         return self.hold_before_s + self.ramp_duration_s(dtype, device) + self.hold_after_s
 
@@ -122,6 +169,141 @@ class RampAndHold:
         theta = torch.where(tr < ramp_end, s + direction * v * tr, e)
         theta_dot = torch.where(moving, direction * v, torch.zeros_like(v))
         return theta, theta_dot
+
+
+#: Default acceleration time of :class:`SmoothRampAndHold`: ``intercept + slope * velocity``. The
+#: least-squares line through the raised-cosine blend durations fitted to the start and the end of
+#: each shipped robot recording (assets/PROVENANCE.md; tests/test_trajectory.py refits them): 0.15 s
+#: (start) / 0.18 s (end) at 10 deg/s … 0.61 / 0.62 s at 90 deg/s, fitted line 0.058 s + 0.0059 s per
+#: deg/s, rounded.
+DEFAULT_ACCEL_TIME_INTERCEPT_S = 0.06
+DEFAULT_ACCEL_TIME_S_PER_DEG_S = 0.006
+
+
+def default_accel_time_s(velocity_deg_s: float | np.ndarray) -> float | np.ndarray:
+    """The acceleration (and deceleration) time of :class:`SmoothRampAndHold` when none is given:
+    ``0.06 s + 0.006 s/(deg/s) × velocity`` — 0.12 s at 10 deg/s, 0.6 s at 90 deg/s, close to the
+    real robot's recordings (see :data:`DEFAULT_ACCEL_TIME_INTERCEPT_S`)."""
+    return DEFAULT_ACCEL_TIME_INTERCEPT_S + DEFAULT_ACCEL_TIME_S_PER_DEG_S * velocity_deg_s
+
+
+@dataclass(frozen=True)
+class SmoothRampAndHold:
+    """Hold at ``start_deg``, accelerate to ``velocity_deg_s``, move at it, decelerate onto ``end_deg``,
+    hold there: a ramp-and-hold with finite-acceleration blends, as a real robot moves
+    (:class:`RampAndHold` is the instantaneous velocity step).
+
+    Each blend is a raised cosine of duration ``T = accel_time_s``: the speed goes from 0 to
+    ``V = velocity_deg_s`` as ``V (1 - cos(pi tau / T)) / 2`` (angle, velocity and acceleration
+    continuous; the acceleration peaks at ``pi V / (2 T)`` mid-blend) and covers ``V T / 2`` degrees;
+    the deceleration mirrors it. The move from ``start_deg`` to ``end_deg`` (distance ``D``) starts
+    at ``hold_before_s`` and lasts ``D / V + T``; the plateau at exactly ``V`` lasts ``D / V - T``.
+
+    ``accel_time_s``: seconds (> 0, at most ``D / V`` so that the full speed is reached), or ``None``
+    for :func:`default_accel_time_s` of each trial's velocity (capped at ``D / V``: a stretch too
+    short for the default blends is all blend, reaching ``V`` at its midpoint). ``start_deg``,
+    ``end_deg``, ``velocity_deg_s`` and ``accel_time_s`` may be per-trial sequences (broadcast to
+    one batch); velocities are speeds (> 0), the direction follows from start and end.
+    """
+
+    start_deg: float | tuple[float, ...]
+    end_deg: float | tuple[float, ...]
+    velocity_deg_s: float | tuple[float, ...]
+    hold_before_s: float = 0.8
+    hold_after_s: float = 0.5
+    accel_time_s: float | tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        v = _as_batch(self.velocity_deg_s, "velocity_deg_s")
+        if np.any(v <= 0):
+            raise TrajectoryError(f"velocity_deg_s must be > 0 deg/s, got {v[v <= 0].tolist()}")
+        s, e = _as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg")
+        for name in ("hold_before_s", "hold_after_s"):
+            val = getattr(self, name)
+            if not (np.isfinite(val) and val >= 0):
+                raise TrajectoryError(f"{name} must be a finite number ≥ 0 s, got {val}")
+        try:
+            s, e, v = np.broadcast_arrays(s, e, v)
+        except ValueError:
+            raise TrajectoryError("start_deg, end_deg and velocity_deg_s must have equal lengths or be scalars") from None
+        if np.any(s == e):
+            raise TrajectoryError("start_deg and end_deg must differ")
+        ramp = np.abs(e - s) / v  # D / V
+        if self.accel_time_s is None:
+            accel = np.minimum(default_accel_time_s(v), ramp)
+        else:
+            accel = _as_batch(self.accel_time_s, "accel_time_s")
+            if np.any(accel <= 0):
+                raise TrajectoryError(f"accel_time_s must be > 0 s (RampAndHold is the instantaneous velocity step), "
+                                      f"got {accel[accel <= 0].tolist()}")
+            try:
+                accel, ramp = np.broadcast_arrays(accel, ramp)
+            except ValueError:
+                raise TrajectoryError("accel_time_s must be a scalar or have the batch's length") from None
+            too_long = accel > ramp * (1 + 1e-12)
+            if np.any(too_long):
+                b = int(np.argmax(too_long))
+                raise TrajectoryError(f"accel_time_s={accel[b]:g} s is longer than the stretch allows at "
+                                      f"{v[b]:g} deg/s over {abs(e[b] - s[b]):g} deg: it must lie in (0, "
+                                      f"{ramp[b]:.6g}] s (distance / velocity), or be None for the default")
+            accel = np.minimum(accel, ramp)
+        s, e, v, accel = np.broadcast_arrays(s, e, v, accel)
+        object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in (s, e, v, accel)))
+        object.__setattr__(self, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in self._values))
+
+    def _arrays(self, dtype, device):
+        return tuple(x.to(dtype=dtype, device=device) for x in self._tensors)  # see RampAndHold._arrays
+
+    @property
+    def batch_size(self) -> int:
+        return len(self._values[0])
+
+    def accel_times_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        """(B,) the blend duration T of each trial (the given one or the default)."""
+        return self._arrays(dtype, device)[3]
+
+    def ramp_duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        """(B,) the whole move, from leaving ``start_deg`` to arriving at ``end_deg``: ``D / V + T``."""
+        s, e, v, a = self._arrays(dtype, device)
+        return (e - s).abs() / v + a
+
+    def constant_velocity_s(self, dtype=torch.float64, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(start, end) times (B,) of the plateau at exactly ``velocity_deg_s``."""
+        s, e, v, a = self._arrays(dtype, device)
+        return self.hold_before_s + a, self.hold_before_s + (e - s).abs() / v
+
+    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        return self.hold_before_s + self.ramp_duration_s(dtype, device) + self.hold_after_s
+
+    def peak_speed_deg_s(self) -> np.ndarray:
+        return np.asarray(self._values[2], dtype=np.float64)
+
+    def peak_acceleration_deg_s2(self) -> np.ndarray:
+        """(B,) the largest |angular acceleration| of the reference, ``pi V / (2 T)``."""
+        v, a = np.asarray(self._values[2]), np.asarray(self._values[3])
+        return np.pi * v / (2 * a)
+
+    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        s, e, v, a = self._arrays(t.dtype, t.device)
+        direction = torch.sign(e - s)
+        distance = (e - s).abs()
+        move = distance / v + a  # duration of the move
+        tau = t - self.hold_before_s
+
+        def blend(x):  # distance and speed x seconds into a blend, 0 ≤ x ≤ T
+            phase = math.pi * x / a
+            return 0.5 * v * (x - a / math.pi * torch.sin(phase)), 0.5 * v * (1 - torch.cos(phase))
+
+        up_x, up_v = blend(tau.clamp(0.0, None).minimum(a))
+        down_x, down_v = blend((move - tau).clamp(0.0, None).minimum(a))
+        cruise = 0.5 * v * a + v * (tau - a)
+        x = torch.where(tau <= 0, torch.zeros_like(cruise),
+                        torch.where(tau < a, up_x,
+                                    torch.where(tau <= move - a, cruise,
+                                                torch.where(tau < move, distance - down_x, distance))))
+        speed = torch.where((tau <= 0) | (tau >= move), torch.zeros_like(cruise),
+                            torch.where(tau < a, up_v, torch.where(tau <= move - a, v, down_v)))
+        return s + direction * x, direction * speed
 
 
 @dataclass(frozen=True)
@@ -155,6 +337,10 @@ class MinimumJerk:
     def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         return self.hold_before_s + self._arrays(dtype, device)[2] + self.hold_after_s
 
+    def peak_speed_deg_s(self) -> np.ndarray:
+        s, e, d = (np.asarray(x, dtype=np.float64) for x in self._values)
+        return 1.875 * np.abs(e - s) / d  # a minimum-jerk move peaks at 15/8 of its mean speed
+
     def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         s, e, d = self._arrays(t.dtype, t.device)
         x = ((t - self.hold_before_s) / d).clamp(0.0, 1.0)
@@ -167,11 +353,13 @@ class MinimumJerk:
 @dataclass(frozen=True)
 class RecordedTrajectory:
     """Recorded ``(time_s, angle_deg)`` samples, linearly interpolated; the same for every trial
-    (``batch`` copies). Before the first sample the first angle is held, after the last the last."""
+    (``batch`` copies). Before the first sample the first angle is held, after the last the last.
+    ``source``: where the samples came from (the file, for :meth:`from_csv`), for messages and outputs."""
 
     time_s: tuple[float, ...]
     angle_deg: tuple[float, ...]
     batch: int = 1
+    source: str | None = None
 
     def __post_init__(self) -> None:
         t, a = np.asarray(self.time_s, dtype=np.float64), np.asarray(self.angle_deg, dtype=np.float64)
@@ -193,34 +381,23 @@ class RecordedTrajectory:
 
     @classmethod
     def from_csv(cls, path: str | Path, batch: int = 1) -> RecordedTrajectory:
-        """Read a CSV with header columns ``time_s`` and ``angle_deg`` (``#`` comment lines allowed)."""
-        path = Path(path)
-        if not path.is_file():
-            raise TrajectoryError(f"trajectory file not found: {path}")
-        with path.open(newline="") as fh:
-            rows = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
-        reader = csv.DictReader(rows)
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        missing = {"time_s", "angle_deg"} - set(cols)
-        if missing:
-            raise TrajectoryError(f"{path}: missing column(s) {sorted(missing)}; found {cols}; "
-                                  "expected a header 'time_s,angle_deg'")
-        times, angles = [], []
-        for i, row in enumerate(reader, start=2):
-            row = {k.strip(): v for k, v in row.items() if k is not None}
-            try:
-                times.append(float(row["time_s"]))
-                angles.append(float(row["angle_deg"]))
-            except (TypeError, ValueError):
-                raise TrajectoryError(f"{path}: row {i} is not numeric: {row}") from None
+        """Read a CSV with header columns ``time_s`` and ``angle_deg`` (``#`` comment lines allowed; other
+        columns ignored; see :func:`~torchelbow.control.csvtable.read_numeric_columns`)."""
+        cols = read_numeric_columns(path, ("time_s", "angle_deg"), TrajectoryError, "trajectory file")
+        times, angles = cols["time_s"].tolist(), cols["angle_deg"].tolist()
         try:
-            return cls(tuple(times), tuple(angles), batch)
+            return cls(tuple(times), tuple(angles), batch, source=str(path))
         except TrajectoryError as exc:
             raise TrajectoryError(f"{path}: {exc}") from None
 
     @property
     def batch_size(self) -> int:
         return self.batch
+
+    def peak_speed_deg_s(self) -> np.ndarray:
+        """The largest speed between two samples (the interpolant's slope), the same for every copy."""
+        t, a = (x.numpy() for x in self._tensors)
+        return np.full(self.batch, float(np.max(np.abs(np.diff(a) / np.diff(t)))))
 
     def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         return torch.full((self.batch,), float(self.time_s[-1]), dtype=dtype, device=device)

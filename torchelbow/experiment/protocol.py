@@ -37,7 +37,7 @@ from torchelbow.control.reflex import (
 from torchelbow.control.robot import PositionController, RobotGains, TorqueProfile
 from torchelbow.sim.rollout import Record, check_record_fields, rollout
 from torchelbow.sim.state import Observation
-from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError
+from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError, check_speed_limit
 
 __all__ = [
     "StretchProtocol",
@@ -219,6 +219,7 @@ class StretchResult:
 def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], protocol: StretchProtocol,
                       trajectory: Trajectory, law: ReflexLaw | ConditionedReflexLaw | None, drive):
     dtype, device = ref_plant.dtype, ref_plant.device
+    check_speed_limit(trajectory, protocol.max_velocity_deg_s, plant.timestep)  # recorded/user ones too
     robot = PositionController(trajectory, plant.timestep, protocol.robot)
     cfg = protocol.reflex
     if isinstance(protocol.normalizers, ReflexNormalizers):
