@@ -31,7 +31,6 @@ Compile times (first calls) are reported separately and excluded from the timing
 from __future__ import annotations
 
 import argparse
-import collections
 import gc
 import json
 import math
@@ -58,6 +57,10 @@ from torchelbow.experiment.protocol import (
     grid_trials,
     run_stretch,
 )
+from torchelbow.control.baselines import BaselineSetup as _Setup
+from torchelbow.control.baselines import NumpyController as _NumpyController
+from torchelbow.control.baselines import PythonController as _PythonController
+from torchelbow.control.baselines import baseline_setup
 from torchelbow.control.reflex import EquationReflex, ReflexLoop, ReflexParams, derive_normalizers, spasticity_preset
 from torchelbow.control.robot import PositionController
 from torchelbow.sim.rollout import LimitWarning, rollout
@@ -113,219 +116,15 @@ def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
 
 
 # ----------------------------------------------------------------------------- controllers (numpy)
-@dataclass
-class _Setup:
-    """Everything the MuJoCo paths need, as plain numbers (derived once, outside the timings)."""
-
-    trials: list[Trial]
-    protocol: StretchProtocol
-    h: float
-    n_steps: np.ndarray  # (B,) steps of each trial
-    T: int  # steps of the batch (the longest trial)
-    q0: float
-    velocity: np.ndarray  # (B,) deg/s
-    gains: np.ndarray  # (B, 3, R): length, velocity, force gains
-    lam: np.ndarray  # (B, 3, R): thresholds
-    l_0: np.ndarray  # (R,) normalisers
-    l_r: np.ndarray
-    v_max: np.ndarray
-    f_max: np.ndarray
-    reflex_ids: np.ndarray  # (R,) muscle indices of the reflex muscles
-    muscle_act: np.ndarray  # (M,) actuator ids of the muscles
-    motor_id: int
-    motor_scale: float
-    delay_whole: int
-    delay_frac: float
-    history_len: int
-    n_act: int
-
-
+# The hand-written controllers of the MuJoCo paths live in torchelbow.control.baselines (tested
+# against the torch controllers in tests/test_baselines.py).
 def _setup(trials: Sequence[Trial], plant: ElbowPlant, protocol: StretchProtocol | None = None) -> _Setup:
+    """The baselines' numbers for the ramp-and-hold stretches of ``trials`` under ``protocol``."""
     protocol = protocol or StretchProtocol()
-    model = plant.model
-    h = plant.timestep
     traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(t.velocity_deg_s for t in trials),
                        protocol.hold_before_s, protocol.hold_after_s)
-    duration = traj.duration_s(torch.float64).numpy()
-    n_steps = (np.ceil(duration / h - 1e-9) + 1).astype(np.int64)
     norms = derive_normalizers(plant, protocol.reflex.muscles, protocol.start_deg, protocol.end_deg)
-    R = len(protocol.reflex.muscles)
-
-    def per_trial(names):
-        return np.array([[np.broadcast_to(np.asarray(getattr(t.params, n), dtype=np.float64), (R,)) for n in names]
-                         for t in trials])
-
-    d = float(torch.as_tensor(protocol.reflex.delay_s, dtype=torch.float64) / h)
-    history_len = int(math.floor(d + 1e-9)) + 2
-    whole = min(math.floor(d + 1e-9), history_len - 2)
-    return _Setup(
-        trials=list(trials), protocol=protocol, h=h, n_steps=n_steps, T=int(n_steps.max()),
-        q0=math.radians(180.0 - protocol.start_deg),
-        velocity=np.array([t.velocity_deg_s for t in trials], dtype=np.float64),
-        gains=per_trial(ReflexParams.GAINS), lam=per_trial(ReflexParams.THRESHOLDS),
-        l_0=np.array(norms.l_0), l_r=np.array(norms.l_r), v_max=np.array(norms.v_max), f_max=np.array(norms.f_max),
-        reflex_ids=np.array([model.muscles.index(m) for m in protocol.reflex.muscles]),
-        muscle_act=np.asarray(model.muscles.actuator_ids), motor_id=int(model.motors.actuator_ids[0]),
-        motor_scale=float(model.motors.gear[0] * model.motors.gain[0]),
-        delay_whole=int(whole), delay_frac=max(d - whole, 0.0), history_len=history_len, n_act=model.n_actuators)
-
-
-class _PythonController:
-    """Reflex + robot controller of one trial in plain Python floats (the published code's loop):
-    the same equations, constants and operation order as torchelbow's PositionController,
-    ReflexLoop and EquationReflex."""
-
-    def __init__(self, s: _Setup, b: int):
-        p = s.protocol
-        g = p.robot
-        self.h = s.h
-        self.s0, self.e0, self.v = p.start_deg, p.end_deg, float(s.velocity[b])
-        self.hold = p.hold_before_s
-        self.direction = math.copysign(1.0, self.e0 - self.s0)
-        self.ramp_end = abs(self.e0 - self.s0) / self.v
-        self.g = g
-        self.alpha = s.h / (g.derivative_filter_s + s.h)
-        self.iq = self.iv = self.eq = self.ev = self.dq = self.dv = 0.0
-        self.started = False
-        R = len(s.reflex_ids)
-        self.R = R
-        gl, gv, gf = (s.gains[b, i].tolist() for i in range(3))
-        ll, lv, lf = (s.lam[b, i].tolist() for i in range(3))
-        self.law = []
-        for r in range(R):
-            l0, lr, vm, fm = float(s.l_0[r]), float(s.l_r[r]), float(s.v_max[r]), float(s.f_max[r])
-            self.law.append((gl[r], gv[r], gf[r], 3 * lr / (l0 + lr), l0 + ll[r] * lr, lv[r] * vm, lf[r] * fm,
-                             l0 + lr, vm, fm))
-        self.whole, self.frac = s.delay_whole, s.delay_frac
-        self.history: collections.deque = collections.deque(maxlen=s.history_len)
-        self.first: tuple[float, ...] = ()
-        self.k = 0
-        self.reflex_ids = s.reflex_ids.tolist()
-
-    @staticmethod
-    def _sign(x: float) -> float:
-        return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
-
-    def __call__(self, t: float, q: float, qdot: float, length, velocity, force) -> tuple[float, list[float]]:
-        # robot: cascaded PI with velocity feed-forward and anti-windup (torchelbow.control.robot)
-        g, h = self.g, self.h
-        tr = max(t - self.hold, 0.0)
-        theta = self.s0 + self.direction * self.v * tr if tr < self.ramp_end else self.e0
-        theta_dot = self.direction * self.v if (t >= self.hold and tr < self.ramp_end) else 0.0
-        q_ref, qdot_ref = math.radians(180.0 - theta), -math.radians(theta_dot)
-        e_q = q_ref - q
-        d_raw = (e_q - self.eq) / h if self.started else 0.0
-        d_q = self.dq + self.alpha * (d_raw - self.dq)
-        i_q = self.iq + h * e_q
-        v_set = g.outer_kp * e_q + g.outer_ki * i_q + g.outer_kd * d_q
-        if g.velocity_feedforward:
-            v_set = v_set + qdot_ref
-        e_v = v_set - qdot
-        d_raw_v = (e_v - self.ev) / h if self.started else 0.0
-        d_v = self.dv + self.alpha * (d_raw_v - self.dv)
-        i_v_try = self.iv + h * e_v
-        raw = g.inner_kp * e_v + g.inner_ki * i_v_try + g.inner_kd * d_v
-        lim = g.torque_limit_nm
-        winding = abs(raw) > lim and self._sign(e_v) == self._sign(raw)
-        i_v = self.iv if winding else i_v_try
-        raw = g.inner_kp * e_v + g.inner_ki * i_v + g.inner_kd * d_v
-        torque = min(max(raw, -lim), lim)
-        self.iq, self.iv, self.eq, self.ev, self.dq, self.dv, self.started = i_q, i_v, e_q, e_v, d_q, d_v, True
-        # reflex: delay line (samples before t0 = the plant at t0), equations E5-E9, clip
-        ids = self.reflex_ids
-        sample = (tuple(length[i] for i in ids) + tuple(velocity[i] for i in ids)
-                  + tuple(-force[i] for i in ids))
-        k = self.k
-        if k == 0:
-            self.first = sample
-        self.history.append(sample)  # history[-1] is step k, history[j - k - 1] step j
-        ka = k - self.whole
-        a = self.history[ka - k - 1] if ka >= 0 else self.first
-        b = self.history[ka - k - 2] if ka >= 1 else self.first
-        self.k = k + 1
-        exc = []
-        R, fr = self.R, self.frac
-        for r in range(R):
-            gl, gv, gf, scale, lt, vt, ft, lsum, vm, fm = self.law[r]
-            ln = a[r] * (1 - fr) + b[r] * fr
-            vn = a[R + r] * (1 - fr) + b[R + r] * fr
-            fn = a[2 * R + r] * (1 - fr) + b[2 * R + r] * fr
-            r_l = max(ln - lt, 0.0) / lsum
-            r_v = scale * max(vn - vt, 0.0) / vm
-            r_f = scale * max(fn - ft, 0.0) / fm
-            exc.append(min(max(gl * r_l + gv * r_v + gf * r_f, 0.0), 1.0))
-        return torque, exc
-
-
-class _NumpyController:
-    """The same controller vectorised over the trials in numpy (MuJoCo path (b))."""
-
-    def __init__(self, s: _Setup):
-        p = s.protocol
-        self.s, self.g, self.h = s, p.robot, s.h
-        B = len(s.trials)
-        self.v = s.velocity
-        self.direction = math.copysign(1.0, p.end_deg - p.start_deg)
-        self.ramp_end = abs(p.end_deg - p.start_deg) / self.v
-        self.alpha = s.h / (p.robot.derivative_filter_s + s.h)
-        z = np.zeros(B)
-        self.iq, self.iv, self.eq, self.ev, self.dq, self.dv = (z.copy() for _ in range(6))
-        self.started = False
-        gl, gv, gf = s.gains[:, 0], s.gains[:, 1], s.gains[:, 2]
-        ll, lv, lf = s.lam[:, 0], s.lam[:, 1], s.lam[:, 2]
-        self.gl, self.gv, self.gf = gl, gv, gf
-        self.scale = 3 * s.l_r / (s.l_0 + s.l_r)
-        self.lt = s.l_0 + ll * s.l_r
-        self.vt = lv * s.v_max
-        self.ft = lf * s.f_max
-        self.lsum = s.l_0 + s.l_r
-        R = len(s.reflex_ids)
-        self.H = s.history_len
-        self.history = np.zeros((self.H, 3, B, R))
-        self.first = np.zeros((3, B, R))
-        self.k = 0
-
-    def __call__(self, t: float, q, qdot, length, velocity, force):
-        g, h, s = self.g, self.h, self.s
-        tr = max(t - s.protocol.hold_before_s, 0.0)
-        moving = tr < self.ramp_end
-        theta = np.where(moving, s.protocol.start_deg + self.direction * self.v * tr, s.protocol.end_deg)
-        theta_dot = np.where(moving & (t >= s.protocol.hold_before_s), self.direction * self.v, 0.0)
-        q_ref, qdot_ref = np.radians(180.0 - theta), -np.radians(theta_dot)
-        e_q = q_ref - q
-        d_raw = (e_q - self.eq) / h if self.started else np.zeros_like(e_q)
-        d_q = self.dq + self.alpha * (d_raw - self.dq)
-        i_q = self.iq + h * e_q
-        v_set = g.outer_kp * e_q + g.outer_ki * i_q + g.outer_kd * d_q
-        if g.velocity_feedforward:
-            v_set = v_set + qdot_ref
-        e_v = v_set - qdot
-        d_raw_v = (e_v - self.ev) / h if self.started else np.zeros_like(e_v)
-        d_v = self.dv + self.alpha * (d_raw_v - self.dv)
-        i_v_try = self.iv + h * e_v
-        raw = g.inner_kp * e_v + g.inner_ki * i_v_try + g.inner_kd * d_v
-        lim = g.torque_limit_nm
-        winding = (np.abs(raw) > lim) & (np.sign(e_v) == np.sign(raw))
-        i_v = np.where(winding, self.iv, i_v_try)
-        raw = g.inner_kp * e_v + g.inner_ki * i_v + g.inner_kd * d_v
-        torque = np.clip(raw, -lim, lim)
-        self.iq, self.iv, self.eq, self.ev, self.dq, self.dv, self.started = i_q, i_v, e_q, e_v, d_q, d_v, True
-        ids = s.reflex_ids
-        k, H = self.k, self.H
-        fb = self.history[k % H]
-        fb[0], fb[1], fb[2] = length[:, ids], velocity[:, ids], -force[:, ids]
-        if k == 0:
-            self.first[:] = fb
-        ka = k - s.delay_whole
-        a = self.history[ka % H] if ka >= 0 else self.first
-        b = self.history[(ka - 1) % H] if ka - 1 >= 0 else self.first
-        fr = s.delay_frac
-        d = a * (1 - fr) + b * fr
-        r_l = np.maximum(d[0] - self.lt, 0.0) / self.lsum
-        r_v = self.scale * np.maximum(d[1] - self.vt, 0.0) / s.v_max
-        r_f = self.scale * np.maximum(d[2] - self.ft, 0.0) / s.f_max
-        self.k = k + 1
-        return torque, np.clip(self.gl * r_l + self.gv * r_v + self.gf * r_f, 0.0, 1.0)
+    return baseline_setup(plant, traj, trials, norms, protocol.reflex, protocol.robot)
 
 
 # ----------------------------------------------------------------------------- MuJoCo paths
@@ -338,7 +137,7 @@ def mujoco_sequential(s: _Setup, mj_model: mujoco.MjModel, steps: np.ndarray | N
     h = s.h
     for b in range(len(s.trials)):
         d = mujoco.MjData(mj_model)
-        d.qpos[0] = s.q0
+        d.qpos[0] = s.q0[b]
         ctl = _PythonController(s, b)
         n = int(steps[b])
         tq = np.empty(n)
@@ -349,7 +148,7 @@ def mujoco_sequential(s: _Setup, mj_model: mujoco.MjModel, steps: np.ndarray | N
             mujoco.mj_step1(mj_model, d)
             mujoco.mj_fwdActuation(mj_model, d)
             q = float(d.qpos[0])
-            torque, exc = ctl(k * h, q, float(d.qvel[0]), [length[i] for i in ids], [velocity[i] for i in ids],
+            torque, exc = ctl(k, q, float(d.qvel[0]), [length[i] for i in ids], [velocity[i] for i in ids],
                               [force[i] for i in ids])
             ctrl[s.motor_id] = torque / s.motor_scale
             for r, m in enumerate(s.reflex_ids):
@@ -447,7 +246,7 @@ def mujoco_batch(s: _Setup, mj_model: mujoco.MjModel, nthread: int, steps: int |
             F[:, ids] = muscle_force(L[:, ids], V[:, ids], act[:, ids])
         else:
             F = force[:, mus]
-        torque, exc = ctl(k * s.h, q, qvel[:, 0], L, V, F)
+        torque, exc = ctl(k, q, qvel[:, 0], L, V, F)
         ctrl[:, s.motor_id] = torque / s.motor_scale
         ctrl[:, reflex_cols] = exc
         torque_out[k] = torque
