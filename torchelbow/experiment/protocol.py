@@ -72,7 +72,7 @@ from torchelbow.control.reflex import (
 from torchelbow.control.robot import PositionController, RobotGains, TorqueProfile
 from torchelbow.sim.rollout import RECORD_FIELDS, Record, check_record_fields
 from torchelbow.sim.state import Observation
-from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError
+from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError, check_speed_limit
 
 __all__ = [
     "ProfileName",
@@ -469,10 +469,7 @@ def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], pro
                       trajectory: Trajectory, law: ReflexLaw | ConditionedReflexLaw | None, drive,
                       compensation=None):
     dtype, device = ref_plant.dtype, ref_plant.device
-    if compensation is None:
-        robot = PositionController(trajectory, plant.timestep, protocol.robot)
-    else:
-        robot = PositionController(trajectory, plant.timestep, protocol.robot, compensation=compensation)
+    robot = PositionController(trajectory, plant.timestep, protocol.robot, compensation=compensation)
     cfg = protocol.reflex
     if isinstance(protocol.normalizers, ReflexNormalizers):
         norms = protocol.normalizers
@@ -713,11 +710,7 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
         k = torch.arange(T).unsqueeze(1)
         valid = k < steps.unsqueeze(0)
         speed = ((ref[1:] - ref[:-1]).abs() / h).masked_fill(~valid[1:], 0.0)
-        fastest = float(speed.max()) if T > 1 else 0.0
-    if trajectory is not None and fastest > protocol.max_velocity_deg_s * (1 + 1e-9):
-        b = int(torch.argmax(speed.max(dim=0).values))
-        raise TrajectoryError(f"the trajectory moves at up to {fastest:.6g} deg/s (trial {b}), faster than "
-                              f"max_velocity_deg_s={protocol.max_velocity_deg_s:g} deg/s (what the robot can track)")
+    check_speed_limit(traj, protocol.max_velocity_deg_s, h)  # recorded and user trajectories too
     if trajectory is None:
         moving = (speed > 0).sum(dim=0)  # steps of each trial's movement
         short = int(torch.argmin(moving))
