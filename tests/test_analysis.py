@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 import pytest
 
 from torchelbow.experiment.analysis import (
@@ -263,3 +264,50 @@ def test_is_reflex_off():
     assert is_reflex_off(spasticity_preset("none"))
     assert is_reflex_off(ReflexParams(threshold_length=0.3, model="length"))
     assert not is_reflex_off(spasticity_preset("force", 1.0))
+
+
+def test_mcpherson_comparison_is_made_at_90_deg_s_only(sweep):
+    """Issue 11 item 3: without a 90 °/s trial there is no RMSE (None + reason), never one made at
+    another velocity."""
+    from dataclasses import replace as dc_replace
+
+    from torchelbow.experiment.analysis import mcpherson_comparison, reference_rmse
+
+    _, an = sweep
+    c = mcpherson_comparison(an, gain=2.0, threshold=0.1)
+    b = _index(an, "hybrid", 90.0)
+    assert c.trial == b and c.reason == "" and c.n_points > 10
+    # the same number from the public pieces: T_s on the stretch mask vs the reference points
+    mask = an.result.stretch_mask[b].numpy()
+    ref_a, ref_t = load_mcpherson_reference()
+    assert c.rmse_nm == pytest.approx(reference_rmse(an.result.angle_deg[b].numpy()[mask],
+                                                     an.reflex_torque_nm[b][mask], ref_a, ref_t)[0], rel=1e-12)
+    only_60 = dc_replace(an, metrics=[m for m in an.metrics if m.velocity_deg_s == 60.0])
+    c60 = mcpherson_comparison(only_60, gain=2.0, threshold=0.1)
+    assert c60.rmse_nm is None and c60.trial is None
+    assert "measured at 90 deg/s: no 90 deg/s trial (velocities 60); skipped" in c60.reason
+
+
+@pytest.mark.parametrize("settings, match", [
+    (dict(onset_fraction=0.0), r"onset_fraction must lie in \(0, 1\], got 0.0"),
+    (dict(min_reflex_torque_nm=-1.0), r"min_reflex_torque_nm must lie in \[0, inf\) N·m"),
+    (dict(plateau_fraction=1.5), r"plateau_fraction must lie in \(0, 1\]"),
+    (dict(rising_window_deg=float("nan")), r"rising_window_deg must lie in"),
+])
+def test_analysis_settings_are_checked_without_simulating(settings, match):
+    from torchelbow.experiment.analysis import check_analysis_settings
+
+    with pytest.raises(ValueError, match=match):
+        check_analysis_settings(**settings)
+
+
+def test_stretch_mask_ends_at_the_first_maximum_angle(sweep):
+    result, _ = sweep
+    mask = result.stretch_mask
+    for b in range(len(result.trials)):
+        n = int(result.n_steps[b])
+        angle = result.angle_deg[b, :n]
+        k_max = int(torch.argmax(angle))
+        idx = torch.nonzero(mask[b])[:, 0]
+        assert int(idx[-1]) == k_max and bool(mask[b, int(idx[0]):k_max + 1].all())  # contiguous up to the max
+        assert float(result.time_s[b, int(idx[0])]) >= SHORT.hold_before_s - 1e-12

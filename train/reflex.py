@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from torchelbow.control.neural import ConcatLaw, NeuralReflex, NeuralReflexConfig, PARAM_FIELDS, save_checkpoint, stack_condition
+from torchelbow.conventions import n_steps
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, run_stretch
 from torchelbow.control.reflex import (
@@ -449,7 +450,7 @@ class PlantLoss:
         full = RampAndHold(protocol.start_deg, protocol.end_deg, vel, protocol.hold_before_s, protocol.hold_after_s)
         self.trajectory = TruncatedTrajectory(full, protocol.hold_before_s + ramp_s)
         h = plant.timestep
-        self.n_steps = int(math.ceil(float(self.trajectory.duration_s().max()) / h - 1e-9)) + 1
+        self.n_steps = n_steps(float(self.trajectory.duration_s().max()), h)
         idx = torch.as_tensor(list(eq_index))
         if eq_result.record.q.shape[1] < self.n_steps:
             raise ValueError("the equation run is shorter than the truncated rollout")

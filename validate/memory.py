@@ -145,10 +145,11 @@ def _child(spec: dict) -> dict:
     hwm = status_kb("VmHWM")
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
     from torchelbow.control.trajectory import RampAndHold
+    from torchelbow.conventions import n_steps
 
     traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(spec["velocities"]), protocol.hold_before_s,
                        protocol.hold_after_s)
-    T = int(torch.ceil(traj.duration_s(loss.plant.dtype, loss.plant.device).max() / loss.plant.timestep - 1e-9)) + 1
+    T = int(n_steps(traj.duration_s(loss.plant.dtype, loss.plant.device).max(), loss.plant.timestep))
     return dict(checkpoint_every=spec["checkpoint_every"], compile=spec["compile"], trials=S * len(spec["velocities"]),
                 steps=T, rss_before_mb=rss0 / 1024, peak_mb=hwm / 1024, ru_maxrss_mb=maxrss / 1024,
                 sampled_peak_mb=samples[0] / 1024, hwm_reset=reset, extra_mb=(hwm - rss0) / 1024,

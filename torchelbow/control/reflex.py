@@ -39,6 +39,7 @@ from typing import Any, Literal, NamedTuple, Protocol, runtime_checkable
 
 import torch
 
+from torchelbow.conventions import clinical_deg_to_joint_rad
 from torchelbow.sim.rollout import Controller, as_controller
 from torchelbow.sim.state import Observation
 
@@ -101,7 +102,7 @@ def derive_normalizers(plant, muscles: Sequence[str] = DEFAULT_REFLEX_MUSCLES,
     batched = start.ndim > 0 or end.ndim > 0
     start, end = torch.broadcast_tensors(start.reshape(-1), end.reshape(-1))
     with torch.no_grad():
-        q = torch.deg2rad(180.0 - torch.cat([start, end]))
+        q = clinical_deg_to_joint_rad(torch.cat([start, end]))
         length, _ = plant.paths(q)
         length = length[:, plant.muscle_tendon] * plant.muscle_gear
         l_start, l_end = length[: start.shape[0], idx], length[start.shape[0]:, idx]

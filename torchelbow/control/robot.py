@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from torchelbow.control.csvtable import read_numeric_columns
-from torchelbow.control.trajectory import Trajectory, q_to_theta
+from torchelbow.control.trajectory import Trajectory, q_to_theta, theta_to_q
 from torchelbow.sim.state import Observation
 
 __all__ = ["RobotGains", "PassiveCompensation", "PositionController", "PositionControllerState", "TorqueProfile",
@@ -170,7 +170,7 @@ class PositionController:
     def reference_q(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reference joint angle (rad) and velocity (rad/s) at times ``t`` (B,)."""
         theta, theta_dot = self.trajectory.reference(t)
-        return torch.deg2rad(180.0 - theta), -torch.deg2rad(theta_dot)
+        return theta_to_q(theta), -torch.deg2rad(theta_dot)
 
     def __call__(self, obs: Observation, state: PositionControllerState) -> tuple[torch.Tensor, PositionControllerState]:
         g, h = self.gains, self.timestep

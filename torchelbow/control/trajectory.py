@@ -16,6 +16,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from torchelbow.conventions import clinical_deg_to_joint_rad, joint_rad_to_clinical_deg
+
 from torchelbow.control.csvtable import read_numeric_columns
 
 __all__ = [
@@ -36,18 +38,8 @@ class TrajectoryError(ValueError):
     """Bad trajectory parameters or a malformed trajectory file."""
 
 
-def theta_to_q(theta_deg: torch.Tensor | float) -> torch.Tensor | float:
-    """Clinical elbow angle (deg, 180 = extended) → joint angle q (rad, 0 = extended)."""
-    if isinstance(theta_deg, torch.Tensor):
-        return torch.deg2rad(180.0 - theta_deg)
-    return math.radians(180.0 - theta_deg)
-
-
-def q_to_theta(q: torch.Tensor | float) -> torch.Tensor | float:
-    """Joint angle q (rad) → clinical elbow angle (deg)."""
-    if isinstance(q, torch.Tensor):
-        return 180.0 - torch.rad2deg(q)
-    return 180.0 - math.degrees(q)
+theta_to_q = clinical_deg_to_joint_rad  # clinical angle (deg, 180 = extended) → q (rad); torchelbow.conventions
+q_to_theta = joint_rad_to_clinical_deg  # q (rad) → clinical angle (deg); torchelbow.conventions
 
 
 class Trajectory(Protocol):

@@ -8,8 +8,10 @@ Analysis
 Conventions: angles are clinical elbow angles ``theta`` (``StretchResult.angle_deg``, 180° = full
 extension, a stretch increases ``theta``); torques are the robot's *resistance* torque
 ``T_total = StretchResult.resistance_torque_nm``, positive when it opposes the extension. The
-*ramp* of a trial is the constant-velocity part of its reference (``StretchResult.on_ramp``; for a
-recorded trajectory the whole recording). Velocities are in °/s (rad/s inside ``T_v``).
+*ramp* of a trial is the constant-velocity part of a step ramp (``StretchResult.on_ramp``); for the
+smooth ramp and the shipped recordings the movement from 1 % of the way to within 1 % of the peak
+angle; for a user's trajectory the whole of it. ``StretchResult.stretch_mask`` is the stretch up to
+its first maximum angle (what torque–angle figures plot). Velocities are in °/s (rad/s inside ``T_v``).
 
 The paper decomposes ``T_total = T_p + T_s`` with ``T_p = T_e + T_v + T_i`` (elastic, viscous,
 inertial) and takes ``T_i = 0`` on the constant-velocity part. The simulated robot does not reach
