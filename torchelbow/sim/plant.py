@@ -7,6 +7,7 @@ Euler update of ``qdot``, then ``q`` with the new ``qdot``, then ``act``.
 
 from __future__ import annotations
 
+import copy
 from typing import NamedTuple
 
 import numpy as np
@@ -165,6 +166,64 @@ class ElbowPlant(torch.nn.Module):
             self.gravity_kinematics = None
         self.register_buffer("axis_local", T(jnt.axis_local / np.linalg.norm(jnt.axis_local)))
         self.register_buffer("anchor_local", T(jnt.anchor_local))
+        # per-trial muscle scales (None: every trial has the model's muscles); see with_muscle_scales
+        self.force_scale_t: torch.Tensor | None = None
+        self.fpmax_scale_t: torch.Tensor | None = None
+
+    def with_muscle_scales(self, force_scale: torch.Tensor, passive_scale: torch.Tensor | None = None) -> ElbowPlant:
+        """A copy of this plant whose trials have their own muscle strength and passive force.
+
+        ``force_scale`` (B, M) > 0 multiplies each muscle's F0 in trial ``b`` (strength: the active
+        and, with it, the passive force of E2); ``passive_scale`` (B, M) ≥ 0 (default 1) multiplies
+        the passive force ``F0*fpmax*FP`` of E2 on top of that (stiffer or laxer passive tissue at
+        the same strength). The copy shares every other buffer and only runs batches of B trials;
+        the model's own buffers (``force``, ``fpmax``, used e.g. by ``derive_normalizers``) are
+        unchanged. Differentiable in both scales.
+
+        Raises:
+            ValueError/TypeError: wrong shape, dtype or device, non-finite, ``force_scale`` ≤ 0 or
+                ``passive_scale`` < 0, naming the argument.
+        """
+        def check(x, name, low_ok):
+            if not isinstance(x, torch.Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor (batch, n_muscles={self.n_muscles}), "
+                                f"got {type(x).__name__}")
+            if x.ndim != 2 or x.shape[1] != self.n_muscles or x.shape[0] < 1:
+                raise ValueError(f"{name} must have shape (batch, n_muscles={self.n_muscles}) in muscle order "
+                                 f"{list(self.muscle_names)}, got {tuple(x.shape)}")
+            if x.dtype != self.dtype or x.device != self.device:
+                raise TypeError(f"{name} is {x.dtype} on {x.device}; the plant is {self.dtype} on {self.device}")
+            v = x.detach()
+            if not bool(torch.isfinite(v).all()) or not bool((v > 0).all() if not low_ok else (v >= 0).all()):
+                bound = "[0, inf)" if low_ok else "(0, inf)"
+                raise ValueError(f"{name} must be finite and lie in {bound}, got min {float(v.min())}")
+
+        check(force_scale, "force_scale", low_ok=False)
+        if passive_scale is None:
+            passive_scale = torch.ones_like(force_scale)
+        check(passive_scale, "passive_scale", low_ok=True)
+        if passive_scale.shape != force_scale.shape:
+            raise ValueError(f"passive_scale {tuple(passive_scale.shape)} and force_scale {tuple(force_scale.shape)} "
+                             "must have the same shape")
+        new = copy.copy(self)  # shares buffers and submodules, not the dicts that hold them
+        new._buffers, new._modules, new._parameters = dict(self._buffers), dict(self._modules), dict(self._parameters)
+        # batch-last (M, B) like the step's per-muscle quantities; fpmax carries the passive scale
+        # relative to the scaled F0 so that the passive force is F0*passive_scale*fpmax*FP
+        new.force_scale_t = force_scale.T.contiguous()
+        new.fpmax_scale_t = (passive_scale / force_scale).T.contiguous()
+        return new
+
+    @property
+    def trial_batch(self) -> int | None:
+        """B of :meth:`with_muscle_scales` (the only batch this plant runs), ``None`` for any batch."""
+        return None if self.force_scale_t is None else int(self.force_scale_t.shape[1])
+
+    def _apply(self, fn, recurse=True):  # .to()/.double() move the per-trial scales with the buffers
+        out = super()._apply(fn, recurse)
+        if self.force_scale_t is not None:
+            self.force_scale_t = fn(self.force_scale_t)
+            self.fpmax_scale_t = fn(self.fpmax_scale_t)
+        return out
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -215,9 +274,13 @@ class ElbowPlant(torch.nn.Module):
 
     def check_state(self, state: PlantState) -> None:
         """Raise ``ValueError``/``TypeError`` naming the field for wrong shapes, dtypes, devices,
-        non-finite values or a joint angle outside the joint range (see :func:`check_state`)."""
+        non-finite values or a joint angle outside the joint range (see :func:`check_state`), or a
+        batch other than the per-trial muscle scales' (:meth:`with_muscle_scales`)."""
         check_state(state, n_muscles=self.n_muscles, dtype=self.dtype, device=self.device,
                     q_range=self.q_range if self.joint_limited else None)
+        if self.trial_batch is not None and state.q.shape[0] != self.trial_batch:
+            raise ValueError(f"state has batch {state.q.shape[0]}; this plant's muscle scales are for "
+                             f"{self.trial_batch} trials (with_muscle_scales)")
 
     def check_ctrl(self, ctrl: torch.Tensor, batch: int, name: str = "ctrl") -> None:
         """Raise for a control of wrong shape/dtype/device or with NaN/inf (see :func:`check_ctrl`)."""
@@ -255,10 +318,13 @@ class ElbowPlant(torch.nn.Module):
         length = tendon_length * c(self.muscle_gear)  # (M, B)
         moment = tendon_moment * c(self.muscle_gear)
         velocity = moment * qdot
+        f0, fpmax = c(self.force), c(self.fpmax)
+        if self.force_scale_t is not None:  # per-trial strength and passive force, (M, B)
+            f0, fpmax = f0 * self.force_scale_t, fpmax * self.fpmax_scale_t
         force = muscle_force(length, velocity, act.T, lengthrange=self.lengthrange.unsqueeze(1),
                              range_=self.range_.unsqueeze(1), optimal_length=c(self.optimal_length),
-                             force=c(self.force), lmin=c(self.lmin), lmax=c(self.lmax), vmax=c(self.vmax),
-                             fpmax=c(self.fpmax), fvmax=c(self.fvmax))  # E2
+                             force=f0, lmin=c(self.lmin), lmax=c(self.lmax), vmax=c(self.vmax),
+                             fpmax=fpmax, fvmax=c(self.fvmax))  # E2
         passive = self._gravity_torque(q)
         if self.stiffness != 0:
             passive = passive - self.stiffness * (q - self.spring_ref)
