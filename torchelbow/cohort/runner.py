@@ -14,6 +14,7 @@ index, the simulation deterministic, the tables have a fixed schema and no times
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 from dataclasses import fields, is_dataclass, replace
@@ -165,6 +166,12 @@ def _patients_columns(config: CohortConfig, pts: Patients, shard: np.ndarray) ->
 
 
 # ------------------------------------------------------------------------------------------ shard
+@functools.lru_cache(maxsize=4)
+def _plant(dtype: torch.dtype, device: str) -> ElbowPlant:
+    """The project's plant, built once per process (shards only take scaled copies of it)."""
+    return ElbowPlant(gravity=False, dtype=dtype, device=device)
+
+
 def _select(result: StretchResult, index: list[int]) -> StretchResult:
     """The trials ``index`` of a batch result, as a result of their own (every (B, ...) field indexed)."""
     B = len(result.trials)
@@ -198,7 +205,7 @@ def simulate_shard(config: CohortConfig, n: int, shards: int, index: int, *, tim
         raise ValueError(f"shard index must lie in [0, {shards - 1}], got {index}")
     start, stop = ranges[index]
     dtype = torch.float64 if config.simulation.dtype == "float64" else torch.float32
-    plant = ElbowPlant(gravity=False, dtype=dtype, device=device)
+    plant = _plant(dtype, str(torch.device(device)) if device is not None else "cpu")
     pts = sample_patients(config, stop, tuple(plant.muscle_names)).select(slice(start, stop))
     velocities = config.protocol.velocities_deg_s
     V = len(velocities)
@@ -287,6 +294,8 @@ def _patient_rows(sub: StretchResult, plant: ElbowPlant, patient_id: int, V: int
     peaks = np.array([m.peak_reflex_torque_nm if ok else nan for m, ok in zip(metrics, usable)])
     slope, _, r = linear_fit(v, peaks)
     n_vd = int(np.isfinite(peaks).sum())
+    if n_vd < 3:  # two points always give r = ±1: not evidence of anything
+        r = nan
     if n_vd < 2:
         reasons.append(f"velocity dependence needs ≥ 2 usable velocities, {n_vd} left")
     clinical = dict(catch_angle_deg=catch, passive_range_deg=r2, tardieu_difference_deg=r2 - catch,

@@ -173,10 +173,10 @@ class ElbowPlant(torch.nn.Module):
     def with_muscle_scales(self, force_scale: torch.Tensor, passive_scale: torch.Tensor | None = None) -> ElbowPlant:
         """A copy of this plant whose trials have their own muscle strength and passive force.
 
-        ``force_scale`` (B, M) > 0 multiplies each muscle's F0 in trial ``b`` (strength: the active
-        and, with it, the passive force of E2); ``passive_scale`` (B, M) ≥ 0 (default 1) multiplies
-        the passive force ``F0*fpmax*FP`` of E2 on top of that (stiffer or laxer passive tissue at
-        the same strength). The copy shares every other buffer and only runs batches of B trials;
+        In trial ``b`` muscle ``m``'s E2 force becomes
+        ``-force_scale[b,m]*F0*FL*FV*act - passive_scale[b,m]*F0*fpmax*FP``: ``force_scale`` (B, M) > 0
+        scales the active force (strength), ``passive_scale`` (B, M) ≥ 0 (default 1) the passive
+        force, independently (stiffer or laxer passive tissue at any strength). The copy shares every other buffer and only runs batches of B trials;
         the model's own buffers (``force``, ``fpmax``, used e.g. by ``derive_normalizers``) are
         unchanged. Differentiable in both scales.
 
@@ -207,8 +207,8 @@ class ElbowPlant(torch.nn.Module):
                              "must have the same shape")
         new = copy.copy(self)  # shares buffers and submodules, not the dicts that hold them
         new._buffers, new._modules, new._parameters = dict(self._buffers), dict(self._modules), dict(self._parameters)
-        # batch-last (M, B) like the step's per-muscle quantities; fpmax carries the passive scale
-        # relative to the scaled F0 so that the passive force is F0*passive_scale*fpmax*FP
+        # batch-last (M, B) like the step's per-muscle quantities; E2's passive term is F0*fpmax*FP,
+        # so fpmax carries passive_scale / force_scale to undo the strength in it
         new.force_scale_t = force_scale.T.contiguous()
         new.fpmax_scale_t = (passive_scale / force_scale).T.contiguous()
         return new
