@@ -10,12 +10,27 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from torchelbow.cohort.distributions import Bounds, CohortConfigError, Distribution, Fixed, parse_distribution
+from torchelbow.cohort.distributions import (
+    Bounds,
+    Categorical,
+    CohortConfigError,
+    Distribution,
+    Fixed,
+    LogUniform,
+    TruncatedNormal,
+    Uniform,
+    parse_distribution,
+)
 from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, SPASTICITY_MODELS, ReflexConfig
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - the same parser, packaged for Python 3.10 (a dependency there)
+    import tomli as tomllib
 
 __all__ = [
     "CohortConfig",
@@ -329,6 +344,8 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
 def _support_high(dist: Distribution) -> float:
     if isinstance(dist, Fixed):
         return float(dist.value)
-    if hasattr(dist, "high"):
+    if isinstance(dist, Categorical):
+        return float(max(dist.values))
+    if isinstance(dist, (Uniform, LogUniform, TruncatedNormal)):
         return float(dist.high)
-    return float(max(dist.values))
+    return math.inf  # Normal
