@@ -429,3 +429,26 @@ def test_train_estimator_on_a_cohort(dataset, tmp_path):
                  ",".join(cfg.inputs), "--targets", "force_scale_BIClong", "--heldout-fraction", "0.5"]) == 0
     saved = json.loads((tmp_path / "est" / "metrics.json").read_text())
     assert saved["data"]["config_hash"] == parse_config(SMALL).hash
+
+
+def test_ctrl_c_keeps_finished_shards(small_config, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "I"
+    p = subprocess.Popen([sys.executable, "-m", "torchelbow.app.cohort_command", "--config", str(small_config),
+                          "--n", str(N), "--shards", str(SHARDS), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (out / "shards" / "shard-00000.json").exists() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    if p.returncode == 0:  # the second shard finished before the signal arrived: nothing to check
+        pytest.skip("the run finished before Ctrl-C")
+    assert p.returncode == 130
+    line = [x for x in err.splitlines() if "interrupted" in x]
+    assert line and "1 complete shard(s) kept" in line[0] and "Traceback" not in err
+    m = json.loads((out / "manifest.json").read_text())
+    assert [s["status"] for s in m["shards"]] == ["done", "pending"]
+    assert not [q for q in out.rglob(".*tmp*")]

@@ -77,11 +77,15 @@ def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | Non
     todo = pending_shards(root, spec, wanted)
     source = local_shards(spec, todo) if backend == "local" else ray_shards(spec, todo, address)
     written = []
-    for index, tables, rows in source:
-        write_shard(root, spec, index, tables, rows, ranges[index])
-        written.append(index)
-        if log is not None:
-            log(f"shard {index + 1}/{shards} written ({ranges[index][1] - ranges[index][0]} patients, {rows} rows; "
-                f"{len(written)}/{len(todo)} of this run, {time.perf_counter() - t0:.1f} s)")
+    try:
+        for index, tables, rows in source:
+            write_shard(root, spec, index, tables, rows, ranges[index])
+            written.append(index)
+            if log is not None:
+                log(f"shard {index + 1}/{shards} written ({ranges[index][1] - ranges[index][0]} patients, {rows} "
+                    f"rows; {len(written)}/{len(todo)} of this run, {time.perf_counter() - t0:.1f} s)")
+    except KeyboardInterrupt:  # the manifest lists every shard finished before the interrupt
+        write_manifest(root, spec)
+        raise
     skipped = tuple(i for i in wanted if i not in todo)
     return GenerateReport(root, tuple(written), skipped, tuple(wanted), time.perf_counter() - t0)
