@@ -249,7 +249,7 @@ def test_a_trajectory_faster_than_the_robot_is_refused(plant, tmp_path):
     from torchelbow.control.trajectory import TrajectoryError
 
     traj = RecordedTrajectory((0.0, 0.1, 0.102, 0.3), (80.0, 80.0, 160.0, 160.0))  # 80° in 2 ms: 40,000 °/s
-    with pytest.raises(TrajectoryError, match=r"moves at up to 40000 deg/s .*max_velocity_deg_s=180"):
+    with pytest.raises(TrajectoryError, match=r"asks the robot for 40000 deg/s .*max_velocity_deg_s=180"):
         run_stretch([Trial(spasticity_preset("none"), 30.0)], SHORT, plant=plant, trajectory=traj,
                     simulator=_NeverRun(plant))
     long = RecordedTrajectory((0.0, 1e5), (80.0, 81.0))  # a 100,000 s trajectory

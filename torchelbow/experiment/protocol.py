@@ -712,10 +712,8 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
         valid = k < steps.unsqueeze(0)
         speed = ((ref[1:] - ref[:-1]).abs() / h).masked_fill(~valid[1:], 0.0)
         fastest = float(speed.max()) if T > 1 else 0.0
-    if trajectory is not None and fastest > protocol.max_velocity_deg_s * (1 + 1e-9):
-        b = int(torch.argmax(speed.max(dim=0).values))
-        raise TrajectoryError(f"the trajectory moves at up to {fastest:.6g} deg/s (trial {b}), faster than "
-                              f"max_velocity_deg_s={protocol.max_velocity_deg_s:g} deg/s (what the robot can track)")
+    if trajectory is not None:  # the one speed check of the control layer (recorded / user trajectories)
+        check_speed_limit(traj, protocol.max_velocity_deg_s, h)
     if trajectory is None:
         moving = (speed > 0).sum(dim=0)  # steps of each trial's movement
         short = int(torch.argmin(moving))
