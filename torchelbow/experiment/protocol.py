@@ -711,7 +711,6 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
         k = torch.arange(T).unsqueeze(1)
         valid = k < steps.unsqueeze(0)
         speed = ((ref[1:] - ref[:-1]).abs() / h).masked_fill(~valid[1:], 0.0)
-        fastest = float(speed.max()) if T > 1 else 0.0
     if trajectory is not None:  # the one speed check of the control layer (recorded / user trajectories)
         check_speed_limit(traj, protocol.max_velocity_deg_s, h)
     if trajectory is None:
