@@ -710,7 +710,8 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
         k = torch.arange(T).unsqueeze(1)
         valid = k < steps.unsqueeze(0)
         speed = ((ref[1:] - ref[:-1]).abs() / h).masked_fill(~valid[1:], 0.0)
-    check_speed_limit(traj, protocol.max_velocity_deg_s, h)  # recorded and user trajectories too
+    # the one speed check (control layer), before any simulation: recorded, user and protocol ramps
+    check_speed_limit(traj, protocol.max_velocity_deg_s, h)
     if trajectory is None:
         moving = (speed > 0).sum(dim=0)  # steps of each trial's movement
         short = int(torch.argmin(moving))
