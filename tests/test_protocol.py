@@ -371,3 +371,25 @@ def test_published_profile_replays_the_recordings_and_agrees_with_mujoco(plant):
     # recorded: holds at 80.17°, peaks near 160.5°
     assert a.reference_deg[0, 0].item() == pytest.approx(80.168, abs=1e-3)
     assert a.reference_deg[0, : int(a.n_steps[0])].max().item() == pytest.approx(160.5, abs=0.3)
+
+
+def test_simulator_contract_and_progress(plant):
+    """Both simulators implement one contract; run_stretch(simulator=...) takes either (the names
+    are shorthands, backend= an alias), and progress reaches the MuJoCo backend's rollout."""
+    from torchelbow.backends.mujoco import MujocoElbow
+    from torchelbow.backends.simulator import Simulator, TorchSimulator
+
+    assert isinstance(TorchSimulator(plant), Simulator) and isinstance(MujocoElbow(plant.model), Simulator)
+    calls = []
+    proto = StretchProtocol(start_deg=80.0, end_deg=90.0, hold_before_s=0.1, hold_after_s=0.1)
+    trials = [Trial(spasticity_preset("hybrid", 2.0, 0.35), 60.0)]
+    res = run_stretch(trials, proto, plant=plant, simulator=MujocoElbow(plant.model, gravity=False),
+                      progress=lambda done, n: calls.append((done, n)))
+    n = int(res.n_steps[0])
+    assert res.backend == "mujoco" and calls[-1] == (n, n) and [c[0] for c in calls] == sorted({c[0] for c in calls})
+    alias = run_stretch(trials, proto, plant=plant, backend="mujoco")
+    assert torch.equal(alias.resistance_torque_nm, res.resistance_torque_nm)
+    with pytest.raises(ValueError, match=r"give simulator= or backend=, not both"):
+        run_stretch(trials, proto, plant=plant, simulator="torch", backend="mujoco")
+    with pytest.raises(TypeError, match=r"simulator must be 'torch', 'mujoco' or a Simulator"):
+        run_stretch(trials, proto, plant=plant, simulator=object())
