@@ -222,6 +222,13 @@ def test_recordings_facts_stated_in_provenance_and_the_default_accel_time():
         assert 160.46 <= a.max() <= 160.58 and 160.22 <= a[-1] <= 160.37, v
         peak = float(traj.peak_speed_deg_s()[0])
         assert peak == pytest.approx({10.0: 11.9, 90.0: 91.5}.get(v, peak), abs=0.05)
+        if v in (10.0, 50.0, 90.0):  # the 10-90 % speed rise, recording vs the default smooth ramp
+            rise = t[np.nonzero(vel > 0.9 * plateau)[0][0]] - t[np.nonzero(vel > 0.1 * plateau)[0][0]]
+            ts = torch.arange(0.0, 2.0, 1e-4, dtype=torch.float64)
+            w = SmoothRampAndHold(80.0, 160.0, v, hold_before_s=0.5).reference(ts)[1].numpy()
+            rise_default = ts[np.nonzero(w > 0.9 * v)[0][0]] - ts[np.nonzero(w > 0.1 * v)[0][0]]
+            assert rise == pytest.approx({10.0: 0.092, 50.0: 0.184, 90.0: 0.348}[v], abs=0.003)
+            assert float(rise_default) == pytest.approx({10.0: 0.071, 50.0: 0.213, 90.0: 0.354}[v], abs=0.002)
         for rising in (True, False):
             fitted = _blend_fit(t, vel, plateau, rising)
             assert abs(fitted - default_accel_time_s(v)) <= 0.065, (v, rising, fitted)

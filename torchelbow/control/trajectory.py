@@ -183,7 +183,9 @@ DEFAULT_ACCEL_TIME_S_PER_DEG_S = 0.006
 def default_accel_time_s(velocity_deg_s: float | np.ndarray) -> float | np.ndarray:
     """The acceleration (and deceleration) time of :class:`SmoothRampAndHold` when none is given:
     ``0.06 s + 0.006 s/(deg/s) × velocity`` — 0.12 s at 10 deg/s, 0.6 s at 90 deg/s, close to the
-    real robot's recordings (see :data:`DEFAULT_ACCEL_TIME_INTERCEPT_S`)."""
+    real robot's recordings (see :data:`DEFAULT_ACCEL_TIME_INTERCEPT_S`). This is the whole blend,
+    0 to full speed; its 10–90 % rise takes 0.59 of it: 0.07 / 0.21 / 0.35 s at 10 / 50 / 90 deg/s,
+    the recordings' 0.09 / 0.18 / 0.35 s."""
     return DEFAULT_ACCEL_TIME_INTERCEPT_S + DEFAULT_ACCEL_TIME_S_PER_DEG_S * velocity_deg_s
 
 
