@@ -103,7 +103,7 @@ def _traj(tmp_path, text: str) -> str:
 
 
 BAD = [
-    (["--velocities", "0"], ["--velocities", "(0, 180]"]),
+    (["--velocities", "0"], ["--velocities", "(0, 180"]),
     (["--velocities", "10,200"], ["--velocities", "200", "180"]),
     (["--velocities", "-10:20:10"], ["--velocities"]),
     (["--velocities", "fast"], ["--velocities"]),
@@ -116,8 +116,8 @@ BAD = [
     (["--start-angle", "120", "--end-angle", "100"], ["--start-angle", "--end-angle"]),
     (["--reflex-muscles", "BIClong,DELT1"], ["--reflex-muscles", "DELT1", "BRA"]),
     (["--normalizers", "paper", "--reflex-muscles", "BRA"], ["--normalizers"]),
-    (["--reflex-delay-ms", "500"], ["--reflex-delay-ms", "[0, 200]"]),
-    (["--reflex-period-ms", "3"], ["--reflex-period-ms", "2 ms"]),
+    (["--reflex-delay-ms", "500"], ["--reflex-delay-ms", "[0, 0.2] s"]),
+    (["--reflex-period-ms", "3"], ["--reflex-period-ms", "0.002 s"]),
     (["--torque-limit-nm", "0"], ["--torque-limit-nm", "> 0"]),
     (["--backend", "mujoco", "--dtype", "float32"], ["--backend mujoco", "float64"]),
     (["--device", "warp-drive"], ["--device"]),

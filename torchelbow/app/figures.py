@@ -14,7 +14,7 @@ Single-parameter-set figures (:func:`stretch_figures`): ``torque_angle.png``, ``
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -247,36 +247,54 @@ def plot_hybrid_vs_reference(an: StretchAnalysis, path: Path, trial: int, *, ref
     return _save(fig, path), rmse, n
 
 
-def paper_figures(an: StretchAnalysis, out_dir: Path) -> dict[str, object]:
+def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[str], None] | None = None,
+                  mcpherson_velocity_deg_s: float = 90.0) -> dict[str, object]:
     """All paper figures into ``out_dir``; returns ``{"files": [paths], "rmse_nm": float | None,
-    "rmse_points": int, "hybrid_trial": int | None}``. Figures whose trials are missing are skipped;
-    with no 90 °/s trial the fastest velocity is used (and named in the file)."""
+    "rmse_points": int, "hybrid_trial": int | None, "rmse_skipped": str | None}``. Figures whose trials
+    are missing are skipped; the excitation figure uses the fastest velocity when 90 °/s was not run
+    (named in the file). The McPherson comparison is made at ``mcpherson_velocity_deg_s`` only (the
+    patient data's velocity): without that velocity it is skipped and ``rmse_skipped`` says why.
+    ``on_figure(name)`` is called after each figure (progress)."""
     out_dir = Path(out_dir)
-    files = [plot_torque_angle_grid(an, out_dir / "torque_angle.png", quantity="total"),
-             plot_torque_angle_grid(an, out_dir / "reflex_torque_angle.png", quantity="reflex")]
+    done = on_figure or (lambda name: None)
+    files = []
+
+    def add(path):
+        files.append(path)
+        done(Path(path).name)
+
+    add(plot_torque_angle_grid(an, out_dir / "torque_angle.png", quantity="total"))
+    add(plot_torque_angle_grid(an, out_dir / "reflex_torque_angle.png", quantity="reflex"))
     if an.find(gain=3.0, threshold=0.1):
-        files.append(plot_torque_time(an, out_dir / "torque_time_G3.png", gain=3.0))
+        add(plot_torque_time(an, out_dir / "torque_time_G3.png", gain=3.0))
     vs = sorted({m.velocity_deg_s for m in an.metrics})
     v_fig = 90.0 if 90.0 in vs else vs[-1]
     muscle = "BIClong" if "BIClong" in an.result.muscle_names else an.result.muscle_names[0]
     if an.find(velocity_deg_s=v_fig, gain=2.0) or an.find(velocity_deg_s=v_fig, gain=3.0):
-        files.append(plot_excitation(an, out_dir / f"excitation_{muscle}_{v_fig:g}.png", muscle=muscle,
-                                     velocity_deg_s=v_fig))
-    out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None}
-    idx = an.find(model="hybrid", gain=2.0, threshold=0.35, velocity_deg_s=v_fig)
-    if idx:
-        p, rmse, n = plot_hybrid_vs_reference(an, out_dir / "hybrid_vs_mcpherson.png", idx[0])
-        files.append(p)
-        out.update(rmse_nm=rmse, rmse_points=n, hybrid_trial=idx[0])
+        add(plot_excitation(an, out_dir / f"excitation_{muscle}_{v_fig:g}.png", muscle=muscle, velocity_deg_s=v_fig))
+    out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None, "rmse_skipped": None}
+    if mcpherson_velocity_deg_s not in vs:
+        out["rmse_skipped"] = (f"McPherson et al. 2019 measured at {mcpherson_velocity_deg_s:g} deg/s, "
+                               "which was not simulated")
+    else:
+        idx = an.find(model="hybrid", gain=2.0, threshold=0.35, velocity_deg_s=mcpherson_velocity_deg_s)
+        if idx:
+            p, rmse, n = plot_hybrid_vs_reference(an, out_dir / "hybrid_vs_mcpherson.png", idx[0])
+            add(p)
+            out.update(rmse_nm=rmse, rmse_points=n, hybrid_trial=idx[0])
+        else:
+            out["rmse_skipped"] = "no hybrid G = 2, lambda = 0.35 trial"
     out["files"] = files
     return out
 
 
-def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | None = None) -> list[Path]:
+def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | None = None, *,
+                    on_figure: Callable[[str], None] | None = None) -> list[Path]:
     """Figures of one parameter set over velocities (``trials``: indices to draw, default all
     trials with a reflex, or all if none has): ``torque_angle.png`` (resistance torque with the
     elastic baseline, and reflex torque), ``torque_time.png``, ``excitation.png`` (reflex muscles)."""
     out_dir = Path(out_dir)
+    done = on_figure or (lambda name: None)
     if trials is None:
         trials = [m.trial for m in an.metrics if not m.reflex_off] or [m.trial for m in an.metrics]
     trials = sorted(trials, key=lambda i: an.metrics[i].velocity_deg_s)
@@ -305,6 +323,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     ax1.set_title("resistance torque during the ramp", fontsize=9)
     fig.suptitle(title, fontsize=10)
     files.append(_save(fig, out_dir / "torque_angle.png"))
+    done(files[-1].name)
 
     fig = Figure(figsize=(8.0, 4.3), layout="constrained")
     ax = fig.subplots()
@@ -321,6 +340,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
     files.append(_save(fig, out_dir / "torque_time.png"))
+    done(files[-1].name)
 
     reflex = list(an.result.reflex_muscles)
     fig = Figure(figsize=(4.2 * len(reflex), 3.8), layout="constrained")
@@ -339,6 +359,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     axes[0].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
     files.append(_save(fig, out_dir / "excitation.png"))
+    done(files[-1].name)
     return files
 
 

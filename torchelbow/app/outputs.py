@@ -23,7 +23,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -104,8 +104,10 @@ def _np(x) -> np.ndarray:
     return x.detach().cpu().double().numpy() if x.is_floating_point() else x.detach().cpu().numpy()
 
 
-def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zstd") -> Path:
-    """Write the long-format time series (see the module docstring) to a Parquet file."""
+def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zstd",
+                     on_trial: Callable[[int], None] | None = None) -> Path:
+    """Write the long-format time series (see the module docstring) to a Parquet file;
+    ``on_trial(b)`` is called after each trial's row group (progress)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -142,6 +144,8 @@ def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zst
                 writer = pq.ParquetWriter(path, schema, compression=compression, use_byte_stream_split=[
                     c for c in cols if c not in ("trial", "on_ramp")])
             writer.write_table(table.cast(writer.schema))
+            if on_trial is not None:
+                on_trial(b)
     finally:
         if writer is not None:
             writer.close()
@@ -238,16 +242,18 @@ def format_report(an: StretchAnalysis, *, compact: bool | None = None) -> str:
 
 
 def write_outputs(an: StretchAnalysis, out_dir: Path, *, timeseries: bool = True,
-                  extra: dict[str, object] | None = None) -> dict[str, Path]:
+                  extra: dict[str, object] | None = None,
+                  on_trial: Callable[[int], None] | None = None) -> dict[str, Path]:
     """Write summary.csv, timeseries.parquet, velocity_dependence.csv, viscous.csv, summary.txt and
-    analysis.json (settings + ``extra``) into ``out_dir``; returns the paths by name."""
+    analysis.json (settings + ``extra``) into ``out_dir``; returns the paths by name. ``on_trial``:
+    see :func:`write_timeseries`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"summary": write_summary_csv(an, out_dir / "summary.csv"),
              "velocity_dependence": write_velocity_dependence(an, out_dir / "velocity_dependence.csv"),
              "viscous": write_viscous(an, out_dir / "viscous.csv")}
     if timeseries:
-        files["timeseries"] = write_timeseries(an, out_dir / "timeseries.parquet")
+        files["timeseries"] = write_timeseries(an, out_dir / "timeseries.parquet", on_trial=on_trial)
     txt = out_dir / "summary.txt"
     txt.write_text(format_summary_table(an) + "\n\n" + format_report(an, compact=True) + "\n")
     files["summary_table"] = txt
