@@ -66,8 +66,8 @@ def test_paper_small_sweep_writes_the_paper_figures(tmp_path, capsys):
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert "simulated 14 trials in" in captured.out and "RMSE = " in captured.out
-    for name in ("torque_angle.png", "reflex_torque_angle.png", "torque_time_G3.png", "excitation_BIClong_90.png",
-                 "hybrid_vs_mcpherson.png"):
+    for name in ("fig3_reflex_torque.png", "fig4_excitation_BIClong_90.png", "fig5_hybrid_vs_mcpherson.png",
+                 "resistance_torque_angle.png"):
         assert (out / name).stat().st_size > 10_000, name
     rows = read_csv_rows(out / "summary.csv")
     assert len(rows) == 14 and {r["model"] for r in rows} == {"length", "velocity", "force", "hybrid", "none"}
@@ -152,3 +152,239 @@ def test_help_exits_0(capsys):
     assert main(["--help"]) == 0
     assert "stretch" in capsys.readouterr().out
     assert main([]) == 2  # a command is required
+
+
+# ------------------------------------------------------------------ the real entry point, in a subprocess
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+
+def _entry_point() -> list[str]:
+    script = Path(sys.executable).with_name("torchelbow")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "torchelbow.app.cli"]
+
+
+def _run(*argv: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """``torchelbow ARGV`` as a user runs it. The timeout stands for "before any work": each bad-input
+    case below is given a protocol that would take minutes to simulate."""
+    return subprocess.run([*_entry_point(), *argv], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+
+
+def _one_error_line(proc: subprocess.CompletedProcess, *words: str) -> str:
+    assert proc.returncode == 2, (proc.returncode, proc.stdout[-2000:], proc.stderr[-2000:])
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("torchelbow: error: "), proc.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    return lines[0]
+
+
+SHORT_PAPER = ["--hold-before-s", "0.1", "--hold-after-s", "0.1", "--end-angle", "100", "--no-progress"]
+MCPHERSON = str(Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv")
+
+
+def test_paper_without_90_skips_the_mcpherson_comparison(tmp_path):
+    """Issue 11.3: the 90 °/s patient curve is not compared with a 20 °/s run."""
+    proc = _run("paper", "--velocities", "10,20", *SHORT_PAPER, "--out", str(tmp_path / "p"), timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "RMSE" not in proc.stdout
+    assert "McPherson et al. 2019 comparison skipped" in proc.stdout and "90 °/s" in proc.stdout
+    assert not (tmp_path / "p" / "fig5_hybrid_vs_mcpherson.png").exists()
+    info = json.loads((tmp_path / "p" / "analysis.json").read_text())
+    assert info["hybrid_vs_mcpherson_rmse_nm"] is None and "90" in info["hybrid_vs_mcpherson_skipped"]
+
+
+def test_a_run_replaces_a_folder_only_with_overwrite_and_leaves_nothing_stale(tmp_path):
+    """Issue 11.5: a second run into an earlier run's folder is refused; with --overwrite the folder
+    holds exactly the new run (no old parquet beside a new summary), listed in manifest.json."""
+    out = tmp_path / "D"
+    short = ["--model", "length", "--gain", "1", "--start-angle", "80", "--end-angle", "90", "--hold-before-s", "0.05",
+             "--hold-after-s", "0.05", "--no-progress", "--no-figures", "--out", str(out)]
+    first = _run("stretch", "--velocities", "30,60", *short, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert set(manifest["files"]) == {p.name for p in out.iterdir()} - {"manifest.json"}
+    assert "timeseries.parquet" in manifest["files"]
+
+    again = _run("stretch", "--velocities", "45", *short, "--no-timeseries")
+    _one_error_line(again, str(out), "already holds a run", "--overwrite")
+    assert json.loads((out / "manifest.json").read_text()) == manifest  # untouched
+
+    second = _run("stretch", "--velocities", "45", *short, "--no-timeseries", "--overwrite", timeout=600)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert not (out / "timeseries.parquet").exists()
+    rows = read_csv_rows(out / "summary.csv")
+    assert [float(r["velocity_deg_s"]) for r in rows] == [45.0, 45.0]
+    new = json.loads((out / "manifest.json").read_text())
+    assert set(new["files"]) == {p.name for p in out.iterdir()} - {"manifest.json"}
+    assert "--overwrite" in new["argv"]
+    assert [p.name for p in tmp_path.iterdir()] == ["D"]  # no staging folder left behind
+
+
+def test_a_folder_that_is_not_a_run_is_never_replaced(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "fit.json").write_text("{}")  # e.g. a stale fit.json of an older version, or the user's own file
+    _one_error_line(_run("fit", "--reference", MCPHERSON, "--velocity", "90", "--out", str(mine), "--overwrite"),
+                    str(mine), "not empty")
+    _one_error_line(_run("stretch", "--out", str(mine)), str(mine), "not empty")
+    assert [p.name for p in mine.iterdir()] == ["fit.json"]
+
+
+def _start(*argv: str):
+    proc = subprocess.Popen([*_entry_point(), *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    err = bytearray()
+
+    def pump():
+        for chunk in iter(lambda: proc.stderr.read1(4096), b""):
+            err.extend(chunk)
+
+    t = threading.Thread(target=pump, daemon=True)
+    t.start()
+    return proc, err, t
+
+
+def test_ctrl_c_ends_with_one_line_exit_130_and_no_output(tmp_path):
+    """Issue 11.5: SIGINT during ``torchelbow paper`` (the full default sweep: minutes of work)."""
+    out = tmp_path / "paper_out"
+    proc, err, pump = _start("paper", "--out", str(out))
+    deadline = time.monotonic() + 120
+    while b"simulating" not in err and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert b"simulating" in err, bytes(err).decode(errors="replace")[-2000:]
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    pump.join(timeout=10)
+    text = bytes(err).decode(errors="replace")
+    lines = [ln for ln in text.replace("\r", "\n").splitlines() if ln.strip() and "simulating" not in ln]
+    assert proc.returncode == 130, text[-3000:]
+    assert lines == ["torchelbow: interrupted; nothing was written to the output folder"], text[-3000:]
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def _a_file(tmp_path) -> Path:
+    f = tmp_path / "notes.txt"
+    f.write_text("mine")
+    return f
+
+
+@pytest.mark.parametrize("command", ["stretch", "paper", "fit"])
+def test_out_folder_checked_first(tmp_path, command):
+    """Issue 11.6: an --out that cannot take the run fails in seconds with one line (the full default
+    protocol would take minutes; today it fails at the end with a traceback)."""
+    argv = {"stretch": ["stretch"], "paper": ["paper"],
+            "fit": ["fit", "--reference", MCPHERSON, "--velocity", "90"]}[command]
+    f = _a_file(tmp_path)
+    _one_error_line(_run(*argv, "--out", str(f)), "--out", str(f), "existing file")
+    if command == "stretch":
+        _one_error_line(_run(*argv, "--out", str(f / "sub")), "--out", "is a file")
+        _one_error_line(_run(*argv, "--out", "/proc/torchelbow-out"), "--out", "not writable")
+    assert f.read_text() == "mine"
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_read_only_out_folder(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        _one_error_line(_run("stretch", "--out", str(ro / "run")), "--out", "not writable")
+        _one_error_line(_run("stretch", "--out", str(ro)), "--out", "not writable")
+    finally:
+        ro.chmod(0o755)
+
+
+DEVICES = ["foo", "mps", "meta"] + ([] if torch.cuda.is_available() else ["cuda"])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_bad_device_refused_before_work(tmp_path, device):
+    """Issue 11.8: unknown, unavailable or unsupported devices: one line naming --device."""
+    _one_error_line(_run("stretch", "--device", device, "--out", str(tmp_path / "o")), "--device", device)
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_device_refused_by_fit_and_in_process(tmp_path, capsys):
+    _one_error_line(_run("fit", "--reference", MCPHERSON, "--velocity", "90", "--device", "foo",
+                         "--out", str(tmp_path / "o")), "--device", "foo")
+    for device in ("xpu", "cuda:99", ""):
+        assert main(["paper", "--device", device, "--out", str(tmp_path / "o")]) == 2
+        assert "--device" in capsys.readouterr().err
+
+
+FIT = ["fit", "--reference", MCPHERSON, "--velocity", "90"]
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--initial", "gain=50"], ["--initial", "gain=50", "[0"]),
+    (["--reflex-period-ms", "3"], ["--reflex-period-ms"]),
+    (["--checkpoint-every", "0"], ["--checkpoint-every"]),
+    (["--start-angle", "160", "--end-angle", "80"], ["--start-angle", "--end-angle"]),
+], ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("--") else None)
+def test_fit_options_refused_before_work(tmp_path, extra, words):
+    """Issue 11.8: fit options refused by the library before the passive runs, with the option's name."""
+    _one_error_line(_run(*FIT, *extra, "--out", str(tmp_path / "o")), *words)
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--initial", "speed=2"], ["--initial", "speed"]),
+    (["--initial", "gain"], ["--initial", "NAME=VALUE"]),
+    (["--iterations", "-1"], ["--iterations"]),
+    (["--restarts", "0"], ["--restarts"]),
+    (["--learning-rate", "0"], ["--learning-rate"]),
+    (["--reference", MCPHERSON], ["--velocity", "--reference"]),
+    (["--reference", MCPHERSON, "--velocity", "500"], ["--velocity", "500"]),
+])
+def test_more_fit_options_refused(tmp_path, capsys, extra, words):
+    assert main([*FIT, *extra, "--no-progress", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("torchelbow: error: ") and err.count("\n") == 1, err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_reference_csv_errors_reach_the_user_in_one_line(tmp_path):
+    """Issue 11.9: the reader's message (naming the file) reaches the user on one line."""
+    binary = tmp_path / "curve.xlsx"
+    binary.write_bytes(b"PK\x03\x04\x14\x00\x06\x00\x08\x00\x00\x00!\x00\xff\xfe\x00\x81")
+    _one_error_line(_run("fit", "--reference", str(binary), "--velocity", "90", "--out", str(tmp_path / "o")),
+                    str(binary))
+    semi = tmp_path / "semi.csv"
+    semi.write_text("angle_deg;torque_nm\n80;0,5\n100;1,5\n120;2,5\n")
+    _one_error_line(_run("fit", "--reference", str(semi), "--velocity", "90", "--out", str(tmp_path / "o")),
+                    str(semi))
+
+
+def test_small_inputs_that_were_silently_ignored(tmp_path, capsys):
+    """Issue 11.10: an empty velocity list ran the default nine; a gain for 'none' was ignored."""
+    _one_error_line(_run("stretch", "--velocities", "", "--out", str(tmp_path / "o")), "--velocities")
+    _one_error_line(_run("stretch", "--model", "none", "--gain", "3", "--out", str(tmp_path / "o")),
+                    "--gain", "--model none")
+    for argv, words in ((["paper", "--velocities", ""], ["--velocities"]),
+                        (["stretch", "--velocities", "10,,20"], ["--velocities"]),
+                        (["stretch", "--model", "none", "--threshold", "0.2"], ["--threshold", "--model none"])):
+        assert main([*argv, "--no-progress", "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert all(w in err for w in words), err
+    assert not (tmp_path / "o").exists()
+
+
+def test_post_simulation_phase_shows_progress(tmp_path):
+    """Issue 11.10: after the simulation, the analysis / Parquet / figures phase shows a bar."""
+    proc = _run("stretch", "--model", "length", "--gain", "1", "--velocities", "60", "--start-angle", "80",
+                "--end-angle", "90", "--hold-before-s", "0.05", "--hold-after-s", "0.05",
+                "--out", str(tmp_path / "o"), timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for phase in ("simulating 2 trials", "analysing", "drawing figures", "writing timeseries.parquet"):
+        assert phase in proc.stderr, (phase, proc.stderr[-3000:])

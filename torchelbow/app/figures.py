@@ -4,9 +4,11 @@ Figures are drawn on :class:`matplotlib.figure.Figure` objects (Agg canvas), nev
 ``pyplot``'s global state, so importing this module does not change the user's backend.
 Angles are clinical (180° = extended); torques are positive when they oppose the extension.
 
-Paper figures (:func:`paper_figures`): ``torque_angle.png`` (resistance torque vs angle per model
-and gain), ``reflex_torque_angle.png`` (the same for the reflex torque ``T_s``),
-``torque_time_G3.png``, ``excitation_BIClong_90.png`` and ``hybrid_vs_mcpherson.png``.
+Paper figures (:func:`paper_figures`), laid out as the paper's: ``fig3_reflex_torque.png`` (Fig. 3:
+rows length / velocity / force, columns G = 1, 2, 3 reflex torque vs angle and G = 3 vs time),
+``fig4_excitation_BIClong_90.png`` (Fig. 4), ``fig5_hybrid_vs_mcpherson.png`` (Fig. 5, RMSE in the
+legend), and ``resistance_torque_angle.png`` (resistance torque of all four models). Every title
+names the protocol profile.
 Single-parameter-set figures (:func:`stretch_figures`): ``torque_angle.png``, ``torque_time.png``,
 ``excitation.png``.
 """
@@ -26,11 +28,12 @@ from torchelbow.experiment.analysis import StretchAnalysis, load_mcpherson_refer
 __all__ = [
     "velocity_colors",
     "plot_torque_angle_grid",
-    "plot_torque_time",
-    "plot_excitation",
-    "plot_hybrid_vs_reference",
+    "plot_fig3",
+    "plot_fig4",
+    "plot_fig5",
     "paper_figures",
     "stretch_figures",
+    "plot_fit",
 ]
 
 PAPER_MODELS = ("length", "velocity", "force", "hybrid")
@@ -149,60 +152,101 @@ def _velocity_legend(axes, colors, an: StretchAnalysis, baseline: bool = True):
     return handles, labels
 
 
-def plot_torque_time(an: StretchAnalysis, path: Path, *, gain: float = 3.0, threshold: float = 0.1,
-                     models: Sequence[str] = PAPER_MODELS) -> Path:
-    """Resistance torque vs time at one gain G, one panel per model, lines = velocities."""
-    colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
-    ncol = 2 if len(models) > 1 else 1
-    nrow = math.ceil(len(models) / ncol)
-    fig = Figure(figsize=(6.0 * ncol, 3.3 * nrow + 0.6), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).ravel()
-    limit = an.result.torque_limit_nm
-    for ax, model in zip(axes, models):
-        idx = an.find(model=model, gain=gain, threshold=threshold)
-        for b in sorted(idx, key=lambda i: an.metrics[i].velocity_deg_s):
-            s = _trial_series(an, b)
-            ax.plot(s["t"], s["torque"], color=colors[an.metrics[b].velocity_deg_s], lw=1.0)
-        ax.axhline(limit, color="tab:red", ls=":", lw=0.8)
-        ax.axhline(-limit, color="tab:red", ls=":", lw=0.8)
-        ax.set_title(f"{model}, G = {gain:g}, λ = {threshold:g}", fontsize=10)
-        ax.set_xlabel("time [s]", fontsize=9)
-        ax.set_ylabel("resistance torque [N·m]", fontsize=9)
-        ax.grid(alpha=0.3)
-    for ax in axes[len(models):]:
-        ax.set_visible(False)
-    from matplotlib.lines import Line2D
+FIG3_MODELS = ("length", "velocity", "force")
+#: Fig. 5's hybrid variants (G, λ), drawn when the sweep has them at the McPherson velocity
+FIG5_VARIANTS = ((1.0, 0.2), (1.0, 0.35), (2.0, 0.35))
 
-    handles = [Line2D([], [], color=c, lw=1.5) for c in colors.values()]
-    labels = [_vlabel(v) for v in colors]
-    handles.append(Line2D([], [], color="tab:red", ls=":", lw=0.8))
-    labels.append(f"robot limit ±{limit:g} N·m")
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
-    fig.suptitle(f"Resistance torque vs time, G = {gain:g}", fontsize=11)
+
+def _profile_title(an: StretchAnalysis) -> str:
+    """' — <profile> profile' for figure titles (every figure records the profile it was made under)."""
+    profile = getattr(an.result, "profile", None) or getattr(an.result.protocol, "profile", None) or "custom"
+    return f" — {profile} profile"
+
+
+def _stretch_curve(an: StretchAnalysis, b: int, quantity: str = "reflex") -> tuple[np.ndarray, np.ndarray]:
+    """(angle, torque) of trial ``b`` during the stretch movement, in time order: the analysis' ramp
+    samples (``quantity`` "reflex" = T_s, "total" = resistance torque)."""
+    y = an.ramp_reflex_torque_nm[b] if quantity == "reflex" else an.ramp_total_torque_nm[b]
+    return an.ramp_angle_deg[b], y
+
+
+def _sweep_trials(an: StretchAnalysis, model: str, gain: float) -> list[int]:
+    """Trials of a Table I preset (the model at gain G, its sweep threshold), by velocity."""
+    idx = [b for b in an.find(model=model, gain=gain)
+           if model != "hybrid" or math.isclose(float(an.metrics[b].threshold_length), 0.1)]
+    return sorted(idx, key=lambda i: an.metrics[i].velocity_deg_s)
+
+
+def _flag_saturated(ax, an: StretchAnalysis, idx, colors) -> None:
+    sat = sorted(an.metrics[b].velocity_deg_s for b in idx if an.metrics[b].saturated)
+    if sat:
+        ax.text(0.02, 0.97, f"robot saturated at {_ranges(sat, colors)} °/s", transform=ax.transAxes,
+                va="top", fontsize=7, color="tab:red", bbox=dict(facecolor="white", edgecolor="none", alpha=0.8,
+                                                                 pad=1.0))
+
+
+def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_MODELS,
+              gains: Sequence[float] = (1.0, 2.0, 3.0), time_gain: float = 3.0) -> Path:
+    """The paper's Fig. 3: rows = length / velocity / force models; columns = reflex torque ``T_s`` vs
+    angle at G = 1, 2, 3 (the stretch movement) and ``T_s`` vs time at G = 3; lines = velocities."""
+    colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
+    ncol = len(gains) + 1
+    fig = Figure(figsize=(3.6 * ncol, 2.8 * len(models) + 0.7), layout="constrained")
+    axes = fig.subplots(len(models), ncol, squeeze=False)
+    letters = iter("abcdefghijklmnop")
+    for i, model in enumerate(models):
+        for j, g in enumerate([*gains, time_gain]):
+            ax = axes[i, j]
+            idx = _sweep_trials(an, model, g)
+            vs_time = j == len(gains)
+            for b in idx:
+                c = colors[an.metrics[b].velocity_deg_s]
+                if vs_time:
+                    t, ts = an.reflex_torque_series(b)
+                    ax.plot(t, ts, color=c, lw=1.0)
+                else:
+                    a, ts = _stretch_curve(an, b)
+                    ax.plot(a, ts, color=c, lw=1.1)
+            if not idx:
+                ax.text(0.5, 0.5, "not simulated", ha="center", va="center", transform=ax.transAxes, color="0.5")
+            _flag_saturated(ax, an, idx, colors)
+            ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
+            ax.grid(alpha=0.3)
+            ax.set_title(f"({next(letters)}) {model}, G = {g:g}" + (" vs time" if vs_time else ""), fontsize=9)
+            if j == 0:
+                ax.set_ylabel("reflex torque $T_s$ [N·m]", fontsize=8)
+            if i == len(models) - 1:
+                ax.set_xlabel("time [s]" if vs_time else "elbow angle θ [deg] (180 = extended)", fontsize=8)
+    _ramp_xlim([axes[i, j] for i in range(len(models)) for j in range(len(gains))], an)
+    handles, labels = _velocity_legend(axes, colors, an, baseline=False)
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(9, len(labels)), fontsize=8)
+    fig.suptitle("Fig. 3 — reflex torque of the length-, velocity- and force-dependent models" + _profile_title(an),
+                 fontsize=11)
     return _save(fig, path)
 
 
-def plot_excitation(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", velocity_deg_s: float = 90.0,
-                    gains: Sequence[float] = (2.0, 3.0), threshold: float = 0.1,
-                    models: Sequence[str] = PAPER_MODELS) -> Path:
-    """Excitation (solid) and activation (dotted) of one muscle vs time at one velocity, one panel
-    per gain G, lines = models."""
+def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", velocity_deg_s: float = 90.0,
+              gains: Sequence[float] = (2.0, 3.0), models: Sequence[str] = FIG3_MODELS) -> Path:
+    """The paper's Fig. 4: excitation (solid) and activation (dotted) of ``muscle`` vs time at one
+    velocity, one panel per gain G, lines = models."""
     k = an.result.muscle_names.index(muscle)
     fig = Figure(figsize=(6.0 * len(gains), 4.1), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(gains), squeeze=False)).ravel()
     for ax, g in zip(axes, gains):
+        ramp_end = an.result.ramp_start_s
         for model in models:
-            idx = an.find(model=model, gain=g, threshold=threshold, velocity_deg_s=velocity_deg_s)
+            idx = [b for b in _sweep_trials(an, model, g)
+                   if math.isclose(an.metrics[b].velocity_deg_s, velocity_deg_s, abs_tol=1e-9)]
             if not idx:
                 continue
             s = _trial_series(an, idx[0])
             c = MODEL_COLORS.get(model, None)
-            ax.plot(s["t"], s["excitation"][:, k], color=c, lw=1.1, label=model)
+            ax.plot(s["t"], s["excitation"][:, k], color=c, lw=1.1)
             ax.plot(s["t"], s["activation"][:, k], color=c, lw=0.9, ls=":")
-        r = an.result
-        ax.axvspan(r.ramp_start_s, float(r.ramp_end_s[idx[0]]) if idx else r.ramp_start_s, color="0.92", zorder=0)
+            ramp_end = float(an.result.ramp_end_s[idx[0]])
+        ax.axvspan(an.result.ramp_start_s, ramp_end, color="0.92", zorder=0)
         ax.set_ylim(-0.03, 1.05)
-        ax.set_title(f"{muscle}, {velocity_deg_s:g} °/s, G = {g:g}, λ = {threshold:g}", fontsize=10)
+        ax.set_title(f"{muscle}, {velocity_deg_s:g} °/s, G = {g:g}", fontsize=10)
         ax.set_xlabel("time [s]", fontsize=9)
         ax.set_ylabel("excitation / activation [0–1]", fontsize=9)
         ax.grid(alpha=0.3)
@@ -212,49 +256,55 @@ def plot_excitation(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong",
     handles = [Line2D([], [], color=MODEL_COLORS[m], lw=1.5) for m in models]
     labels = list(models)
     handles += [Line2D([], [], color="k", lw=1.1), Line2D([], [], color="k", lw=0.9, ls=":"), Patch(color="0.92")]
-    labels += ["excitation", "activation", "stretch ramp"]
+    labels += ["excitation", "activation", "stretch"]
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
+    fig.suptitle(f"Fig. 4 — {muscle} excitation at {velocity_deg_s:g} °/s" + _profile_title(an), fontsize=11)
     return _save(fig, path)
 
 
-def plot_hybrid_vs_reference(an: StretchAnalysis, path: Path, trial: int, *, reference=None,
-                             reference_label: str = "McPherson et al. 2019 (patient)") -> tuple[Path, float, int]:
-    """Simulated reflex torque ``T_s`` of ``trial`` vs a reference curve; the legend shows the
-    RMSE at the reference angles (see :func:`~torchelbow.experiment.analysis.reference_rmse`).
-    Returns ``(path, rmse_nm, points used)``."""
+def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
+              variants: Sequence[tuple[float, float]] = FIG5_VARIANTS, reference=None,
+              reference_label: str = "McPherson et al. 2019 (patient)") -> tuple[Path, list[dict[str, object]]]:
+    """The paper's Fig. 5: reflex torque ``T_s`` vs angle of the hybrid variants (G, λ) at
+    ``velocity_deg_s`` against a reference curve, each variant's RMSE at the reference angles in the
+    legend (:func:`~torchelbow.experiment.analysis.reference_rmse`). Returns the path and, per variant
+    drawn, ``{"gain", "threshold", "trial", "rmse_nm", "points"}``."""
     ref_a, ref_t = load_mcpherson_reference() if reference is None else reference
-    a, ts = an.ramp_angle_deg[trial], an.ramp_reflex_torque_nm[trial]
-    rmse, n = reference_rmse(a, ts, ref_a, ref_t)
-    m = an.metrics[trial]
-    g, lam = m.gain_length, m.threshold_length
-    fig = Figure(figsize=(7.0, 4.6), layout="constrained")
+    fig = Figure(figsize=(7.2, 4.8), layout="constrained")
     ax = fig.subplots()
-    ax.plot(a, ts, color="tab:red", lw=1.6,
-            label=f"simulation: {m.model}, G = {g:g}, λ = {lam:g}, {m.velocity_deg_s:g} °/s")
     ax.plot(ref_a, ref_t, "o-", color="k", ms=3.5, lw=0.8, label=reference_label)
-    ax.plot([], [], " ", label=f"RMSE = {rmse:.2f} N·m ({n} of {len(ref_a)} reference points, "
-                               f"{max(ref_a.min(), a.min()):.0f}–{min(ref_a.max(), a.max()):.0f}°)")
-    if math.isfinite(m.onset_angle_deg):
-        ax.axvline(m.onset_angle_deg, color="tab:red", ls=":", lw=0.8)
-        ax.text(m.onset_angle_deg, 0.3, f" onset {m.onset_angle_deg:.0f}°", va="center", fontsize=8,
-                color="tab:red", transform=ax.get_xaxis_transform())
+    cmap = colormaps["plasma"]
+    rows = []
+    for i, (g, lam) in enumerate(variants):
+        idx = an.find(model="hybrid", gain=g, threshold=lam, velocity_deg_s=velocity_deg_s)
+        if not idx:
+            continue
+        b = idx[0]
+        a, ts = _stretch_curve(an, b)
+        rmse, n = reference_rmse(a, ts, ref_a, ref_t)
+        rows.append({"gain": g, "threshold": lam, "trial": b, "rmse_nm": rmse, "points": n})
+        ax.plot(a, ts, color=cmap(0.1 + 0.75 * i / max(1, len(variants) - 1)), lw=1.6,
+                label=f"hybrid G = {g:g}, λ = {lam:g}: RMSE {rmse:.2f} N·m ({n} points)")
     ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
     ax.set_xlabel("elbow angle θ [deg] (180 = extended)")
     ax.set_ylabel("reflex torque $T_s$ [N·m]")
-    ax.set_title("Reflex torque: hybrid model vs patient data", fontsize=11)
+    ax.set_title(f"Fig. 5 — hybrid model at {velocity_deg_s:g} °/s vs patient data" + _profile_title(an),
+                 fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
-    return _save(fig, path), rmse, n
+    ax.legend(fontsize=8, loc="upper left")
+    return _save(fig, path), rows
 
 
 def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[str], None] | None = None,
                   mcpherson_velocity_deg_s: float = 90.0) -> dict[str, object]:
-    """All paper figures into ``out_dir``; returns ``{"files": [paths], "rmse_nm": float | None,
-    "rmse_points": int, "hybrid_trial": int | None, "rmse_skipped": str | None}``. Figures whose trials
-    are missing are skipped; the excitation figure uses the fastest velocity when 90 °/s was not run
-    (named in the file). The McPherson comparison is made at ``mcpherson_velocity_deg_s`` only (the
-    patient data's velocity): without that velocity it is skipped and ``rmse_skipped`` says why.
-    ``on_figure(name)`` is called after each figure (progress)."""
+    """The paper's figures into ``out_dir``: ``fig3_reflex_torque.png``, ``fig4_excitation_<muscle>_<v>.png``,
+    ``fig5_hybrid_vs_mcpherson.png`` and ``resistance_torque_angle.png`` (the resistance torque of all
+    four models, with the elastic baseline). Returns ``{"files": [paths], "rmse_nm": float | None,
+    "rmse_points": int, "hybrid_trial": int | None, "variants": [...], "rmse_skipped": str | None}``
+    (``rmse_nm``: the hybrid G = 2, λ = 0.35 case). The McPherson comparison is made at
+    ``mcpherson_velocity_deg_s`` only (the patient data's velocity); without that velocity it is skipped
+    and ``rmse_skipped`` says why. Fig. 4 uses the fastest velocity when 90 °/s was not run (named in
+    the file). ``on_figure(name)`` is called after each figure (progress)."""
     out_dir = Path(out_dir)
     done = on_figure or (lambda name: None)
     files = []
@@ -263,27 +313,26 @@ def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[st
         files.append(path)
         done(Path(path).name)
 
-    add(plot_torque_angle_grid(an, out_dir / "torque_angle.png", quantity="total"))
-    add(plot_torque_angle_grid(an, out_dir / "reflex_torque_angle.png", quantity="reflex"))
-    if an.find(gain=3.0, threshold=0.1):
-        add(plot_torque_time(an, out_dir / "torque_time_G3.png", gain=3.0))
+    add(plot_fig3(an, out_dir / "fig3_reflex_torque.png"))
     vs = sorted({m.velocity_deg_s for m in an.metrics})
     v_fig = 90.0 if 90.0 in vs else vs[-1]
     muscle = "BIClong" if "BIClong" in an.result.muscle_names else an.result.muscle_names[0]
-    if an.find(velocity_deg_s=v_fig, gain=2.0) or an.find(velocity_deg_s=v_fig, gain=3.0):
-        add(plot_excitation(an, out_dir / f"excitation_{muscle}_{v_fig:g}.png", muscle=muscle, velocity_deg_s=v_fig))
-    out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None, "rmse_skipped": None}
+    add(plot_fig4(an, out_dir / f"fig4_excitation_{muscle}_{v_fig:g}.png", muscle=muscle, velocity_deg_s=v_fig))
+    out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None, "variants": [],
+                              "rmse_skipped": None}
     if mcpherson_velocity_deg_s not in vs:
         out["rmse_skipped"] = (f"McPherson et al. 2019 measured at {mcpherson_velocity_deg_s:g} deg/s, "
                                "which was not simulated")
     else:
-        idx = an.find(model="hybrid", gain=2.0, threshold=0.35, velocity_deg_s=mcpherson_velocity_deg_s)
-        if idx:
-            p, rmse, n = plot_hybrid_vs_reference(an, out_dir / "hybrid_vs_mcpherson.png", idx[0])
-            add(p)
-            out.update(rmse_nm=rmse, rmse_points=n, hybrid_trial=idx[0])
+        p, rows = plot_fig5(an, out_dir / "fig5_hybrid_vs_mcpherson.png", velocity_deg_s=mcpherson_velocity_deg_s)
+        add(p)
+        out["variants"] = rows
+        best = [r for r in rows if (r["gain"], r["threshold"]) == (2.0, 0.35)]
+        if best:
+            out.update(rmse_nm=best[0]["rmse_nm"], rmse_points=best[0]["points"], hybrid_trial=best[0]["trial"])
         else:
             out["rmse_skipped"] = "no hybrid G = 2, lambda = 0.35 trial"
+    add(plot_torque_angle_grid(an, out_dir / "resistance_torque_angle.png", quantity="total"))
     out["files"] = files
     return out
 

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         return info["files"], {**extra, "_hybrid_trial": info["hybrid_trial"]}
 
     info = {**run_info(args), "simulation_wall_s": wall}
-    an, files, figs, extra = analyze_and_write(result, args, plant, out=out, info=info, draw=draw, n_figures=5)
+    an, files, figs, extra = analyze_and_write(result, args, plant, out=out, info=info, draw=draw, n_figures=4)
     notes = []
     if MCPHERSON_VELOCITY_DEG_S not in velocities:
         notes.append(f"McPherson et al. 2019 comparison skipped: it is made at {MCPHERSON_VELOCITY_DEG_S:g} °/s "

@@ -21,14 +21,19 @@ class StepBar:
         self.enabled = enabled
         self._bar = None
 
+    def _open(self, total: int | None) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=total, desc=self.desc, unit="step", file=sys.stderr, mininterval=0.5,
+                         leave=False, dynamic_ncols=True)
+
     def __call__(self, steps_done: int, n_steps: int) -> None:
         if not self.enabled:
             return
         if self._bar is None:
-            from tqdm import tqdm
-
-            self._bar = tqdm(total=int(n_steps), desc=self.desc, unit="step", file=sys.stderr, mininterval=0.5,
-                             leave=False, dynamic_ncols=True)
+            self._open(int(n_steps))
+        if self._bar.total != int(n_steps):
+            self._bar.total = int(n_steps)
         self._bar.n = int(steps_done)
         self._bar.refresh()
 
@@ -38,6 +43,8 @@ class StepBar:
             self._bar = None
 
     def __enter__(self) -> StepBar:
+        if self.enabled:  # shown at once: the first chunk (and a compilation) can take a while
+            self._open(None)
         return self
 
     def __exit__(self, *exc) -> None:
