@@ -388,3 +388,29 @@ def test_post_simulation_phase_shows_progress(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     for phase in ("simulating 2 trials", "analysing", "drawing figures", "writing timeseries.parquet"):
         assert phase in proc.stderr, (phase, proc.stderr[-3000:])
+
+
+def test_run_dir_is_all_or_nothing(tmp_path):
+    """A run that fails (or is interrupted) while writing leaves the previous run as it was; a
+    complete run replaces it in one rename, with a manifest of exactly its files."""
+    from torchelbow.app.rundir import MANIFEST, OutDirError, RunDir, check_out_dir
+
+    out = check_out_dir(tmp_path / "run")
+    with RunDir(out, {"command": "torchelbow test"}) as run:
+        (run.path / "a.csv").write_text("1")
+        assert not out.exists()  # nothing visible before the run is complete
+    assert json.loads((out / MANIFEST).read_text())["files"] == {"a.csv": 1}
+    check_out_dir(out, overwrite=True)
+    with pytest.raises(OutDirError, match="already holds a run"):
+        check_out_dir(out)
+    for exc in (KeyboardInterrupt, RuntimeError):
+        with pytest.raises(exc):
+            with RunDir(out, {"command": "torchelbow test"}) as run:
+                (run.path / "b.parquet").write_text("half")
+                raise exc()
+        assert sorted(p.name for p in out.iterdir()) == ["a.csv", MANIFEST]
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]
+    with RunDir(out, {"command": "torchelbow test"}) as run:
+        (run.path / "c.csv").write_text("22")
+    assert sorted(p.name for p in out.iterdir()) == ["c.csv", MANIFEST]
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]
