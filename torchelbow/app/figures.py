@@ -53,10 +53,10 @@ def _np(x) -> np.ndarray:
     return x.detach().cpu().double().numpy()
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, dpi: int = DPI) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=dpi)
     return path
 
 
@@ -86,7 +86,7 @@ def _torque_angle_panel(ax, an: StretchAnalysis, idx: Sequence[int], quantity: s
 
 def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "total",
                            models: Sequence[str] = PAPER_MODELS, gains: Sequence[float] = (1.0, 2.0, 3.0),
-                           threshold: float = 0.1) -> Path:
+                           threshold: float = 0.1, dpi: int = DPI) -> Path:
     """Rows = models, columns = gains G (threshold λ), lines = velocities; ``quantity`` is
     ``"total"`` (resistance torque, with the elastic baseline dashed) or ``"reflex"`` (``T_s``)."""
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
@@ -116,7 +116,7 @@ def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "
     fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
     what = "Resistance" if quantity == "total" else "Reflex"
     fig.suptitle(f"{what} torque vs elbow angle during the stretch ramp", fontsize=11)
-    return _save(fig, path)
+    return _save(fig, path, dpi)
 
 
 def _ranges(values: Sequence[float], all_values) -> str:
@@ -186,7 +186,7 @@ def _flag_saturated(ax, an: StretchAnalysis, idx, colors) -> None:
 
 
 def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_MODELS,
-              gains: Sequence[float] = (1.0, 2.0, 3.0), time_gain: float = 3.0) -> Path:
+              gains: Sequence[float] = (1.0, 2.0, 3.0), time_gain: float = 3.0, dpi: int = DPI) -> Path:
     """The paper's Fig. 3: rows = length / velocity / force models; columns = reflex torque ``T_s`` vs
     angle at G = 1, 2, 3 (the stretch movement) and ``T_s`` vs time at G = 3; lines = velocities."""
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
@@ -222,11 +222,11 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
     fig.legend(handles, labels, loc="outside lower center", ncol=min(9, len(labels)), fontsize=8)
     fig.suptitle("Fig. 3 — reflex torque of the length-, velocity- and force-dependent models" + _profile_title(an),
                  fontsize=11)
-    return _save(fig, path)
+    return _save(fig, path, dpi)
 
 
 def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", velocity_deg_s: float = 90.0,
-              gains: Sequence[float] = (2.0, 3.0), models: Sequence[str] = FIG3_MODELS) -> Path:
+              gains: Sequence[float] = (2.0, 3.0), models: Sequence[str] = FIG3_MODELS, dpi: int = DPI) -> Path:
     """The paper's Fig. 4: excitation (solid) and activation (dotted) of ``muscle`` vs time at one
     velocity, one panel per gain G, lines = models."""
     k = an.result.muscle_names.index(muscle)
@@ -259,12 +259,13 @@ def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", veloc
     labels += ["excitation", "activation", "stretch"]
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
     fig.suptitle(f"Fig. 4 — {muscle} excitation at {velocity_deg_s:g} °/s" + _profile_title(an), fontsize=11)
-    return _save(fig, path)
+    return _save(fig, path, dpi)
 
 
 def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
               variants: Sequence[tuple[float, float]] = FIG5_VARIANTS, reference=None,
-              reference_label: str = "McPherson et al. 2019 (patient)") -> tuple[Path, list[dict[str, object]]]:
+              reference_label: str = "McPherson et al. 2019 (patient)",
+              dpi: int = DPI) -> tuple[Path, list[dict[str, object]]]:
     """The paper's Fig. 5: reflex torque ``T_s`` vs angle of the hybrid variants (G, λ) at
     ``velocity_deg_s`` against a reference curve, each variant's RMSE at the reference angles in the
     legend (:func:`~torchelbow.experiment.analysis.reference_rmse`). Returns the path and, per variant
@@ -292,11 +293,11 @@ def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
                  fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
-    return _save(fig, path), rows
+    return _save(fig, path, dpi), rows
 
 
 def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[str], None] | None = None,
-                  mcpherson_velocity_deg_s: float = 90.0) -> dict[str, object]:
+                  mcpherson_velocity_deg_s: float = 90.0, dpi: int = DPI) -> dict[str, object]:
     """The paper's figures into ``out_dir``: ``fig3_reflex_torque.png``, ``fig4_excitation_<muscle>_<v>.png``,
     ``fig5_hybrid_vs_mcpherson.png`` and ``resistance_torque_angle.png`` (the resistance torque of all
     four models, with the elastic baseline). Returns ``{"files": [paths], "rmse_nm": float | None,
@@ -313,18 +314,20 @@ def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[st
         files.append(path)
         done(Path(path).name)
 
-    add(plot_fig3(an, out_dir / "fig3_reflex_torque.png"))
+    add(plot_fig3(an, out_dir / "fig3_reflex_torque.png", dpi=dpi))
     vs = sorted({m.velocity_deg_s for m in an.metrics})
     v_fig = 90.0 if 90.0 in vs else vs[-1]
     muscle = "BIClong" if "BIClong" in an.result.muscle_names else an.result.muscle_names[0]
-    add(plot_fig4(an, out_dir / f"fig4_excitation_{muscle}_{v_fig:g}.png", muscle=muscle, velocity_deg_s=v_fig))
+    add(plot_fig4(an, out_dir / f"fig4_excitation_{muscle}_{v_fig:g}.png", muscle=muscle, velocity_deg_s=v_fig,
+                  dpi=dpi))
     out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None, "variants": [],
                               "rmse_skipped": None}
     if mcpherson_velocity_deg_s not in vs:
         out["rmse_skipped"] = (f"McPherson et al. 2019 measured at {mcpherson_velocity_deg_s:g} deg/s, "
                                "which was not simulated")
     else:
-        p, rows = plot_fig5(an, out_dir / "fig5_hybrid_vs_mcpherson.png", velocity_deg_s=mcpherson_velocity_deg_s)
+        p, rows = plot_fig5(an, out_dir / "fig5_hybrid_vs_mcpherson.png", velocity_deg_s=mcpherson_velocity_deg_s,
+                            dpi=dpi)
         add(p)
         out["variants"] = rows
         best = [r for r in rows if (r["gain"], r["threshold"]) == (2.0, 0.35)]
@@ -332,13 +335,13 @@ def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[st
             out.update(rmse_nm=best[0]["rmse_nm"], rmse_points=best[0]["points"], hybrid_trial=best[0]["trial"])
         else:
             out["rmse_skipped"] = "no hybrid G = 2, lambda = 0.35 trial"
-    add(plot_torque_angle_grid(an, out_dir / "resistance_torque_angle.png", quantity="total"))
+    add(plot_torque_angle_grid(an, out_dir / "resistance_torque_angle.png", quantity="total", dpi=dpi))
     out["files"] = files
     return out
 
 
 def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | None = None, *,
-                    on_figure: Callable[[str], None] | None = None) -> list[Path]:
+                    on_figure: Callable[[str], None] | None = None, dpi: int = DPI) -> list[Path]:
     """Figures of one parameter set over velocities (``trials``: indices to draw, default all
     trials with a reflex, or all if none has): ``torque_angle.png`` (resistance torque with the
     elastic baseline, and reflex torque), ``torque_time.png``, ``excitation.png`` (reflex muscles)."""
@@ -371,7 +374,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     ax2.set_title("reflex torque $T_s$ (▼ onset)", fontsize=9)
     ax1.set_title("resistance torque during the ramp", fontsize=9)
     fig.suptitle(title, fontsize=10)
-    files.append(_save(fig, out_dir / "torque_angle.png"))
+    files.append(_save(fig, out_dir / "torque_angle.png", dpi))
     done(files[-1].name)
 
     fig = Figure(figsize=(8.0, 4.3), layout="constrained")
@@ -388,7 +391,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
-    files.append(_save(fig, out_dir / "torque_time.png"))
+    files.append(_save(fig, out_dir / "torque_time.png", dpi))
     done(files[-1].name)
 
     reflex = list(an.result.reflex_muscles)
@@ -407,7 +410,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
-    files.append(_save(fig, out_dir / "excitation.png"))
+    files.append(_save(fig, out_dir / "excitation.png", dpi))
     done(files[-1].name)
     return files
 
@@ -418,7 +421,7 @@ def _fmt(v) -> str:
     return f"{v:g}"
 
 
-def plot_fit(curves, fitted, initial, result, path: Path) -> Path:
+def plot_fit(curves, fitted, initial, result, path: Path, dpi: int = DPI) -> Path:
     """Fitted (and initial) simulated reflex torque ``T_s`` vs angle against the reference curves.
 
     ``fitted``/``initial``: per reference curve, ``(angle_deg, T_s)`` arrays of the best parameter set
@@ -438,4 +441,4 @@ def plot_fit(curves, fitted, initial, result, path: Path) -> Path:
     ax.set_ylabel("reflex torque $T_s$ [N·m] (+ opposes extension)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    return _save(fig, path)
+    return _save(fig, path, dpi)

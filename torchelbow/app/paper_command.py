@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     def draw(an, folder, on_figure):
         from torchelbow.app.figures import paper_figures
 
-        info = paper_figures(an, folder, on_figure=on_figure)
+        info = paper_figures(an, folder, on_figure=on_figure, dpi=args.dpi)
         extra = {"hybrid_vs_mcpherson_rmse_nm": info["rmse_nm"], "hybrid_vs_mcpherson_points": info["rmse_points"],
                  "hybrid_vs_mcpherson_skipped": info["rmse_skipped"]}
         return info["files"], {**extra, "_hybrid_trial": info["hybrid_trial"]}

@@ -26,6 +26,8 @@ HYBRID_THRESHOLD = 0.35
 
 
 def add_analysis_options(p: argparse.ArgumentParser) -> None:
+    from torchelbow.app.figures import DPI
+
     a = p.add_argument_group("analysis and figures")
     a.add_argument("--onset-fraction", type=float, default=0.1,
                    help="reflex onset = first ramp angle where T_s reaches this fraction of its peak, (0, 1] "
@@ -37,6 +39,7 @@ def add_analysis_options(p: argparse.ArgumentParser) -> None:
                         "inertial torques")
     a.add_argument("--no-timeseries", action="store_true", help="do not write timeseries.parquet")
     a.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
+    a.add_argument("--dpi", type=int, default=DPI, help=f"resolution of the PNG figures, 30–600 (default {DPI})")
 
 
 def add_law_option(p: argparse.ArgumentParser) -> None:
@@ -67,6 +70,8 @@ def register(subparsers) -> None:
 
 def check_analysis_options(args) -> None:
     """Until the analysis checks its settings before any simulation (asked of the protocol helper)."""
+    if not 30 <= args.dpi <= 600:
+        raise CLIError(f"--dpi must lie in [30, 600], got {args.dpi}")
     from torchelbow.experiment.analysis import reflex_metrics
     import numpy as np
 
@@ -160,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     def draw(an, folder, on_figure):
         from torchelbow.app.figures import stretch_figures
 
-        return stretch_figures(an, folder, on_figure=on_figure), {}
+        return stretch_figures(an, folder, on_figure=on_figure, dpi=args.dpi), {}
 
     an, files, figs, _ = analyze_and_write(result, args, plant, out=out, info={**info, "simulation_wall_s": wall},
                                            trajectory=trajectory, draw=draw, n_figures=3)
