@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -10,8 +11,8 @@ import pytest
 from torchelbow.app.cli import CLIError, main, parse_velocities
 from torchelbow.app.outputs import read_csv_rows
 
-SHORT = ["--start-angle", "80", "--end-angle", "120", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
-         "--no-progress"]
+SHORT = ["--profile", "physiological", "--ramp", "step", "--start-angle", "80", "--end-angle", "120",
+         "--hold-before-s", "0.1", "--hold-after-s", "0.1", "--no-progress"]
 REQUIRED_SUMMARY = ["model", "gain_length", "gain_velocity", "gain_force", "threshold_length", "threshold_velocity",
                     "threshold_force", "velocity_deg_s", "peak_reflex_torque_nm", "angle_at_peak_deg",
                     "onset_angle_deg", "reflex_stiffness_nm_per_deg", "shape_after_peak", "saturated"]
@@ -59,18 +60,41 @@ def test_stretch_end_to_end(tmp_path, capsys):
     assert (out / "viscous.csv").is_file() and (out / "summary.txt").is_file() and (out / "analysis.json").is_file()
 
 
-def test_paper_small_sweep_writes_the_paper_figures(tmp_path, capsys):
+def _png_title(path) -> str:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.text.get("Title", "")
+
+
+@pytest.mark.parametrize("profile", ["published", "physiological"])
+def test_paper_small_sweep_writes_the_paper_figures(tmp_path, capsys, profile):
+    """Issue 12: the paper's figures, and every output records the profile it was made under."""
     out = tmp_path / "paper"
-    rc = main(["paper", "--velocities", "90", "--hold-before-s", "0.1", "--hold-after-s", "0.1", "--no-progress",
-               "--no-timeseries", "--out", str(out)])
+    rc = main(["paper", "--profile", profile, "--velocities", "90", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
+               "--no-progress", "--no-timeseries", "--dpi", "40", "--out", str(out)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert "simulated 14 trials in" in captured.out and "RMSE = " in captured.out
+    # 4 models × G = 1, 2, 3, the three Fig. 5 hybrid variants, reflexes off
+    assert "simulated 16 trials in" in captured.out and "RMSE = " in captured.out
+    source = "recorded robot trajectory" if profile == "published" else "smooth ramp"
+    assert f"trajectories ({profile} profile): {source} at 90 °/s" in captured.out
     for name in ("fig3_reflex_torque.png", "fig4_excitation_BIClong_90.png", "fig5_hybrid_vs_mcpherson.png",
-                 "resistance_torque_angle.png"):
-        assert (out / name).stat().st_size > 10_000, name
+                 "robot_torque_angle.png"):
+        assert (out / name).stat().st_size > 5_000, name
+        assert f"{profile} profile" in _png_title(out / name), name
     rows = read_csv_rows(out / "summary.csv")
-    assert len(rows) == 14 and {r["model"] for r in rows} == {"length", "velocity", "force", "hybrid", "none"}
+    assert len(rows) == 16 and {r["model"] for r in rows} == {"length", "velocity", "force", "hybrid", "none"}
+    assert {r["profile"] for r in rows} == {profile}
+    assert all(r["trajectory_source"].startswith("recorded:" if profile == "published" else "smooth") for r in rows)
+    for r in rows:  # honest metrics: a reason, and no number to misread
+        assert (r["reason"] != "") == (r["peak_reflex_torque_nm"] == ""), r
+    if any(r["reason"] for r in rows):
+        assert "have empty reflex metrics" in captured.out and "– = not reported" in (out / "summary.txt").read_text()
+    info = json.loads((out / "analysis.json").read_text())
+    assert info["profile"] == profile and info["settings"]["profile"] == profile
+    assert [(v["gain"], v["threshold"]) for v in info["fig5_hybrid_variants"]] == [(1.0, 0.2), (1.0, 0.35), (2.0, 0.35)]
+    assert (out / "summary.txt").read_text().startswith(f"Protocol profile: {profile}")
     assert not (out / "timeseries.parquet").exists()
 
 
@@ -155,7 +179,6 @@ def test_help_exits_0(capsys):
 
 
 # ------------------------------------------------------------------ the real entry point, in a subprocess
-import json
 import os
 import shutil
 import signal
@@ -191,6 +214,7 @@ def _one_error_line(proc: subprocess.CompletedProcess, *words: str) -> str:
 
 SHORT_PAPER = ["--hold-before-s", "0.1", "--hold-after-s", "0.1", "--end-angle", "100", "--no-progress"]
 MCPHERSON = str(Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv")
+TRAJ90 = str(Path(__file__).resolve().parents[1] / "assets" / "robot_trajectories" / "stretch_90_deg_s.csv")
 
 
 def test_paper_without_90_skips_the_mcpherson_comparison(tmp_path):
@@ -345,6 +369,9 @@ def test_fit_options_refused_before_work(tmp_path, extra, words):
     (["--learning-rate", "0"], ["--learning-rate"]),
     (["--reference", MCPHERSON], ["--velocity", "--reference"]),
     (["--reference", MCPHERSON, "--velocity", "500"], ["--velocity", "500"]),
+    (["--trajectory", TRAJ90, "--trajectory", TRAJ90], ["--trajectory", "one --trajectory per --reference"]),
+    (["--trajectory", "/nonexistent/t.csv"], ["--trajectory", "/nonexistent/t.csv", "not found"]),
+    (["--profile", "paper"], ["--profile", "invalid choice"]),
 ])
 def test_more_fit_options_refused(tmp_path, capsys, extra, words):
     assert main([*FIT, *extra, "--no-progress", "--out", str(tmp_path / "o")]) == 2

@@ -29,13 +29,13 @@ COMMAND_MODULES: tuple[str, ...] = (
     "torchelbow.app.stretch_command",
     "torchelbow.app.paper_command",
     "torchelbow.app.fit_command",
+    "torchelbow.app.cohort_command",
 )
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # noqa: D401 - argparse API
-        sys.stderr.write(f"usage: {self.prog} ... (see {self.prog} --help)\n")
-        self.exit(2, f"torchelbow: error: {message}\n")
+        self.exit(2, f"torchelbow: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

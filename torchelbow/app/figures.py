@@ -7,7 +7,7 @@ Angles are clinical (180° = extended); torques are positive when they oppose th
 Paper figures (:func:`paper_figures`), laid out as the paper's: ``fig3_reflex_torque.png`` (Fig. 3:
 rows length / velocity / force, columns G = 1, 2, 3 reflex torque vs angle and G = 3 vs time),
 ``fig4_excitation_BIClong_90.png`` (Fig. 4), ``fig5_hybrid_vs_mcpherson.png`` (Fig. 5, RMSE in the
-legend), and ``resistance_torque_angle.png`` (resistance torque of all four models). Every title
+legend), and ``robot_torque_angle.png`` (the robot torque of all four models). Every title
 names the protocol profile.
 Single-parameter-set figures (:func:`stretch_figures`): ``torque_angle.png``, ``torque_time.png``,
 ``excitation.png``.
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -54,9 +55,14 @@ def _np(x) -> np.ndarray:
 
 
 def _save(fig: Figure, path: Path, dpi: int = DPI) -> Path:
+    """Write the PNG; its title (the suptitle, or the first axes' title) is also stored in the PNG's
+    ``Title`` text chunk, so the profile a figure was made under can be read back."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
+    title = fig.get_suptitle()
+    if not title and fig.axes:
+        title = fig.axes[0].get_title()
+    fig.savefig(path, dpi=dpi, metadata={"Title": title, "Software": "torchelbow"})
     return path
 
 
@@ -64,41 +70,92 @@ def _vlabel(v: float) -> str:
     return f"{v:g} °/s"
 
 
-def _trial_series(an: StretchAnalysis, b: int) -> dict[str, np.ndarray]:
-    r = an.result
-    n = int(r.n_steps[b])
-    return dict(t=_np(r.time_s[b])[:n], torque=_np(r.resistance_torque_nm[b])[:n],
-                excitation=_np(r.excitation[b])[:n], activation=_np(r.record.act[b])[:n])
+class _Series:
+    """The result's per-step arrays as numpy, each computed once (the result's properties compute the
+    whole batch on every access)."""
+
+    def __init__(self, an: StretchAnalysis):
+        self.an = an
+
+    @cached_property
+    def n_steps(self) -> np.ndarray:
+        return _np(self.an.result.n_steps)
+
+    @cached_property
+    def time_s(self) -> np.ndarray:
+        return _np(self.an.result.time_s)
+
+    @cached_property
+    def angle_deg(self) -> np.ndarray:
+        return _np(self.an.result.angle_deg)
+
+    @cached_property
+    def feedback_torque_nm(self) -> np.ndarray:
+        return _np(self.an.result.feedback_torque_nm)
+
+    @cached_property
+    def stretch_mask(self) -> np.ndarray:
+        return _np(self.an.result.stretch_mask).astype(bool)
+
+    @cached_property
+    def excitation(self) -> np.ndarray:
+        return _np(self.an.result.excitation)
+
+    @cached_property
+    def activation(self) -> np.ndarray:
+        return _np(self.an.result.record.act)
+
+    def trial(self, b: int) -> dict[str, np.ndarray]:
+        n = int(self.n_steps[b])
+        return dict(t=self.time_s[b, :n], torque=self.feedback_torque_nm[b, :n], excitation=self.excitation[b, :n],
+                    activation=self.activation[b, :n])
+
+    def stretch(self, b: int, quantity: str = "reflex") -> tuple[np.ndarray, np.ndarray]:
+        """(angle, torque) of trial ``b`` over the stretch movement up to its first maximum angle
+        (``StretchResult.stretch_mask``: no backward loops), in time order. ``quantity``: ``"reflex"`` =
+        the analysis' reflex torque ``T_s``; ``"total"`` = the robot's feedback torque (paper sign; the
+        resistance torque when there is no passive feed-forward)."""
+        mask = self.stretch_mask[b]
+        y = self.an.reflex_torque_nm[b] if quantity == "reflex" else self.feedback_torque_nm[b]
+        return self.angle_deg[b][mask], np.asarray(y)[mask]
 
 
-def _torque_angle_panel(ax, an: StretchAnalysis, idx: Sequence[int], quantity: str, colors, baseline: bool):
+def _torque_angle_panel(ax, an: StretchAnalysis, idx: Sequence[int], quantity: str, colors, baseline: bool,
+                        series: _Series):
     for b in sorted(idx, key=lambda i: an.metrics[i].velocity_deg_s):
         m = an.metrics[b]
-        y = an.ramp_total_torque_nm[b] if quantity == "total" else an.ramp_reflex_torque_nm[b]
+        a, y = series.stretch(b, quantity)
         label = _vlabel(m.velocity_deg_s) + (" (robot saturated)" if m.saturated else "")
-        ax.plot(an.ramp_angle_deg[b], y, color=colors[m.velocity_deg_s], lw=1.2, label=label)
-    if baseline and quantity == "total":
+        ax.plot(a, y, color=colors[m.velocity_deg_s], lw=1.2, label=label)
+    if baseline and quantity == "total" and an.settings.get("reflex_torque_definition") != "reflex-off difference":
         ax.plot(an.baseline.angle_deg, an.baseline.torque_nm, "k--", lw=1.0,
                 label=f"$T_e$ (reflexes off, {an.baseline.velocity_deg_s:g} °/s)")
     ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
     ax.grid(alpha=0.3)
 
 
+def _total_label(an: StretchAnalysis) -> str:
+    comp = getattr(an.result.protocol, "passive_compensation", None) is not None
+    return "robot feedback torque (PID) [N·m]" if comp else "resistance torque $T_{total}$ [N·m]"
+
+
 def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "total",
                            models: Sequence[str] = PAPER_MODELS, gains: Sequence[float] = (1.0, 2.0, 3.0),
-                           threshold: float = 0.1, dpi: int = DPI) -> Path:
+                           threshold: float = 0.1,
+              dpi: int = DPI, series: _Series | None = None) -> Path:
     """Rows = models, columns = gains G (threshold λ), lines = velocities; ``quantity`` is
     ``"total"`` (resistance torque, with the elastic baseline dashed) or ``"reflex"`` (``T_s``)."""
+    series = series or _Series(an)
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
     fig = Figure(figsize=(4.0 * len(gains), 2.9 * len(models) + 0.6), layout="constrained")
     axes = fig.subplots(len(models), len(gains), sharex=True, squeeze=False)
-    ylab = "resistance torque $T_{total}$ [N·m]" if quantity == "total" else "reflex torque $T_s$ [N·m]"
+    ylab = _total_label(an) if quantity == "total" else "reflex torque $T_s$ [N·m]"
     for i, model in enumerate(models):
         for j, g in enumerate(gains):
             ax = axes[i, j]
             idx = an.find(model=model, gain=g, threshold=threshold)
             if idx:
-                _torque_angle_panel(ax, an, idx, quantity, colors, baseline=True)
+                _torque_angle_panel(ax, an, idx, quantity, colors, baseline=True, series=series)
                 sat = sorted(an.metrics[b].velocity_deg_s for b in idx if an.metrics[b].saturated)
                 if sat:
                     ax.text(0.02, 0.97, f"robot saturated at {_ranges(sat, colors)} °/s", transform=ax.transAxes,
@@ -112,10 +169,11 @@ def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "
             if i == len(models) - 1:
                 ax.set_xlabel("elbow angle θ [deg] (180 = extended)", fontsize=9)
     _ramp_xlim(axes.ravel(), an)
-    handles, labels = _velocity_legend(axes, colors, an, baseline=quantity == "total")
+    handles, labels = _velocity_legend(axes, colors, an, baseline=quantity == "total" and an.settings.get(
+        "reflex_torque_definition") != "reflex-off difference")
     fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
-    what = "Resistance" if quantity == "total" else "Reflex"
-    fig.suptitle(f"{what} torque vs elbow angle during the stretch ramp", fontsize=11)
+    what = "Robot" if quantity == "total" else "Reflex"
+    fig.suptitle(f"{what} torque vs elbow angle during the stretch" + _profile_title(an), fontsize=11)
     return _save(fig, path, dpi)
 
 
@@ -159,15 +217,7 @@ FIG5_VARIANTS = ((1.0, 0.2), (1.0, 0.35), (2.0, 0.35))
 
 def _profile_title(an: StretchAnalysis) -> str:
     """' — <profile> profile' for figure titles (every figure records the profile it was made under)."""
-    profile = getattr(an.result, "profile", None) or getattr(an.result.protocol, "profile", None) or "custom"
-    return f" — {profile} profile"
-
-
-def _stretch_curve(an: StretchAnalysis, b: int, quantity: str = "reflex") -> tuple[np.ndarray, np.ndarray]:
-    """(angle, torque) of trial ``b`` during the stretch movement, in time order: the analysis' ramp
-    samples (``quantity`` "reflex" = T_s, "total" = resistance torque)."""
-    y = an.ramp_reflex_torque_nm[b] if quantity == "reflex" else an.ramp_total_torque_nm[b]
-    return an.ramp_angle_deg[b], y
+    return f" — {an.result.profile} profile"
 
 
 def _sweep_trials(an: StretchAnalysis, model: str, gain: float) -> list[int]:
@@ -186,9 +236,11 @@ def _flag_saturated(ax, an: StretchAnalysis, idx, colors) -> None:
 
 
 def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_MODELS,
-              gains: Sequence[float] = (1.0, 2.0, 3.0), time_gain: float = 3.0, dpi: int = DPI) -> Path:
+              gains: Sequence[float] = (1.0, 2.0, 3.0), time_gain: float = 3.0,
+              dpi: int = DPI, series: _Series | None = None) -> Path:
     """The paper's Fig. 3: rows = length / velocity / force models; columns = reflex torque ``T_s`` vs
     angle at G = 1, 2, 3 (the stretch movement) and ``T_s`` vs time at G = 3; lines = velocities."""
+    series = series or _Series(an)
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
     ncol = len(gains) + 1
     fig = Figure(figsize=(3.6 * ncol, 2.8 * len(models) + 0.7), layout="constrained")
@@ -202,10 +254,10 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
             for b in idx:
                 c = colors[an.metrics[b].velocity_deg_s]
                 if vs_time:
-                    t, ts = an.reflex_torque_series(b)
-                    ax.plot(t, ts, color=c, lw=1.0)
+                    n = int(series.n_steps[b])
+                    ax.plot(series.time_s[b, :n], an.reflex_torque_nm[b, :n], color=c, lw=1.0)
                 else:
-                    a, ts = _stretch_curve(an, b)
+                    a, ts = series.stretch(b)
                     ax.plot(a, ts, color=c, lw=1.1)
             if not idx:
                 ax.text(0.5, 0.5, "not simulated", ha="center", va="center", transform=ax.transAxes, color="0.5")
@@ -226,9 +278,11 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
 
 
 def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", velocity_deg_s: float = 90.0,
-              gains: Sequence[float] = (2.0, 3.0), models: Sequence[str] = FIG3_MODELS, dpi: int = DPI) -> Path:
+              gains: Sequence[float] = (2.0, 3.0), models: Sequence[str] = FIG3_MODELS,
+              dpi: int = DPI, series: _Series | None = None) -> Path:
     """The paper's Fig. 4: excitation (solid) and activation (dotted) of ``muscle`` vs time at one
     velocity, one panel per gain G, lines = models."""
+    series = series or _Series(an)
     k = an.result.muscle_names.index(muscle)
     fig = Figure(figsize=(6.0 * len(gains), 4.1), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(gains), squeeze=False)).ravel()
@@ -239,7 +293,7 @@ def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", veloc
                    if math.isclose(an.metrics[b].velocity_deg_s, velocity_deg_s, abs_tol=1e-9)]
             if not idx:
                 continue
-            s = _trial_series(an, idx[0])
+            s = series.trial(idx[0])
             c = MODEL_COLORS.get(model, None)
             ax.plot(s["t"], s["excitation"][:, k], color=c, lw=1.1)
             ax.plot(s["t"], s["activation"][:, k], color=c, lw=0.9, ls=":")
@@ -265,11 +319,12 @@ def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", veloc
 def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
               variants: Sequence[tuple[float, float]] = FIG5_VARIANTS, reference=None,
               reference_label: str = "McPherson et al. 2019 (patient)",
-              dpi: int = DPI) -> tuple[Path, list[dict[str, object]]]:
+              dpi: int = DPI, series: _Series | None = None) -> tuple[Path, list[dict[str, object]]]:
     """The paper's Fig. 5: reflex torque ``T_s`` vs angle of the hybrid variants (G, λ) at
     ``velocity_deg_s`` against a reference curve, each variant's RMSE at the reference angles in the
     legend (:func:`~torchelbow.experiment.analysis.reference_rmse`). Returns the path and, per variant
     drawn, ``{"gain", "threshold", "trial", "rmse_nm", "points"}``."""
+    series = series or _Series(an)
     ref_a, ref_t = load_mcpherson_reference() if reference is None else reference
     fig = Figure(figsize=(7.2, 4.8), layout="constrained")
     ax = fig.subplots()
@@ -281,7 +336,7 @@ def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
         if not idx:
             continue
         b = idx[0]
-        a, ts = _stretch_curve(an, b)
+        a, ts = series.stretch(b)
         rmse, n = reference_rmse(a, ts, ref_a, ref_t)
         rows.append({"gain": g, "threshold": lam, "trial": b, "rmse_nm": rmse, "points": n})
         ax.plot(a, ts, color=cmap(0.1 + 0.75 * i / max(1, len(variants) - 1)), lw=1.6,
@@ -292,14 +347,14 @@ def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
     ax.set_title(f"Fig. 5 — hybrid model at {velocity_deg_s:g} °/s vs patient data" + _profile_title(an),
                  fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="lower right")
     return _save(fig, path, dpi), rows
 
 
 def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[str], None] | None = None,
                   mcpherson_velocity_deg_s: float = 90.0, dpi: int = DPI) -> dict[str, object]:
     """The paper's figures into ``out_dir``: ``fig3_reflex_torque.png``, ``fig4_excitation_<muscle>_<v>.png``,
-    ``fig5_hybrid_vs_mcpherson.png`` and ``resistance_torque_angle.png`` (the resistance torque of all
+    ``fig5_hybrid_vs_mcpherson.png`` and ``robot_torque_angle.png`` (the robot torque of all
     four models, with the elastic baseline). Returns ``{"files": [paths], "rmse_nm": float | None,
     "rmse_points": int, "hybrid_trial": int | None, "variants": [...], "rmse_skipped": str | None}``
     (``rmse_nm``: the hybrid G = 2, λ = 0.35 case). The McPherson comparison is made at
@@ -309,17 +364,18 @@ def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[st
     out_dir = Path(out_dir)
     done = on_figure or (lambda name: None)
     files = []
+    series = _Series(an)
 
     def add(path):
         files.append(path)
         done(Path(path).name)
 
-    add(plot_fig3(an, out_dir / "fig3_reflex_torque.png", dpi=dpi))
+    add(plot_fig3(an, out_dir / "fig3_reflex_torque.png", dpi=dpi, series=series))
     vs = sorted({m.velocity_deg_s for m in an.metrics})
     v_fig = 90.0 if 90.0 in vs else vs[-1]
     muscle = "BIClong" if "BIClong" in an.result.muscle_names else an.result.muscle_names[0]
     add(plot_fig4(an, out_dir / f"fig4_excitation_{muscle}_{v_fig:g}.png", muscle=muscle, velocity_deg_s=v_fig,
-                  dpi=dpi))
+                  dpi=dpi, series=series))
     out: dict[str, object] = {"rmse_nm": None, "rmse_points": 0, "hybrid_trial": None, "variants": [],
                               "rmse_skipped": None}
     if mcpherson_velocity_deg_s not in vs:
@@ -327,7 +383,7 @@ def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[st
                                "which was not simulated")
     else:
         p, rows = plot_fig5(an, out_dir / "fig5_hybrid_vs_mcpherson.png", velocity_deg_s=mcpherson_velocity_deg_s,
-                            dpi=dpi)
+                            dpi=dpi, series=series)
         add(p)
         out["variants"] = rows
         best = [r for r in rows if (r["gain"], r["threshold"]) == (2.0, 0.35)]
@@ -335,7 +391,8 @@ def paper_figures(an: StretchAnalysis, out_dir: Path, *, on_figure: Callable[[st
             out.update(rmse_nm=best[0]["rmse_nm"], rmse_points=best[0]["points"], hybrid_trial=best[0]["trial"])
         else:
             out["rmse_skipped"] = "no hybrid G = 2, lambda = 0.35 trial"
-    add(plot_torque_angle_grid(an, out_dir / "resistance_torque_angle.png", quantity="total", dpi=dpi))
+    add(plot_torque_angle_grid(an, out_dir / "robot_torque_angle.png", quantity="total", dpi=dpi,
+                               series=series))
     out["files"] = files
     return out
 
@@ -353,14 +410,16 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     colors = velocity_colors([an.metrics[b].velocity_deg_s for b in trials])
     m0 = an.metrics[trials[0]]
     title = (f"{m0.model}: G_l={_fmt(m0.gain_length)}, G_v={_fmt(m0.gain_velocity)}, G_f={_fmt(m0.gain_force)}, "
-             f"λ_l={_fmt(m0.threshold_length)}, λ_v={_fmt(m0.threshold_velocity)}, λ_f={_fmt(m0.threshold_force)}")
+             f"λ_l={_fmt(m0.threshold_length)}, λ_v={_fmt(m0.threshold_velocity)}, λ_f={_fmt(m0.threshold_force)}"
+             + _profile_title(an))
     files = []
 
     fig = Figure(figsize=(11.0, 4.3), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2, sharex=True)
-    _torque_angle_panel(ax1, an, trials, "total", colors, baseline=True)
-    _torque_angle_panel(ax2, an, trials, "reflex", colors, baseline=False)
-    ax1.set_ylabel("resistance torque $T_{total}$ [N·m]")
+    series = _Series(an)
+    _torque_angle_panel(ax1, an, trials, "total", colors, baseline=True, series=series)
+    _torque_angle_panel(ax2, an, trials, "reflex", colors, baseline=False, series=series)
+    ax1.set_ylabel(_total_label(an))
     ax2.set_ylabel("reflex torque $T_s$ [N·m]")
     for ax in (ax1, ax2):
         ax.set_xlabel("elbow angle θ [deg] (180 = extended)")
@@ -372,7 +431,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
             ax2.plot(an.ramp_angle_deg[b][k], ts[k], "v", color=colors[m.velocity_deg_s], ms=6)
     ax1.legend(fontsize=7)
     ax2.set_title("reflex torque $T_s$ (▼ onset)", fontsize=9)
-    ax1.set_title("resistance torque during the ramp", fontsize=9)
+    ax1.set_title("robot torque during the stretch", fontsize=9)
     fig.suptitle(title, fontsize=10)
     files.append(_save(fig, out_dir / "torque_angle.png", dpi))
     done(files[-1].name)
@@ -380,14 +439,14 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     fig = Figure(figsize=(8.0, 4.3), layout="constrained")
     ax = fig.subplots()
     for b in trials:
-        s = _trial_series(an, b)
+        s = series.trial(b)
         ax.plot(s["t"], s["torque"], color=colors[an.metrics[b].velocity_deg_s], lw=1.0,
                 label=_vlabel(an.metrics[b].velocity_deg_s))
     lim = an.result.torque_limit_nm
     ax.axhline(lim, color="tab:red", ls=":", lw=0.8, label=f"robot limit ±{lim:g} N·m")
     ax.axhline(-lim, color="tab:red", ls=":", lw=0.8)
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("resistance torque [N·m]")
+    ax.set_ylabel(_total_label(an))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
@@ -400,7 +459,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     for ax, name in zip(axes, reflex):
         k = an.result.muscle_names.index(name)
         for b in trials:
-            s = _trial_series(an, b)
+            s = series.trial(b)
             ax.plot(s["t"], s["excitation"][:, k], color=colors[an.metrics[b].velocity_deg_s], lw=1.0,
                     label=_vlabel(an.metrics[b].velocity_deg_s))
         ax.set_ylim(-0.03, 1.05)
@@ -421,7 +480,7 @@ def _fmt(v) -> str:
     return f"{v:g}"
 
 
-def plot_fit(curves, fitted, initial, result, path: Path, dpi: int = DPI) -> Path:
+def plot_fit(curves, fitted, initial, result, path: Path, dpi: int = DPI, profile: str = "custom") -> Path:
     """Fitted (and initial) simulated reflex torque ``T_s`` vs angle against the reference curves.
 
     ``fitted``/``initial``: per reference curve, ``(angle_deg, T_s)`` arrays of the best parameter set
@@ -435,7 +494,8 @@ def plot_fit(curves, fitted, initial, result, path: Path, dpi: int = DPI) -> Pat
         ax.plot(a_fit, t_fit, "-", color=col, lw=2, label=f"fitted {_vlabel(c.velocity_deg_s)}")
         ax.plot(a_init, t_init, ":", color=col, lw=1.2, label=f"initial {_vlabel(c.velocity_deg_s)}")
     params = ", ".join(f"{k} = {v:.3g}" for k, v in result.params.items())
-    ax.set_title(f"fit: {params}\nRMSE = {result.rmse_nm:.2f} N·m (initial {result.initial_rmse_nm:.2f} N·m)",
+    ax.set_title(f"fit ({profile} profile): {params}\n"
+                 f"RMSE = {result.rmse_nm:.2f} N·m (initial {result.initial_rmse_nm:.2f} N·m)",
                  fontsize=9)
     ax.set_xlabel("elbow angle [deg] (180 = extended)")
     ax.set_ylabel("reflex torque $T_s$ [N·m] (+ opposes extension)")

@@ -15,11 +15,17 @@ from torchelbow.app.options import (
     add_output_options,
     add_protocol_options,
     blame,
+    describe_profile,
     protocol_from_args,
     resolve_dtype_device,
 )
 
-__all__ = ["register", "FIT_OPTIONS"]
+__all__ = ["register", "FIT_OPTIONS", "PROFILE_DEFAULT"]
+
+#: a virtual patient is fitted with the paper's text by default (30 ms delay, reflex every step, smooth
+#: ramp): those settings are physiological quantities; ``--profile published`` fits under the settings of
+#: the published figures (with ``--trajectory`` the recording of the measurement)
+PROFILE_DEFAULT = "physiological"
 
 #: ``--option`` → :class:`~torchelbow.experiment.fitting.FitConfig` field (defaults read from the dataclass)
 FIT_OPTIONS: dict[str, tuple[str, type]] = {
@@ -38,6 +44,10 @@ def register(subparsers) -> None:
                    help="reference curve (repeat for several; pair each with a --velocity)")
     r.add_argument("--velocity", action="append", type=float, required=True, metavar="DEG_S",
                    help="stretch velocity of each reference, deg/s")
+    r.add_argument("--trajectory", action="append", default=None, metavar="FILE.csv",
+                   help="the robot trajectory the reference was measured with (CSV time_s,angle_deg, e.g. "
+                        "assets/robot_trajectories/stretch_90_deg_s.csv); give one per --reference, in the same "
+                        "order (default: the profile's ramp or recording of each velocity)")
     r.add_argument("--model", choices=("length", "velocity", "force", "hybrid"), default="hybrid",
                    help="spasticity model (default hybrid)")
     r.add_argument("--params", default=None,
@@ -61,7 +71,7 @@ def register(subparsers) -> None:
     o.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
     o.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
                    help="gradient checkpointing every STEPS plant steps, ≥ 1 (less memory, more compute)")
-    add_protocol_options(f, velocities=None, backend=False)
+    add_protocol_options(f, velocities=None, backend=False, profile_default=PROFILE_DEFAULT)
     add_output_options(f, out_default="torchelbow_fit")
     f.set_defaults(func=run)
 
@@ -134,26 +144,38 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"give one --velocity per --reference (got {len(args.reference)} references and "
                        f"{len(args.velocity)} velocities)")
     curves = [fitting.load_reference_csv(path, v) for path, v in zip(args.reference, args.velocity)]
+    trajectories = None
+    if args.trajectory is not None:
+        from torchelbow.control.trajectory import RecordedTrajectory
+
+        if len(args.trajectory) != len(args.reference):
+            raise CLIError(f"give one --trajectory per --reference (got {len(args.trajectory)} trajectories and "
+                           f"{len(args.reference)} references)")
+        trajectories = []
+        for path in args.trajectory:
+            with blame("--trajectory", path):
+                trajectories.append(RecordedTrajectory.from_csv(path))
     protocol = protocol_from_args(args)
     config = fit_config(args)
     params = fit_parameters(args, protocol)
     plant = ElbowPlant(gravity=protocol.gravity, dtype=dtype, device=device)
-    protocol.check(plant.q_range)
     for c in curves:
         with blame("--velocity", f"{c.velocity_deg_s:g}"):
             protocol.check_velocity(c.velocity_deg_s)
 
     t0 = time.perf_counter()
+    # StretchLoss checks the protocol, the trajectories and checkpoint_every before any simulation
+    extra = {} if trajectories is None else {"trajectories": trajectories}
     loss = fitting.StretchLoss(curves, params, spasticity_preset(args.model, 0.0), protocol, plant=plant,
                                dtype=dtype, device=device, compile=not args.no_compile,
-                               checkpoint_every=args.checkpoint_every)
+                               checkpoint_every=args.checkpoint_every, **extra)
     if loss.n_excluded:
         print(f"note: {loss.n_excluded} of {loss.n_used + loss.n_excluded} reference points lie outside the "
               f"stretch range [{protocol.start_deg:g}, {protocol.end_deg:g}] deg and are not fitted")
     if not args.no_compile and not args.no_progress:
         print("torchelbow: compiling the rollouts (torch.compile): the first iteration takes longest",
               file=sys.stderr)
-    info = run_info(args)
+    info = {**run_info(args), "profile": describe_profile(protocol)}
     try:
         result = fitting.fit_reflex(loss, config)
     except fitting.FitDivergedError as exc:
@@ -163,20 +185,24 @@ def run(args: argparse.Namespace) -> int:
     with RunDir(out, info) as run_dir:
         doc = result.to_json()
         doc["wall_s"] = time.perf_counter() - t0  # includes the passive baseline runs and compilation
-        doc.update(model=args.model, optimizer=config.optimizer, restarts=config.restarts,
-                   references=[{"file": str(c.source), "velocity_deg_s": c.velocity_deg_s} for c in curves],
+        doc.update(profile=protocol.profile, profile_description=describe_profile(protocol),
+                   model=args.model, optimizer=config.optimizer, restarts=config.restarts,
+                   references=[{"file": str(c.source), "velocity_deg_s": c.velocity_deg_s,
+                                "trajectory": None if args.trajectory is None else args.trajectory[i]}
+                               for i, c in enumerate(curves)],
                    protocol=dict(start_deg=protocol.start_deg, end_deg=protocol.end_deg,
                                  normalizers=protocol.normalizers if isinstance(protocol.normalizers, str)
                                  else "custom",
                                  reflex_delay_ms=1000.0 * float(protocol.reflex.delay_s),
                                  reflex_period_ms=None if protocol.reflex.period_s is None
                                  else 1000.0 * protocol.reflex.period_s),
-                   reflex_torque_definition="T_s = T_total - T_i - T_v - T_e(theta), see "
-                                            "torchelbow.experiment.analysis")
+                   reflex_torque_definition=protocol.reflex_torque + " (docs/physics.md §5.2, "
+                                                                     "torchelbow.experiment.analysis.reflex_torque)")
         (run_dir.path / "fit.json").write_text(json.dumps(doc, indent=2))
         best = torch.tensor([[result.params[p.name] for p in params]], dtype=dtype, device=device)
         start = torch.tensor([[initial[p.name] for p in params]], dtype=dtype, device=device)
-        plot_fit(curves, loss.reflex_curves(best), loss.reflex_curves(start), result, run_dir.path / "fit.png")
+        plot_fit(curves, loss.reflex_curves(best), loss.reflex_curves(start), result, run_dir.path / "fit.png",
+                 profile=protocol.profile)
     print(f"fitted {', '.join(f'{k} = {v:.4g}' for k, v in result.params.items())}: RMSE {result.rmse_nm:.3f} N·m "
           f"(initial {result.initial_rmse_nm:.3f}) in {result.iterations} iterations, {doc['wall_s']:.1f} s")
     print(f"wrote {out / 'fit.json'} and {out / 'fit.png'}")

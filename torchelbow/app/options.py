@@ -1,9 +1,9 @@
 """The command-line options shared by ``stretch``, ``paper`` and ``fit``, built in one place.
 
-Every protocol option defaults to ``None`` = "the library's value": the defaults shown in
-``--help`` are read from the dataclasses (:class:`~torchelbow.experiment.protocol.StretchProtocol`,
-:class:`~torchelbow.control.reflex.ReflexConfig`, :class:`~torchelbow.control.robot.RobotGains`),
-and only the options a user gives are applied on top of them (:func:`protocol_from_args`). The
+Every protocol option defaults to ``None`` = "the library's value": ``--profile`` picks
+:meth:`StretchProtocol.published() <torchelbow.experiment.protocol.StretchProtocol.published>` or
+``.physiological()``, the defaults shown in ``--help`` are read from them, and only the options a
+user gives are applied on top (:func:`protocol_from_args`). The
 library validates; :func:`blame` puts the option's name in front of a library error, so the
 user reads ``--reflex-delay-ms 500: reflex delay_s must lie in [0, 0.2] s``.
 """
@@ -17,8 +17,9 @@ import re
 from collections.abc import Iterator
 from dataclasses import fields, replace
 
-__all__ = ["CLIError", "add_protocol_options", "add_output_options", "protocol_from_args", "parse_velocities",
-           "blame", "option_for_library_error", "resolve_dtype_device", "MAX_VELOCITIES"]
+__all__ = ["CLIError", "add_protocol_options", "add_output_options", "protocol_from_args", "describe_profile",
+           "parse_velocities", "blame", "option_for_library_error", "resolve_dtype_device", "MAX_VELOCITIES",
+           "PROFILES"]
 
 MAX_VELOCITIES = 2000
 
@@ -27,13 +28,17 @@ class CLIError(ValueError):
     """Bad command-line input (exit status 2)."""
 
 
-def _defaults():
-    from torchelbow.control.reflex import ReflexConfig
-    from torchelbow.control.robot import RobotGains
-    from torchelbow.experiment.protocol import StretchProtocol
+PROFILES = ("published", "physiological")
 
-    p = StretchProtocol()
-    return p, ReflexConfig(), RobotGains()
+
+def _profile(name: str):
+    from torchelbow.experiment.protocol import protocol_profile
+
+    return protocol_profile(name)
+
+
+def _ms(seconds) -> str:
+    return "every step" if seconds is None else f"{1000.0 * float(seconds):g} ms"
 
 
 #: library field name → the option that sets it (to name the option in a library error)
@@ -42,7 +47,8 @@ FIELD_OPTIONS: dict[str, str] = {
     "hold_after_s": "--hold-after-s", "delay_s": "--reflex-delay-ms", "period_s": "--reflex-period-ms",
     "muscles": "--reflex-muscles", "torque_limit_nm": "--torque-limit-nm", "normalizers": "--normalizers", "normalisers": "--normalizers",
     "max_velocity_deg_s": "--velocities", "stretch velocity": "--velocities", "checkpoint_every": "--checkpoint-every",
-    "profile": "--profile",
+    "profile": "--profile", "ramp": "--ramp", "accel_time_s": "--accel-time-s",
+    "passive_compensation": "--passive-compensation",
 }
 
 
@@ -108,44 +114,65 @@ def parse_velocities(text: str, option: str = "--velocities") -> list[float]:
 
 
 def add_protocol_options(p: argparse.ArgumentParser, *, velocities: str | None = None, backend: bool = True,
-                         normalizers_default: str | None = None) -> None:
-    """The stretch protocol's options (angles, holds, reflex timing and muscles, normalisers, robot
-    limit) and the numerics (dtype, device, backend). ``velocities``: the default shown for
-    ``--velocities`` (``None`` = the command has no ``--velocities``)."""
-    proto, reflex, robot = _defaults()
-    norm = normalizers_default or proto.normalizers
-    g = p.add_argument_group("stretch protocol (defaults: torchelbow.StretchProtocol)")
+                         profile_default: str = "published") -> None:
+    """The stretch protocol's options (profile, angles, holds, ramp, compensation, reflex timing and
+    muscles, normalisers, robot limit) and the numerics (dtype, device, backend). Every protocol
+    option defaults to the chosen ``--profile``'s value (shown in ``--help``).
+    ``velocities``: the default shown for ``--velocities`` (``None`` = the command has none)."""
+    pub, phy = _profile("published"), _profile("physiological")
+
+    def both(get, fmt=str) -> str:
+        a, b = fmt(get(pub)), fmt(get(phy))
+        return f"default {a}" if a == b else f"default: published {a}, physiological {b}"
+
+    g = p.add_argument_group("stretch protocol (defaults: the --profile, torchelbow.StretchProtocol.<profile>())")
+    g.add_argument("--profile", choices=PROFILES, default=profile_default,
+                   help="published: the settings that made the paper's figures (reflex every 20 ms, no delay, "
+                        "recorded robot trajectories, passive feed-forward, the paper's normalisers, λ_f = 0); "
+                        "physiological: the paper's text (30 ms delay, reflex every step, smooth ramp, no "
+                        f"feed-forward) (default {profile_default})")
     if velocities is not None:
         g.add_argument("--velocities", default=None,
                        help=f"stretch velocities in °/s: start:stop:step (stop included) or a list 10,30,90 "
                             f"(default {velocities})")
     g.add_argument("--start-angle", type=float, default=None,
-                   help=f"start elbow angle, deg (clinical, 180 = extended; default {proto.start_deg:g})")
-    g.add_argument("--end-angle", type=float, default=None, help=f"end elbow angle, deg (default {proto.end_deg:g})")
+                   help=f"start elbow angle, deg (clinical, 180 = extended; {both(lambda q: q.start_deg, '{:g}'.format)})")
+    g.add_argument("--end-angle", type=float, default=None,
+                   help=f"end elbow angle, deg ({both(lambda q: q.end_deg, '{:g}'.format)})")
     g.add_argument("--hold-before-s", type=float, default=None,
-                   help=f"hold before the ramp, s (default {proto.hold_before_s:g})")
+                   help=f"hold before the ramp, s ({both(lambda q: q.hold_before_s, '{:g}'.format)})")
     g.add_argument("--hold-after-s", type=float, default=None,
-                   help=f"hold after the ramp, s (default {proto.hold_after_s:g})")
+                   help=f"hold after the ramp, s ({both(lambda q: q.hold_after_s, '{:g}'.format)})")
+    g.add_argument("--ramp", choices=("recorded", "smooth", "step"), default=None,
+                   help="robot trajectory: recorded (the real robot's recording of each velocity where one exists, "
+                        "else the smooth ramp), smooth (constant velocity with finite-acceleration blends) or step "
+                        f"(instantaneous velocity step) ({both(lambda q: q.ramp)})")
+    g.add_argument("--accel-time-s", type=float, default=None,
+                   help="the smooth ramp's acceleration time, s (default: close to the recordings, ≈0.1 s at "
+                        "10 °/s … ≈0.35 s at 90 °/s)")
+    g.add_argument("--passive-compensation", default=None, metavar="none|model|FILE.csv",
+                   help="robot feed-forward of the relaxed arm's passive torque: none, model (calibrated by a slow "
+                        "reflexes-off stretch of the model) or a CSV angle_deg,torque_nm "
+                        f"({both(lambda q: q.passive_compensation, lambda v: 'none' if v is None else str(v))})")
     g.add_argument("--normalizers", choices=("derived", "paper"), default=None,
                    help="reflex normalisers l_0, l_r, v_max, f_max: derived from the model and the protocol, "
-                        f"or the paper's published table (default {norm})")
+                        f"or the paper's published table ({both(lambda q: q.normalizers)})")
     g.add_argument("--reflex-delay-ms", type=float, default=None,
-                   help=f"reflex feedback delay, ms, [0, {1000 * reflex.max_delay_s:g}] "
-                        f"(default {1000 * float(reflex.delay_s):g})")
+                   help=f"reflex feedback delay, ms, [0, {1000 * pub.reflex.max_delay_s:g}] "
+                        f"({both(lambda q: q.reflex.delay_s, _ms)})")
     g.add_argument("--reflex-period-ms", type=float, default=None,
                    help="reflex update period in ms with zero-order hold, a multiple of the 2 ms time step "
-                        "(default: every step; the published MyoSuite code used 20 ms and no delay)")
+                        f"({both(lambda q: q.reflex.period_s, _ms)})")
     g.add_argument("--reflex-muscles", default=None,
-                   help=f"comma-separated reflex muscles (default {','.join(reflex.muscles)})")
+                   help=f"comma-separated reflex muscles (default {','.join(pub.reflex.muscles)})")
     g.add_argument("--torque-limit-nm", type=float, default=None,
-                   help=f"robot torque limit, N·m (default {robot.torque_limit_nm:g})")
+                   help=f"robot torque limit, N·m ({both(lambda q: q.robot.torque_limit_nm, '{:g}'.format)})")
     n = p.add_argument_group("numerics")
     if backend:
         n.add_argument("--backend", choices=("torch", "mujoco"), default="torch",
                        help="torch (this package) or mujoco (reference path, float64 CPU) (default torch)")
     n.add_argument("--dtype", choices=("float32", "float64"), default="float64", help="default float64")
-    n.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
-    p.set_defaults(_normalizers_default=norm)
+    n.add_argument("--device", default="cpu", help="torch device: cpu or cuda[:N] (default cpu)")
 
 
 def add_output_options(p: argparse.ArgumentParser, *, out_default: str) -> None:
@@ -157,22 +184,23 @@ def add_output_options(p: argparse.ArgumentParser, *, out_default: str) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def protocol_from_args(args: argparse.Namespace, base=None):
-    """``base`` (default ``StretchProtocol()``) with the options the user gave applied; every value is
-    checked by the library's constructors, errors named by the option."""
-    from torchelbow.experiment.protocol import StretchProtocol
-
-    proto = base if base is not None else StretchProtocol()
+def protocol_from_args(args: argparse.Namespace):
+    """``--profile``'s protocol with the options the user gave applied; every value is checked by the
+    library's constructors, errors named by the option. The profile's name stays and
+    ``profile_deviations()`` lists what the options changed."""
+    proto = _profile(args.profile)
     changes: dict[str, object] = {}
     for option, attr, field in (("--start-angle", "start_angle", "start_deg"), ("--end-angle", "end_angle", "end_deg"),
                                 ("--hold-before-s", "hold_before_s", "hold_before_s"),
-                                ("--hold-after-s", "hold_after_s", "hold_after_s")):
+                                ("--hold-after-s", "hold_after_s", "hold_after_s"),
+                                ("--ramp", "ramp", "ramp"), ("--accel-time-s", "accel_time_s", "accel_time_s"),
+                                ("--normalizers", "normalizers", "normalizers")):
         value = getattr(args, attr, None)
         if value is not None:
             changes[field] = value
-    norm = args.normalizers if args.normalizers is not None else getattr(args, "_normalizers_default", None)
-    if norm is not None:
-        changes["normalizers"] = norm
+    if args.passive_compensation is not None:
+        pc = args.passive_compensation.strip()
+        changes["passive_compensation"] = None if pc.lower() == "none" else pc
     reflex = proto.reflex
     if args.reflex_delay_ms is not None:
         with blame("--reflex-delay-ms", f"{args.reflex_delay_ms:g}"):
@@ -198,42 +226,23 @@ def protocol_from_args(args: argparse.Namespace, base=None):
         raise CLIError(f"{option}: {exc}" if option else str(exc)) from None
 
 
+def describe_profile(protocol) -> str:
+    """``"published"`` or ``"published, changed: reflex.delay_s 0 -> 0.03"`` (what outputs record)."""
+    dev = protocol.profile_deviations()
+    if not dev:
+        return protocol.profile
+    return protocol.profile + ", changed: " + ", ".join(f"{k} {a!s} -> {b!s}" for k, (a, b) in dev.items())
+
+
 def resolve_dtype_device(args: argparse.Namespace):
-    """``(torch dtype, torch.device)`` of ``--dtype``/``--device``, checked before any work."""
+    """``(torch dtype, torch.device)`` of ``--dtype``/``--device``, checked by the library before any work."""
     import torch
+
+    from torchelbow.conventions import resolve_device
 
     dtype = {"float32": torch.float32, "float64": torch.float64}[args.dtype]
     with blame("--device", args.device):
-        device = _check_device(args.device)
+        device = resolve_device(args.device)
     if getattr(args, "backend", "torch") == "mujoco" and (dtype != torch.float64 or device.type != "cpu"):
         raise CLIError("--backend mujoco runs in float64 on the CPU: use --dtype float64 --device cpu")
     return dtype, device
-
-
-def _check_device(name: str):
-    """The library's device check where it has one (protocol helper); see status_app.md."""
-    from torchelbow import conventions
-
-    check = getattr(conventions, "check_device", None)
-    if check is not None:
-        return check(name)
-    return _fallback_check_device(name)
-
-
-def _fallback_check_device(name: str):
-    import torch
-
-    try:
-        device = torch.device(name)
-    except (RuntimeError, TypeError):
-        raise ValueError(f"{name!r} is not a torch device; use cpu or cuda[:N]") from None
-    if device.type == "cpu":
-        return device
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError("CUDA is not available in this torch build or on this machine; use --device cpu")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ValueError(f"there are {torch.cuda.device_count()} CUDA device(s); index {device.index} "
-                             "does not exist")
-        return device
-    raise ValueError(f"device type {device.type!r} is not supported; use cpu or cuda[:N]")

@@ -1,15 +1,21 @@
 """Files written by a stretch run (see :func:`write_outputs`).
 
-* ``summary.csv`` — one row per trial: the parameter set, the velocity and every
-  :class:`~torchelbow.experiment.analysis.TrialMetrics` field (units in the column names; ``nan`` = not
-  defined, e.g. no reflex). Per-muscle parameters, if they differ, are ``;``-joined.
+* ``summary.csv`` — one row per trial: the protocol ``profile``, the ``trajectory_source``
+  (``recorded:<file>``, ``smooth ramp``, ``step ramp``, ``user``), the parameter set, the velocity and
+  every :class:`~torchelbow.experiment.analysis.TrialMetrics` field (units in the column names;
+  ``nan`` = not defined, e.g. no reflex). A trial whose numbers would mislead (the robot saturated,
+  the stretch stalled, clonus, the joint range left) has its reflex metrics *empty* and says why in
+  ``reason``. Per-muscle parameters, if they differ, are ``;``-joined.
 * ``timeseries.parquet`` — the full time series, long format, one row per valid step of each trial
   (steps after a trial's end are not written), one row group per trial. Columns: ``trial`` (the
   summary's ``trial``), ``time_s``, ``on_ramp``, ``angle_deg`` (clinical, 180 = extended),
   ``reference_angle_deg``, ``velocity_deg_s`` (+ = extension), ``exo_torque_nm`` (robot torque on
   the joint, MuJoCo sign: + towards flexion), ``resistance_torque_nm`` (``-exo_torque_nm``, + opposes
-  extension), ``elastic_torque_nm`` (``T_e(theta)``), ``reflex_torque_nm`` (``T_s``, the analysis
-  formula applied at every step; meaningful where ``on_ramp``), and per muscle ``<m>_length_m``,
+  extension), ``feedforward_torque_nm`` / ``feedback_torque_nm`` (the robot's passive-torque
+  feed-forward and its PID part, + opposes extension; they sum to the resistance torque),
+  ``on_stretch`` (the stretch movement up to its first maximum angle), ``elastic_torque_nm``
+  (``T_e(theta)``), ``reflex_torque_nm`` (``T_s`` of :func:`torchelbow.experiment.analysis.reflex_torque`
+  at every step; meaningful where ``on_ramp``), and per muscle ``<m>_length_m``,
   ``<m>_velocity_m_s`` (+ = lengthening), ``<m>_force_n`` (tension, + = pulling, i.e. ``-``MuJoCo's
   ``actuator_force``), ``<m>_excitation``, ``<m>_activation``.
 * ``velocity_dependence.csv`` — per parameter set, slope (per °/s), intercept and Pearson r of each
@@ -45,10 +51,11 @@ __all__ = [
 ]
 
 SUMMARY_COLUMNS: tuple[str, ...] = (
-    "trial", "label", "model", "gain_length", "gain_velocity", "gain_force", "threshold_length",
+    "trial", "label", "profile", "trajectory_source", "model", "gain_length", "gain_velocity", "gain_force", "threshold_length",
     "threshold_velocity", "threshold_force", "velocity_deg_s", "reflex_off", "peak_reflex_torque_nm",
     "angle_at_peak_deg", "time_at_peak_s", "onset_angle_deg", "onset_time_s", "reflex_stiffness_nm_per_deg",
-    "end_reflex_torque_nm", "shape_after_peak", "saturated", "left_joint_range", "peak_resistance_torque_nm",
+    "end_reflex_torque_nm", "shape_after_peak", "reason", "saturated", "left_joint_range", "stalled", "clonus",
+    "peak_resistance_torque_nm",
     "max_abs_exo_torque_nm", "viscous_torque_nm", "n_ramp_samples")
 
 
@@ -63,8 +70,17 @@ def _cell(v) -> str:
 
 
 def summary_rows(an: StretchAnalysis) -> list[dict[str, object]]:
-    """One dict per trial, keys :data:`SUMMARY_COLUMNS`."""
-    return [{k: m.as_dict()[k] for k in SUMMARY_COLUMNS} for m in an.metrics]
+    """One dict per trial, keys :data:`SUMMARY_COLUMNS`; the reflex metrics of a trial with a
+    ``reason`` are empty cells (not ``nan``): they are not numbers to read."""
+    rows = []
+    for m in an.metrics:
+        d = {**m.as_dict(), "profile": an.result.profile}
+        row = {k: d[k] for k in SUMMARY_COLUMNS}
+        if m.reason:
+            for k in METRICS + ("time_at_peak_s", "onset_time_s"):
+                row[k] = ""
+        rows.append(row)
+    return rows
 
 
 def _write_csv(path: Path, rows: Sequence[dict[str, object]], columns: Sequence[str] | None = None) -> Path:
@@ -118,6 +134,7 @@ def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zst
     names = list(r.muscle_names)
     t_all, ang_all, ref_all = _np(r.time_s), _np(r.angle_deg), _np(r.reference_deg)
     vel_all, exo_all, ramp_all = _np(r.velocity_deg_s), _np(rec.motor_torque), _np(r.on_ramp).astype(bool)
+    ff_all, fb_all, stretch_all = _np(r.feedforward_torque_nm), _np(r.feedback_torque_nm), _np(r.stretch_mask)
     per_muscle = {"length_m": _np(rec.muscle_length), "velocity_m_s": _np(rec.muscle_velocity),
                   "force_n": -_np(rec.muscle_force), "excitation": _np(r.excitation), "activation": _np(rec.act)}
     writer = None
@@ -125,15 +142,19 @@ def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zst
             "muscles": ",".join(names), "force_sign": "tension, positive = pulling (-MuJoCo actuator_force)",
             "angle": "clinical elbow angle, 180 deg = full extension",
             "torque_sign": "exo_torque_nm: MuJoCo sign (+ towards flexion); "
-                           "resistance/reflex/elastic: + opposes extension"}
+                           "resistance/feedforward/feedback/reflex/elastic: + opposes extension",
+            "profile": str(r.profile),
+            "reflex_torque_definition": str(an.settings.get("reflex_torque_definition", ""))}
     try:
         for b in range(len(r.trials)):
             n = int(r.n_steps[b])
-            _, ts = an.reflex_torque_series(b)
+            ts = an.reflex_torque_nm[b, :n]
             cols: dict[str, np.ndarray] = {
                 "trial": np.full(n, b, dtype=np.int32), "time_s": t_all[b, :n], "on_ramp": ramp_all[b, :n],
+                "on_stretch": stretch_all[b, :n].astype(bool),
                 "angle_deg": ang_all[b, :n], "reference_angle_deg": ref_all[b, :n], "velocity_deg_s": vel_all[b, :n],
                 "exo_torque_nm": exo_all[b, :n], "resistance_torque_nm": -exo_all[b, :n],
+                "feedforward_torque_nm": ff_all[b, :n], "feedback_torque_nm": fb_all[b, :n],
                 "elastic_torque_nm": an.baseline(ang_all[b, :n]), "reflex_torque_nm": ts}
             for k, name in enumerate(names):
                 for suffix, arr in per_muscle.items():
@@ -142,7 +163,7 @@ def write_timeseries(an: StretchAnalysis, path: Path, *, compression: str = "zst
             if writer is None:
                 schema = table.schema.with_metadata({k.encode(): v.encode() for k, v in meta.items()})
                 writer = pq.ParquetWriter(path, schema, compression=compression, use_byte_stream_split=[
-                    c for c in cols if c not in ("trial", "on_ramp")])
+                    c for c in cols if c not in ("trial", "on_ramp", "on_stretch")])
             writer.write_table(table.cast(writer.schema))
             if on_trial is not None:
                 on_trial(b)
@@ -183,12 +204,19 @@ def format_summary_table(an: StretchAnalysis) -> str:
     units = f"{''.ljust(w)} {'':>6} {'N·m':>7} {'deg':>7} {'deg':>7} {'N·m/°':>7} {'N·m':>7}"
     lines = [head, units, "-" * len(head)]
     for s, m in zip(sets, an.metrics):
-        flags = ",".join(f for f, on in (("saturated", m.saturated), ("left-range", m.left_joint_range)) if on)
+        flags = ",".join(f for f, on in (("saturated", m.saturated), ("stalled", m.stalled), ("clonus", m.clonus),
+                                         ("left-range", m.left_joint_range)) if on)
         lines.append(f"{s.ljust(w)} {m.velocity_deg_s:>6g} {_f(m.peak_reflex_torque_nm)} "
                      f"{_f(m.angle_at_peak_deg, '.1f')} {_f(m.onset_angle_deg, '.1f')} "
                      f"{_f(m.reflex_stiffness_nm_per_deg, '.3f')} {_f(m.end_reflex_torque_nm)} "
                      f"{m.shape_after_peak:<8} {flags}")
+    if any(m.reason for m in an.metrics):
+        lines.append(EMPTY_NOTE)
     return "\n".join(lines)
+
+
+EMPTY_NOTE = ("– = not reported: the trial saturated the robot, stalled, showed clonus or left the joint range "
+              "(the 'reason' column of summary.csv); such trials are left out of velocity_dependence.csv")
 
 
 def format_pivot(an: StretchAnalysis, metric: str, fmt: str = ".2f", title: str | None = None) -> str:
@@ -215,28 +243,35 @@ def format_pivot(an: StretchAnalysis, metric: str, fmt: str = ".2f", title: str 
     return "\n".join(lines)
 
 
-def format_report(an: StretchAnalysis, *, compact: bool | None = None) -> str:
+def format_report(an: StretchAnalysis, *, compact: bool | None = None, header: bool = True) -> str:
     """The text printed by the CLI: the per-trial table (or, for many trials, pivots of peak
     torque, onset angle, stiffness and shape by velocity), the viscous estimate and the settings."""
     if compact is None:
         compact = len(an.metrics) > 40
-    parts = []
+    parts = [f"Protocol profile: {an.result.profile}"] if header else []
     if compact:
         parts += [format_pivot(an, "peak_reflex_torque_nm", ".2f", "Peak reflex torque T_s [N·m] by velocity [°/s] "
-                                                                   "(* = robot saturated)"),
+                                                                   "(* = robot saturated, – = not reported)"),
                   format_pivot(an, "onset_angle_deg", ".1f", "Reflex onset (catch) angle [deg] by velocity [°/s]"),
                   format_pivot(an, "reflex_stiffness_nm_per_deg", ".3f",
                                "Reflex stiffness [N·m/deg] by velocity [°/s]"),
                   format_pivot(an, "shape_after_peak", "", "Shape after the peak by velocity [°/s]")]
     else:
         parts.append(format_summary_table(an))
+    if compact and any(m.reason for m in an.metrics):
+        parts.append(EMPTY_NOTE)
     s = an.settings
     visc = ", ".join(f"{e.velocity_deg_s:g}: {e.viscous_torque_nm:.3f}" for e in an.viscous)
     parts.append(f"Viscous torque T_v [N·m] by velocity [°/s] (relative to {s['baseline_velocity_deg_s']:g} °/s): "
                  f"{visc or 'no reflexes-off trials'}; fitted damping "
                  f"{s['viscous_damping_nm_s_per_rad']:.4f} N·m·s/rad")
-    parts.append(f"T_s = T_total - T_e(θ){' - T_v' if s['subtract_viscous'] else ''}"
-                 f"{' - T_i' if s['subtract_inertial'] else ''}; onset at {s['onset_fraction']:g} × peak, "
+    if s.get("reflex_torque_definition") == "reflex-off difference":
+        definition = ("T_s = T_fb - T_fb,off (the robot's feedback torque minus that of the same run with reflexes "
+                      "off, docs/physics.md §5.2)")
+    else:
+        definition = (f"T_s = T_total - T_e(θ){' - T_v' if s['subtract_viscous'] else ''}"
+                      f"{' - T_i' if s['subtract_inertial'] else ''}")
+    parts.append(f"{definition}; onset at {s['onset_fraction']:g} × peak, "
                  f"reflex when peak ≥ {s['min_reflex_torque_nm']:g} N·m")
     return "\n\n".join(parts)
 
@@ -255,7 +290,8 @@ def write_outputs(an: StretchAnalysis, out_dir: Path, *, timeseries: bool = True
     if timeseries:
         files["timeseries"] = write_timeseries(an, out_dir / "timeseries.parquet", on_trial=on_trial)
     txt = out_dir / "summary.txt"
-    txt.write_text(format_summary_table(an) + "\n\n" + format_report(an, compact=True) + "\n")
+    txt.write_text(f"Protocol profile: {an.result.profile}\n\n" + format_summary_table(an) + "\n\n"
+                   + format_report(an, compact=True, header=False) + "\n")
     files["summary_table"] = txt
     info = {"settings": an.settings, "metrics": list(METRICS), **(extra or {})}
     js = out_dir / "analysis.json"

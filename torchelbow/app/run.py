@@ -5,7 +5,6 @@ write every output into a staging folder that becomes ``--out`` only when all of
 from __future__ import annotations
 
 import argparse
-import inspect
 import platform
 import sys
 import time
@@ -37,32 +36,35 @@ def run_info(args: argparse.Namespace) -> dict:
             "torchelbow": version(), "torch": torch.__version__, "python": platform.python_version()}
 
 
-def _accepts_progress(fn) -> bool:
-    # run_stretch(progress=...) is the sim/protocol helpers' interface (INTERFACES.md); until their
-    # work is merged the bar is simply not drawn
-    return "progress" in inspect.signature(fn).parameters
+def _rollout_reports_progress() -> bool:
+    """Compatibility until the sim helper's ``rollout(progress=...)`` is on main (INTERFACES.md): without
+    it the step bar shows the elapsed time only."""
+    import inspect
+
+    from torchelbow.sim.rollout import rollout
+
+    return "progress" in inspect.signature(rollout).parameters
 
 
 def simulate(trials, protocol, args: argparse.Namespace, plant, dtype, device, trajectory=None, law=None):
     """Run the batch (``run_stretch``) with a step bar; returns ``(result, wall seconds, warnings)``."""
     from torchelbow.experiment.protocol import run_stretch
 
-    kwargs = dict(backend=args.backend, plant=plant, trajectory=trajectory, law=law, dtype=dtype, device=device)
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught, \
             StepBar(f"simulating {len(trials)} trials ({args.backend})", enabled=not args.no_progress) as bar:
         warnings.simplefilter("always")
-        if _accepts_progress(run_stretch):
-            kwargs["progress"] = bar
-        result = run_stretch(trials, protocol, **kwargs)
+        result = run_stretch(trials, protocol, simulator=args.backend, plant=plant, trajectory=trajectory, law=law,
+                             dtype=dtype, device=device, progress=bar if _rollout_reports_progress() else None)
     return result, time.perf_counter() - t0, [str(w.message) for w in caught]
 
 
 def analyze_and_write(result, args: argparse.Namespace, plant, *, out: Path, info: dict, trajectory=None,
-                      draw: Callable | None = None, n_figures: int = 0):
+                      draw: Callable | None = None, n_figures: int = 0, extra: Callable | None = None):
     """Analyse ``result`` and write all outputs of the run into ``out`` (atomically). ``draw(an, folder,
     on_figure)`` draws the figures and returns ``(files, extra info)``. Returns ``(analysis, files by
-    name, figure paths, extra)`` with paths as they lie in ``out`` once the run is complete."""
+    name, figure paths, extra)`` with paths as they lie in ``out`` once the run is complete. ``extra(an)``:
+    more entries for ``analysis.json``."""
     from torchelbow.app.outputs import write_outputs
     from torchelbow.experiment.analysis import analyze
 
@@ -74,17 +76,43 @@ def analyze_and_write(result, args: argparse.Namespace, plant, *, out: Path, inf
                      onset_fraction=args.onset_fraction, min_reflex_torque_nm=args.min_reflex_torque_nm,
                      trajectory=trajectory, plant=plant)
         bar.advance()
-        figs, extra = [], {}
+        more = {} if extra is None else dict(extra(an))
+        figs = []
         if draw is not None and not args.no_figures:
             bar.phase("drawing figures")
-            figs, extra = draw(an, run.path, lambda name: bar.advance())
+            figs, drawn = draw(an, run.path, lambda name: bar.advance())
+            more.update(drawn)
         bar.phase("writing tables" if args.no_timeseries else "writing timeseries.parquet")
         files = write_outputs(an, run.path, timeseries=not args.no_timeseries, on_trial=lambda b: bar.advance(),
-                              extra={**info, **{k: v for k, v in extra.items() if not k.startswith("_")}, "figures": [Path(f).name for f in figs]})
+                              extra={**info, **more, "figures": [Path(f).name for f in figs]})
         bar.advance()
     files = {k: run.final_path(Path(v).name) for k, v in files.items()}
     figs = [run.final_path(Path(f).name) for f in figs]
-    return an, files, figs, extra
+    return an, files, figs, more
+
+
+def excluded_notes(an) -> list[str]:
+    """The trials whose metrics are left empty (honest metrics), counted by condition."""
+    excluded = [m for m in an.metrics if m.reason]
+    if not excluded:
+        return []
+    counts = {name: sum(bool(getattr(m, attr)) for m in excluded)
+              for name, attr in (("robot saturated", "saturated"), ("stalled", "stalled"), ("clonus", "clonus"),
+                                 ("left the joint range", "left_joint_range"))}
+    why = ", ".join(f"{name} {n}" for name, n in counts.items() if n)
+    return [f"{len(excluded)} of {len(an.metrics)} trials have empty reflex metrics ({why}): the numbers would "
+            "mislead (e.g. a reflex torque the robot could not apply); see the 'reason' column of summary.csv; they "
+            "are left out of velocity_dependence.csv"]
+
+
+def trajectory_notes(result) -> list[str]:
+    """Which velocities replayed a recorded robot trajectory and which used a generated ramp."""
+    by_source: dict[str, set[float]] = {}
+    for t, src in zip(result.trials, result.trajectory_source):
+        key = "recorded robot trajectory" if src.startswith("recorded:") else src
+        by_source.setdefault(key, set()).add(float(t.velocity_deg_s))
+    parts = [f"{src} at {', '.join(f'{v:g}' for v in sorted(vs))} °/s" for src, vs in by_source.items()]
+    return [f"trajectories ({result.profile} profile): " + "; ".join(parts)] if parts else []
 
 
 def print_report(an, files: dict, figs: Sequence[Path], out: Path, wall_s: float, caught: Sequence[str], *,
@@ -95,13 +123,9 @@ def print_report(an, files: dict, figs: Sequence[Path], out: Path, wall_s: float
     print()
     for msg in caught:
         print(f"torchelbow: warning: {msg}", file=sys.stderr)
-    sat = [m for m in an.metrics if m.saturated]
-    if sat:
-        print(f"{len(sat)} of {len(an.metrics)} trials reached the robot's torque limit "
-              f"(±{an.result.torque_limit_nm:g} N·m; 'saturated' in summary.csv)")
-    for note in notes:
-        print(note)
     r = an.result
+    for note in (*excluded_notes(an), *trajectory_notes(r), *notes):
+        print(note)
     h_ms = 1000.0 * float(r.record.time[0, 1] - r.record.time[0, 0]) if r.record.time.shape[1] > 1 else float("nan")
     print(f"simulated {len(r.trials)} trials in {wall_s:.1f} s ({r.backend} backend, {str(r.record.q.dtype)[6:]}, "
           f"{r.record.q.device}; up to {int(r.n_steps.max())} steps of {h_ms:g} ms)")

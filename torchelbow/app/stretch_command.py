@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from dataclasses import replace
+
+import numpy as np
 
 from torchelbow.app.options import (
     CLIError,
@@ -12,6 +15,7 @@ from torchelbow.app.options import (
     add_protocol_options,
     blame,
     parse_velocities,
+    describe_profile,
     protocol_from_args,
     resolve_dtype_device,
 )
@@ -21,6 +25,8 @@ __all__ = ["register", "MODELS", "DEFAULT_VELOCITIES", "DEFAULT_GAIN", "add_anal
 MODELS = ("none", "length", "velocity", "force", "hybrid")
 DEFAULT_VELOCITIES = "10:90:10"
 DEFAULT_GAIN = 2.0
+#: like ``paper``, so that one parameter set here draws the same curves as in the paper sweep
+PROFILE_DEFAULT = "published"
 #: the hybrid's default threshold: the paper's best match to patient data (G = 2, λ = 0.35)
 HYBRID_THRESHOLD = 0.35
 
@@ -62,22 +68,29 @@ def register(subparsers) -> None:
     add_law_option(m)
     s.add_argument("--trajectory", default=None, metavar="FILE.csv",
                    help="recorded trajectory (CSV with header time_s,angle_deg) instead of the ramp")
-    add_protocol_options(s, velocities=DEFAULT_VELOCITIES)
+    add_protocol_options(s, velocities=DEFAULT_VELOCITIES, profile_default=PROFILE_DEFAULT)
     add_analysis_options(s)
     add_output_options(s, out_default="torchelbow_stretch")
     s.set_defaults(func=run)
 
 
 def check_analysis_options(args) -> None:
-    """Until the analysis checks its settings before any simulation (asked of the protocol helper)."""
+    try:
+        from torchelbow.experiment.analysis import check_analysis_settings
+    except ImportError:  # TEMPORARY until the protocol helper's check_analysis_settings is merged
+        def check_analysis_settings(**kw):
+            from torchelbow.experiment.analysis import reflex_metrics
+
+            a = np.array([0.0, 1.0, 2.0])
+            reflex_metrics(a, a, **kw)
+
     if not 30 <= args.dpi <= 600:
         raise CLIError(f"--dpi must lie in [30, 600], got {args.dpi}")
-    from torchelbow.experiment.analysis import reflex_metrics
-    import numpy as np
-
-    with blame("--onset-fraction / --min-reflex-torque-nm"):
-        a = np.array([0.0, 1.0, 2.0])
-        reflex_metrics(a, a, onset_fraction=args.onset_fraction, min_reflex_torque_nm=args.min_reflex_torque_nm)
+    try:
+        check_analysis_settings(onset_fraction=args.onset_fraction, min_reflex_torque_nm=args.min_reflex_torque_nm)
+    except ValueError as exc:
+        option = "--onset-fraction" if "onset_fraction" in str(exc) else "--min-reflex-torque-nm"
+        raise CLIError(f"{option}: {exc}") from None
 
 
 def reflex_params(args):
@@ -110,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     from torchelbow.app.rundir import check_out_dir
     from torchelbow.control.reflex import ReflexParams, spasticity_preset
     from torchelbow.control.trajectory import RecordedTrajectory, TrajectoryError
-    from torchelbow.experiment.protocol import Trial
+    from torchelbow.experiment.protocol import Trial, validate_stretch
     from torchelbow.sim.plant import ElbowPlant
 
     # everything a user typed is checked before any simulation: out folder, numerics, protocol, model
@@ -132,10 +145,6 @@ def run(args: argparse.Namespace) -> int:
         velocities = parse_velocities(args.velocities if args.velocities is not None else DEFAULT_VELOCITIES)
     protocol = protocol_from_args(args)
     if trajectory is not None:  # the protocol's angles follow the file
-        from dataclasses import replace
-
-        import numpy as np
-
         ang = np.asarray(trajectory.angle_deg)
         with blame("--trajectory", args.trajectory):
             if not float(ang.max()) > float(ang[0]):
@@ -143,15 +152,11 @@ def run(args: argparse.Namespace) -> int:
                                  f"first sample ({float(ang[0]):g} deg)")
             protocol = replace(protocol, start_deg=float(ang.min()), end_deg=float(ang.max()))
     plant = ElbowPlant(gravity=protocol.gravity, dtype=dtype, device=device)
-    with blame("--trajectory", args.trajectory) if trajectory is not None else contextlib.nullcontext():
-        protocol.check(plant.q_range)
-    if trajectory is None:
-        for v in velocities:
-            with blame("--velocities", f"{v:g}"):
-                protocol.check_velocity(v)
     trials = [Trial(params, v, params.model) for v in velocities]
     if not (params.model == "none" or all(float(getattr(params, g)) == 0 for g in ReflexParams.GAINS)):
         trials += [Trial(spasticity_preset("none"), v, "reflex-off") for v in velocities]
+    with blame("--trajectory", args.trajectory) if trajectory is not None else contextlib.nullcontext():
+        validate_stretch(trials, protocol, plant, trajectory=trajectory)
     law = None
     if args.reflex_checkpoint:
         from torchelbow.control.neural import load_reflex_checkpoint
@@ -160,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
             law = load_reflex_checkpoint(args.reflex_checkpoint, dtype=dtype, device=device)
 
     result, wall, caught = simulate(trials, protocol, args, plant, dtype, device, trajectory, law)
-    info = run_info(args)
+    info = {**run_info(args), "profile": describe_profile(protocol)}
 
     def draw(an, folder, on_figure):
         from torchelbow.app.figures import stretch_figures
@@ -175,8 +180,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _mean_speed(trajectory) -> float:
     """Mean speed while moving, °/s (the trial's velocity label)."""
-    import numpy as np
-
     ang = np.asarray(trajectory.angle_deg)
     t = np.asarray(trajectory.time_s)
     step = np.abs(np.diff(ang))
