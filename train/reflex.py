@@ -53,7 +53,7 @@ from torch import nn
 from torchelbow.control.neural import ConcatLaw, NeuralReflex, NeuralReflexConfig, PARAM_FIELDS, save_checkpoint, stack_condition
 from torchelbow.conventions import n_steps
 from torchelbow.sim.plant import ElbowPlant
-from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, run_stretch
+from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, protocol_trajectory, run_stretch
 from torchelbow.control.reflex import (
     SPASTICITY_MODELS,
     EquationReflex,
@@ -64,7 +64,6 @@ from torchelbow.control.reflex import (
     spasticity_preset,
 )
 from torchelbow.sim.rollout import LimitWarning
-from torchelbow.control.trajectory import RampAndHold
 
 from .common import (
     ConfigError,
@@ -447,7 +446,7 @@ class PlantLoss:
         self.plant = plant
         self.norms = norms
         vel = tuple(t.velocity_deg_s for t in self.trials)
-        full = RampAndHold(protocol.start_deg, protocol.end_deg, vel, protocol.hold_before_s, protocol.hold_after_s)
+        full = protocol_trajectory(protocol, vel)  # the ramp the equation run eq_result used
         self.trajectory = TruncatedTrajectory(full, protocol.hold_before_s + ramp_s)
         h = plant.timestep
         self.n_steps = n_steps(float(self.trajectory.duration_s().max()), h)

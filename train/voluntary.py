@@ -222,15 +222,14 @@ def stretch_demo(policy: VoluntaryPolicy, velocities=(30.0, 90.0), hold_gain: fl
     (C = 0), ``hold_start`` (the subject holds the start angle at ``hold_gain`` of the policy's
     excitation), ``follow_robot`` (the subject moves with the robot: target = the robot's reference);
     each with the reflex off and the hybrid G = 1 reflex."""
-    from torchelbow.control.trajectory import RampAndHold
+    from torchelbow.experiment.protocol import protocol_trajectory
 
     protocol = StretchProtocol(hold_before_s=0.1, hold_after_s=0.2)
     cases = {"relaxed": 0.0, f"hold_start_{int(hold_gain * 100)}pct": hold_gain, "follow_robot": 1.0}
     reflexes = {"no_reflex": spasticity_preset("none"), "hybrid_G1": spasticity_preset("hybrid", 1.0)}
     keys = [(r, c, v) for r in reflexes for c in cases for v in velocities]
     trials = [Trial(reflexes[r], v, f"{r} {c} {v:g}") for r, c, v in keys]
-    ref = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(v for _, _, v in keys), protocol.hold_before_s,
-                      protocol.hold_after_s)
+    ref = protocol_trajectory(protocol, tuple(v for _, _, v in keys))  # the robot's own reference
     follow = torch.tensor([c == "follow_robot" for _, c, _ in keys])
     gain = torch.tensor([cases[c] for _, c, _ in keys], dtype=policy.dtype)
 

@@ -55,8 +55,14 @@ from torchelbow.experiment.protocol import (
     StretchProtocol,
     Trial,
     grid_trials,
+    protocol_trajectory,
     run_stretch,
 )
+
+#: The benchmark's workload: the step ramp, on which validate/bench_baseline.json and the README's
+#: numbers were measured (the ramp kind barely changes the cost per step; re-measure the baseline
+#: before moving this to the library's smooth default).
+BENCH_PROTOCOL = StretchProtocol(ramp="step")
 from torchelbow.control.baselines import BaselineSetup as _Setup
 from torchelbow.control.baselines import NumpyController as _NumpyController
 from torchelbow.control.baselines import PythonController as _PythonController
@@ -64,7 +70,6 @@ from torchelbow.control.baselines import baseline_setup
 from torchelbow.control.reflex import EquationReflex, ReflexLoop, ReflexParams, derive_normalizers, spasticity_preset
 from torchelbow.control.robot import PositionController
 from torchelbow.sim.rollout import LimitWarning, rollout
-from torchelbow.control.trajectory import RampAndHold
 from .memory import reset_peak_rss, status_kb
 from torchelbow.backends.mujoco import MujocoElbow
 from .report import write_json
@@ -120,9 +125,8 @@ def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
 # against the torch controllers in tests/test_baselines.py).
 def _setup(trials: Sequence[Trial], plant: ElbowPlant, protocol: StretchProtocol | None = None) -> _Setup:
     """The baselines' numbers for the ramp-and-hold stretches of ``trials`` under ``protocol``."""
-    protocol = protocol or StretchProtocol()
-    traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(t.velocity_deg_s for t in trials),
-                       protocol.hold_before_s, protocol.hold_after_s)
+    protocol = protocol or BENCH_PROTOCOL
+    traj = protocol_trajectory(protocol, tuple(t.velocity_deg_s for t in trials))
     norms = derive_normalizers(plant, protocol.reflex.muscles, protocol.start_deg, protocol.end_deg)
     return baseline_setup(plant, traj, trials, norms, protocol.reflex, protocol.robot)
 
@@ -299,7 +303,7 @@ def _log(msg: str) -> None:
 # ----------------------------------------------------------------------------- paper sweep
 def bench_paper_sweep(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
     trials = sweep_trials(cfg)
-    protocol = StretchProtocol()
+    protocol = BENCH_PROTOCOL
     s = _setup(trials, plants[torch.float64], protocol)
     mj_model = MujocoElbow(plants[torch.float64].model, gravity=protocol.gravity).mj_model
 
@@ -381,8 +385,7 @@ def _stretch_controller(plant: ElbowPlant, trials: Sequence[Trial], protocol: St
                         gains: torch.Tensor | None = None) -> StretchController:
     """Robot + equation reflex of ``trials`` (as run_stretch builds it); ``gains`` (B, R), if given,
     replaces the length and velocity gains (for gradients)."""
-    traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(t.velocity_deg_s for t in trials),
-                       protocol.hold_before_s, protocol.hold_after_s)
+    traj = protocol_trajectory(protocol, tuple(t.velocity_deg_s for t in trials))
     robot = PositionController(traj, plant.timestep, protocol.robot)
     R = len(protocol.reflex.muscles)
     dt = plant.dtype
@@ -404,7 +407,7 @@ def _batch_trials(n: int) -> list[Trial]:
 
 
 def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
-    protocol = StretchProtocol()
+    protocol = BENCH_PROTOCOL
     plant = plants[torch.float32]
     rows, compile_s = [], {}
     mj_model = MujocoElbow(plants[torch.float64].model, gravity=protocol.gravity).mj_model
@@ -443,7 +446,7 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
 
 # ----------------------------------------------------------------------------- gradients
 def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoint_every: int | None):
-    protocol = StretchProtocol()
+    protocol = BENCH_PROTOCOL
     trials = _batch_trials(B)
     state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
     init = torch.full((B, len(protocol.reflex.muscles)), 2.0, dtype=plant.dtype)

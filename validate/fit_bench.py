@@ -77,7 +77,7 @@ def _eager_rmse(loss: StretchLoss, values: torch.Tensor) -> torch.Tensor:
 def mcpherson_problem(compile: bool = True):
     """(loss, initial values) of the McPherson case."""
     curve = load_reference_csv(MCPHERSON, 90.0)
-    loss = StretchLoss([curve], default_fit_parameters("hybrid"), spasticity_preset("hybrid", 0.0), StretchProtocol(),
+    loss = StretchLoss([curve], default_fit_parameters("hybrid"), spasticity_preset("hybrid", 0.0), StretchProtocol(ramp="step"),
                        compile=compile)
     return loss, {"gain": 2.0, "threshold": 0.35}
 
@@ -243,8 +243,10 @@ def main(argv=None) -> int:
         row["hand_picked_rmse_nm"] = hand
         rows.append(row)
     if "many" in cases:
-        protocol = (StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.2, hold_after_s=0.2)
-                    if args.many_protocol == "short" else StretchProtocol())
+        # the step ramp: the workload the README's numbers were measured on (re-measure before moving
+        # to the library's smooth default)
+        protocol = (StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.2, hold_after_s=0.2, ramp="step")
+                    if args.many_protocol == "short" else StretchProtocol(ramp="step"))
         t0 = time.perf_counter()
         loss, initial, truth = many_problem(protocol, compile)
         print(f"\n18-parameter references ({args.many_protocol} protocol {protocol.start_deg:g}→{protocol.end_deg:g}°, "

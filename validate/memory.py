@@ -72,9 +72,11 @@ def _trim() -> None:
 def _protocol(short: bool):
     from torchelbow.experiment.protocol import StretchProtocol
 
+    # the step ramp: the workload the README's memory numbers were measured on (re-measure before
+    # moving to the library's smooth default)
     if short:
-        return StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.2, hold_after_s=0.2)
-    return StretchProtocol()
+        return StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.2, hold_after_s=0.2, ramp="step")
+    return StretchProtocol(ramp="step")
 
 
 def _curves(velocities, protocol):
@@ -144,11 +146,10 @@ def _child(spec: dict) -> dict:
     thread.join()
     hwm = status_kb("VmHWM")
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kB on Linux
-    from torchelbow.control.trajectory import RampAndHold
     from torchelbow.conventions import n_steps
+    from torchelbow.experiment.protocol import protocol_trajectory
 
-    traj = RampAndHold(protocol.start_deg, protocol.end_deg, tuple(spec["velocities"]), protocol.hold_before_s,
-                       protocol.hold_after_s)
+    traj = protocol_trajectory(protocol, tuple(spec["velocities"]))
     T = int(n_steps(traj.duration_s(loss.plant.dtype, loss.plant.device).max(), loss.plant.timestep))
     return dict(checkpoint_every=spec["checkpoint_every"], compile=spec["compile"], trials=S * len(spec["velocities"]),
                 steps=T, rss_before_mb=rss0 / 1024, peak_mb=hwm / 1024, ru_maxrss_mb=maxrss / 1024,

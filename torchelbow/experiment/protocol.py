@@ -22,8 +22,11 @@ The paper's text and the code that made its figures differ; both are named proto
   normalisers derived from the model and the protocol, λ_f = 0.1 (Table I), the smooth ramp, no
   feed-forward, the reflex torque by the torque decomposition (docs/physics.md §5).
 
-``StretchProtocol()`` itself is ``custom``: the instantaneous velocity step ramp and the
-physiological reflex timing (the settings of the earlier releases, so their numbers still hold).
+``StretchProtocol()`` itself is ``custom``: the smooth ramp-and-hold (``ramp="smooth"``: constant
+velocity with finite-acceleration blends, blend time ``accel_time_s``, by default close to the
+recordings) and the physiological reflex timing. The instantaneous velocity step of the earlier
+releases stays available as ``ramp="step"``; its start transient (the robot's acceleration spike)
+shows up in a reflexes-off stretch's torque as if it were a reflex, which the smooth ramp avoids.
 
 Work limits
 -----------
@@ -82,6 +85,7 @@ __all__ = [
     "WorkEstimate",
     "protocol_profile",
     "validate_stretch",
+    "protocol_trajectory",
     "calibrate_passive_compensation",
     "FIG5_HYBRID_VARIANTS",
     "StretchProtocol",
@@ -136,7 +140,8 @@ class StretchProtocol:
     from the model and protocol, ``"paper"``'s table, or a :class:`ReflexNormalizers`),
     ``force_threshold`` (λ_f of the force-model presets :func:`paper_trials` builds). Robot:
     ``robot`` gains, ``max_velocity_deg_s`` (what it may be asked to track, recorded trajectories
-    included), ``ramp`` (:data:`RampKind`), ``accel_time_s`` (the smooth ramp's blend time; ``None``:
+    included), ``ramp`` (:data:`RampKind`; default ``"smooth"``, ``"step"`` is the instantaneous
+    velocity step), ``accel_time_s`` (the smooth ramp's blend time; ``None``:
     the trajectory's default, close to the recordings), ``passive_compensation`` (the robot's
     passive-torque feed-forward: ``None``; ``"model"``, calibrated from the model by
     :func:`calibrate_passive_compensation`; a CSV path ``angle_deg,torque_nm``; or a
@@ -153,7 +158,7 @@ class StretchProtocol:
     normalizers: Literal["derived", "paper"] | ReflexNormalizers = "derived"
     robot: RobotGains = field(default_factory=RobotGains)
     max_velocity_deg_s: float = 180.0  # what the robot is allowed to be asked to track
-    ramp: RampKind = "step"
+    ramp: RampKind = "smooth"
     accel_time_s: float | None = None
     passive_compensation: object = None
     force_threshold: float = 0.1
@@ -520,6 +525,14 @@ class _PerTrialTrajectory:
             dots.append(dot.expand(*t.shape[:-1], len(idx)))
         inv = self._inverse.to(t.device)
         return torch.cat(thetas, -1).index_select(-1, inv), torch.cat(dots, -1).index_select(-1, inv)
+
+
+def protocol_trajectory(protocol: StretchProtocol, velocities_deg_s: Sequence[float]) -> Trajectory:
+    """The robot's reference that :func:`run_stretch` uses under ``protocol.ramp`` for trials at
+    ``velocities_deg_s`` (batch = len(velocities_deg_s), trial order kept); for code that builds its
+    own controller or target from the protocol (so it follows the protocol's ramp)."""
+    none = spasticity_preset("none")
+    return _protocol_trajectory([Trial(none, float(v)) for v in velocities_deg_s], protocol)[0]
 
 
 def _protocol_trajectory(trials: Sequence[Trial], protocol: StretchProtocol) -> tuple[Trajectory, list[str]]:
