@@ -25,7 +25,8 @@ from torchelbow.control.reflex import ReflexParams, spasticity_preset
 from torchelbow.control.robot import RobotGains
 from torchelbow.control.trajectory import RecordedTrajectory
 
-SHORT = StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.1, hold_after_s=0.1)
+# the step ramp: the numbers measured on SHORT below (and its ramp-start transient in the plain T_s) are the step's
+SHORT = StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.1, hold_after_s=0.1, ramp="step")
 SETS = [spasticity_preset("none"), spasticity_preset("hybrid", 2.0), spasticity_preset("length", 2.0)]
 VELOCITIES = [60.0, 90.0]
 
@@ -243,7 +244,7 @@ def test_saturated_trial_has_empty_metrics_with_a_reason(plant):
     """Issue 12: a reflex torque the robot could not apply is no plain number: NaN metrics, a
     reason, out of the velocity-dependence fits; the series stay finite for plotting."""
     weak = StretchProtocol(start_deg=80.0, end_deg=120.0, hold_before_s=0.1, hold_after_s=0.1,
-                           robot=RobotGains(torque_limit_nm=20.0))  # measured peaks: hybrid 17.7 / 28.1 N·m
+                           robot=RobotGains(torque_limit_nm=20.0), ramp="step")  # measured peaks: hybrid 17.7 / 28.1 N·m
     res = run_stretch(grid_trials([spasticity_preset("hybrid", 2.0), spasticity_preset("none")], [60.0, 90.0]),
                       weak, plant=plant)
     an = analyze(res, plant=plant)
@@ -311,3 +312,28 @@ def test_stretch_mask_ends_at_the_first_maximum_angle(sweep):
         idx = torch.nonzero(mask[b])[:, 0]
         assert int(idx[-1]) == k_max and bool(mask[b, int(idx[0]):k_max + 1].all())  # contiguous up to the max
         assert float(result.time_s[b, int(idx[0])]) >= SHORT.hold_before_s - 1e-12
+
+
+def test_smooth_default_ramp_start_does_not_read_as_a_reflex(plant):
+    """Issue 12: with the default (smooth) ramp the robot's start transient no longer shows up as a
+    reflex. Reflexes-off stretches at 60 and 90 °/s (80°→120°), the 90 °/s trial's |T_s| over the
+    first 5° of the movement. Plain T_s = T_total − T_e (docs/physics.md §5): measured 4.57 N·m with
+    the step ramp (the acceleration spike), 0.285 N·m with the smooth ramp (≈ the joint damping's
+    0.5 N·m·s/rad × 30 °/s: a velocity torque, no spike); the bound 0.6 N·m lies between them.
+    The decomposition (the default definition) removes the measured inertial torque, so both stay
+    below the 0.1 N·m "has a reflex" threshold there (measured 1e-4 step, 0.047 smooth)."""
+    trials = [Trial(spasticity_preset("none"), v) for v in (60.0, 90.0)]
+    geometry = dict(start_deg=80.0, end_deg=120.0, hold_before_s=0.1, hold_after_s=0.1)
+    assert StretchProtocol().ramp == "smooth"
+    near_start = {}
+    for ramp in ("step", "smooth"):
+        with torch.no_grad():
+            res = run_stretch(trials, StretchProtocol(**geometry) if ramp == "smooth"
+                              else StretchProtocol(**geometry, ramp="step"), plant=plant)
+        window = res.on_ramp[1].numpy() & (res.angle_deg[1].numpy() <= geometry["start_deg"] + 5.0)
+        assert window.sum() >= 10
+        for plain in (True, False):
+            an = analyze(res, plant=plant, subtract_inertial=not plain, subtract_viscous=not plain)
+            near_start[ramp, plain] = float(np.abs(an.reflex_torque_nm[1][window]).max())
+    assert near_start["smooth", True] < 0.6 < near_start["step", True], near_start
+    assert near_start["smooth", False] < 0.1 and near_start["step", False] < 0.1, near_start

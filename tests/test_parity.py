@@ -317,7 +317,8 @@ def stretch_protocols(draw):
     if profile == "physiological":
         accel = draw(st.none() | st.floats(0.01, span / velocity, **finite))
         return StretchProtocol.physiological(**geometry, accel_time_s=accel), velocity, False
-    return StretchProtocol(**geometry), velocity, draw(st.booleans())
+    # the step ramp: its corners on the 2 ms grid are what this case checks (and _recorded_ramp copies it)
+    return StretchProtocol(**geometry, ramp="step"), velocity, draw(st.booleans())
 
 
 def _recorded_ramp(protocol, velocity):
@@ -338,7 +339,7 @@ def _grid_case(hold_before, span, velocity, recorded, **reflex):
     from torchelbow.experiment.protocol import StretchProtocol
 
     return (StretchProtocol(start_deg=80.0, end_deg=80.0 + span, hold_before_s=hold_before, hold_after_s=0.1,
-                            reflex=ReflexConfig(**reflex)), velocity, recorded)
+                            reflex=ReflexConfig(**reflex), ramp="step"), velocity, recorded)
 
 
 @settings(max_examples=10, deadline=None, derandomize=True, print_blob=True, database=None,

@@ -15,7 +15,8 @@ from torchelbow.control.reflex import ReflexConfig, ReflexParams, spasticity_pre
 from torchelbow.control.robot import RobotGains, TorqueProfile, pulse_train
 from torchelbow.control.trajectory import RecordedTrajectory
 
-SHORT = StretchProtocol(start_deg=80.0, end_deg=160.0, hold_before_s=0.1, hold_after_s=0.2)
+# the step ramp: the numbers measured on SHORT (torch vs MuJoCo, tracking, saturation) are the step's
+SHORT = StretchProtocol(start_deg=80.0, end_deg=160.0, hold_before_s=0.1, hold_after_s=0.2, ramp="step")
 MODELS = [spasticity_preset("none"), spasticity_preset("length", 2), spasticity_preset("velocity", 2),
           spasticity_preset("force", 3), spasticity_preset("hybrid", 2, 0.35)]
 
@@ -56,7 +57,7 @@ def test_robot_tracks_the_ramp_velocity(both_backends):
 def test_saturated_trials_are_flagged_and_finite(plant):
     # measured with a 30 N·m limit: velocity G=3 peaks at 20.1 N·m, reflexes off at 6.7 N·m
     proto = StretchProtocol(start_deg=80, end_deg=140, hold_before_s=0.1, hold_after_s=0.1,
-                            robot=RobotGains(torque_limit_nm=10.0))
+                            robot=RobotGains(torque_limit_nm=10.0), ramp="step")
     res = run_stretch(grid_trials([spasticity_preset("velocity", 3), spasticity_preset("none")], [30.0]), proto,
                       plant=plant)
     assert res.saturated.tolist() == [True, False]
@@ -113,7 +114,7 @@ def test_profiles_settings():
         assert p.profile_deviations() == {}
     moved = StretchProtocol.published(reflex=ReflexConfig(delay_s=0.03, period_s=0.02), start_deg=85.0)
     assert moved.profile == "published" and list(moved.profile_deviations()) == ["reflex.delay_s"]
-    assert StretchProtocol().profile == "custom" and StretchProtocol().ramp == "step"
+    assert StretchProtocol().profile == "custom" and StretchProtocol().ramp == "smooth"
     with pytest.raises(ValueError, match=r"profile='paper' must be one of \['published', 'physiological'\]"):
         protocol_profile("paper")
 
@@ -221,18 +222,19 @@ class _NeverRun:
 
 @pytest.mark.parametrize("protocol, velocity, match", [
     # issue 11 item 7: work that cannot finish, named with the number and the option
-    (StretchProtocol(), 0.01, r"trial 0 lasts 8001.3 s = 4,000,651 steps of 2 ms, above the limit of 500,000 "
+    # (durations and step counts of the step ramp: 0.8 + 80/v + 0.5 s)
+    (StretchProtocol(ramp="step"), 0.01, r"trial 0 lasts 8001.3 s = 4,000,651 steps of 2 ms, above the limit of 500,000 "
                               r"steps per trial \(StretchProtocol.limits.max_steps_per_trial\); set by velocity 0.01"),
     (StretchProtocol(hold_before_s=1e5), 30.0, r"= 50,001,\d+ steps .*hold_before_s=100000"),
-    (StretchProtocol(limits=WorkLimits(max_record_bytes=10**5)), 30.0,
+    (StretchProtocol(limits=WorkLimits(max_record_bytes=10**5), ramp="step"), 30.0,
      r"record of 1 trials × 1,985 steps would take .* GiB, above the limit .*max_record_bytes"),
     # item 7/8: reflex periods
     (StretchProtocol(reflex=ReflexConfig(period_s=0.003)), 30.0,
      r"reflex period_s=0.003 s must be a positive multiple of the plant timestep 0.002 s"),
-    (StretchProtocol(reflex=ReflexConfig(period_s=100.0)), 30.0,
+    (StretchProtocol(reflex=ReflexConfig(period_s=100.0), ramp="step"), 30.0,
      r"reflex period_s=100 s is longer than the stretch of trial 0 \(2.66\d* s\)"),
     # item 10: a 0.01° stretch, refused before the analysis trips over it
-    (StretchProtocol(start_deg=80.0, end_deg=80.01), 90.0, r"lasts 0.111 ms, under 3 plant steps of 2 ms"),
+    (StretchProtocol(start_deg=80.0, end_deg=80.01, ramp="step"), 90.0, r"lasts 0.111 ms, under 3 plant steps of 2 ms"),
     (StretchProtocol(ramp="ideal"), 30.0, r"ramp='ideal' must be one of \['recorded', 'smooth', 'step'\]"),
     (StretchProtocol(accel_time_s=-1.0), 30.0, r"accel_time_s must be > 0 s or None"),
     (StretchProtocol(force_threshold=1.5), 30.0, r"force_threshold \(λ_f\) must lie in \[0, 1\]"),
@@ -265,8 +267,8 @@ def test_limits_are_documented_numbers_and_can_be_raised(plant):
         WorkLimits(max_steps_per_trial=0)
     from torchelbow.experiment.protocol import validate_stretch
 
-    est = validate_stretch([Trial(spasticity_preset("none"), 30.0)] * 2, StretchProtocol(), plant)
-    # 0.8 + 80/30 + 0.5 s = 3.9667 s → ceil(1983.3) + 1 = 1985 steps; 56 series values + the reference, 8 B each
+    est = validate_stretch([Trial(spasticity_preset("none"), 30.0)] * 2, StretchProtocol(ramp="step"), plant)
+    # the step ramp: 0.8 + 80/30 + 0.5 s = 3.9667 s → ceil(1983.3) + 1 = 1985 steps; 56 series values + the reference, 8 B each
     assert (est.n_trials, est.max_steps_per_trial, est.total_steps) == (2, 1985, 3970)
     assert est.record_bytes == 1985 * 2 * (6 + 6 * 6 + 2 * 7 + 1) * 8
 
