@@ -39,8 +39,9 @@ from train.reflex import (
 )
 from train.voluntary import VoluntaryTrainConfig, build_policy, episode_loss, policy_rollout
 
-# a short stretch: 80 -> 100 deg at 90 deg/s (0.22 s ramp) with tiny holds, ~135 steps
-TINY = StretchProtocol(start_deg=80.0, end_deg=100.0, hold_before_s=0.02, hold_after_s=0.03)
+# a short stretch: 80 -> 100 deg at 90 deg/s (0.22 s ramp) with tiny holds, ~135 steps; the step
+# ramp, on which these sizes and the tests' thresholds were set
+TINY = StretchProtocol(start_deg=80.0, end_deg=100.0, hold_before_s=0.02, hold_after_s=0.03, ramp="step")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -64,7 +65,7 @@ def norms(plant):
 
 def _protocol(norms, base=TINY):
     return StretchProtocol(start_deg=base.start_deg, end_deg=base.end_deg, hold_before_s=base.hold_before_s,
-                           hold_after_s=base.hold_after_s, normalizers=norms)
+                           hold_after_s=base.hold_after_s, ramp=base.ramp, normalizers=norms)
 
 
 def _net(norms, arch="mlp", seed=0, **kw):
