@@ -335,5 +335,7 @@ def test_smooth_default_ramp_start_does_not_read_as_a_reflex(plant):
         for plain in (True, False):
             an = analyze(res, plant=plant, subtract_inertial=not plain, subtract_viscous=not plain)
             near_start[ramp, plain] = float(np.abs(an.reflex_torque_nm[1][window]).max())
+    print("reflexes-off 90 deg/s, max |T_s| over the first 5 deg (N·m):",
+          {f"{r} {'plain' if p else 'decomposition'}": round(v, 4) for (r, p), v in near_start.items()})
     assert near_start["smooth", True] < 0.6 < near_start["step", True], near_start
     assert near_start["smooth", False] < 0.1 and near_start["step", False] < 0.1, near_start

@@ -46,7 +46,8 @@ from torchelbow.experiment.fitting import (
 from torchelbow.experiment.protocol import StretchProtocol
 from torchelbow.control.reflex import spasticity_preset
 
-SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
+# the step ramp: the step counts and the measured tolerances below were taken on it
+SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1, ramp="step")
 SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
               "--no-progress"]
 VELOCITIES = (60.0, 90.0)
