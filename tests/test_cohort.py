@@ -147,6 +147,9 @@ def test_bad_input_before_any_work(small_config, tmp_path, capsys):
         (("--config", str(tmp_path / "missing.toml"), "--n", "4", "--out", str(tmp_path / "e")), "--config"),
         (("--config", str(small_config), "--n", "4", "--address", "auto", "--out", str(tmp_path / "g")), "--address"),
     ]
+    if not torch.cuda.is_available():
+        cases.append((("--config", str(small_config), "--n", "4", "--device", "cuda", "--out", str(tmp_path / "h")),
+                      "--device"))
     for args, name in cases:
         code, _, err = _main(capsys, *args)
         assert code == 2, (args, err)

@@ -39,6 +39,8 @@ def register(subparsers) -> None:
                    help="write only shard i (0-based) of K, e.g. one task of an array job ($SLURM_ARRAY_TASK_ID/K)")
     p.add_argument("--timeseries", action="store_true",
                    help="also write downsampled angle / torque / excitation series (timeseries/)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="simulate on the CPU or a CUDA GPU (with --backend ray: one GPU per task); default cpu")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: shards one after another in this process; ray: a Ray task per shard "
                         "(pip install 'torchelbow[ray]')")
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     done_before = []
     try:
         report = generate(config, args.n, args.out, shards=shards, shard=shard, timeseries=args.timeseries,
-                          backend=args.backend, address=args.address,
+                          backend=args.backend, address=args.address, device=args.device,
                           log=lambda line: print(f"torchelbow cohort: {line}", file=sys.stderr, flush=True))
     except KeyboardInterrupt:
         from torchelbow.cohort.reader import read_manifest

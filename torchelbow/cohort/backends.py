@@ -21,7 +21,7 @@ def shard_bytes(spec: DatasetSpec, index: int) -> tuple[int, dict[str, bytes], i
     """Simulate shard ``index`` and serialise its tables: ``(index, {kind: bytes}, rows, versions)``."""
     from torchelbow.cohort.runner import simulate_shard, table_bytes
 
-    tables = simulate_shard(spec.config, spec.n, spec.shards, index, timeseries=spec.timeseries)
+    tables = simulate_shard(spec.config, spec.n, spec.shards, index, timeseries=spec.timeseries, device=spec.device)
     return index, {k: table_bytes(t) for k, t in tables.items()}, tables["trials"].num_rows, versions()
 
 
@@ -56,7 +56,8 @@ def ray_shards(spec: DatasetSpec, indices: Sequence[int], address: str | None = 
         except (ConnectionError, ValueError, RuntimeError) as exc:
             raise DatasetError(f"--address {address}: cannot connect to Ray ({exc})") from None
         started = True
-    task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+    gpus = 1 if spec.device.startswith("cuda") else 0  # a GPU per task where the shards run on CUDA
+    task = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=0)(_ray_task)
     expected = spec.identity()["versions"]
     futures = {task.remote(spec, i): i for i in indices}
     try:

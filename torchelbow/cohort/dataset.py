@@ -76,10 +76,12 @@ class DatasetSpec:
     n: int
     shards: int
     timeseries: bool
+    device: str = "cpu"  # the device type the shards are simulated on (results differ at round-off)
 
     def identity(self) -> dict:
         return {"format": FORMAT, "config_hash": self.config.hash, "n_patients": self.n, "n_shards": self.shards,
-                "seed": self.config.seed, "timeseries": self.timeseries, "versions": versions()}
+                "seed": self.config.seed, "timeseries": self.timeseries, "device": self.device,
+                "versions": versions()}
 
 
 def sha256(data: bytes) -> str:

@@ -37,7 +37,7 @@ def default_shards(n: int) -> int:
 
 def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | None = None, shard: int | None = None,
              timeseries: bool = False, backend: str = "local", address: str | None = None,
-             log: Callable[[str], None] | None = None) -> GenerateReport:
+             device: str = "cpu", log: Callable[[str], None] | None = None) -> GenerateReport:
     """Write (or complete) the dataset of ``n`` patients of ``config`` into ``out``.
 
     Args:
@@ -46,6 +46,7 @@ def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | Non
         timeseries: also write downsampled angle / torque / excitation series.
         backend: ``"local"`` (this process) or ``"ray"`` (a Ray task per shard, ``address`` as in
             :func:`~torchelbow.cohort.backends.ray_shards`).
+        device: ``"cpu"`` or ``"cuda"`` (with ``ray``: each task asks for a GPU); part of the identity.
         log: called with one line per shard written.
 
     Everything is validated before any simulation (ValueError naming the option or field).
@@ -66,7 +67,14 @@ def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | Non
             import ray  # noqa: F401
         except ImportError:
             raise ValueError("--backend ray needs Ray: pip install 'torchelbow[ray]'") from None
-    spec = DatasetSpec(config, n, shards, bool(timeseries))
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be 'cpu' or 'cuda', got {device!r}")
+    if device == "cuda" and backend == "local":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda: this torch has no CUDA device (torch.cuda.is_available() is False)")
+    spec = DatasetSpec(config, n, shards, bool(timeseries), device)
     root = prepare(out, spec)
 
     from torchelbow.cohort.runner import patients_table, table_bytes
