@@ -455,3 +455,33 @@ def test_ctrl_c_keeps_finished_shards(small_config, tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     assert [s["status"] for s in m["shards"]] == ["done", "pending"]
     assert not [q for q in out.rglob(".*tmp*")]
+
+
+def test_toml_and_json_describe_the_same_cohort(tmp_path):
+    toml = tmp_path / "c.toml"
+    toml.write_text('seed = 11\n[reflex]\nper_muscle = true\ngain = { dist = "uniform", low = 1.0, high = 2.0 }\n'
+                    '[protocol]\nvelocities_deg_s = [90.0, 30.0]\n')
+    js = _write(tmp_path / "c.json", {"seed": 11, "reflex": {"per_muscle": True,
+                                                             "gain": {"dist": "uniform", "low": 1.0, "high": 2.0}},
+                                      "protocol": {"velocities_deg_s": [90, 30]}})
+    a, b = load_config(toml), load_config(js)
+    assert a.hash == b.hash and a.protocol.velocities_deg_s == (30.0, 90.0)
+    pts = sample_patients(a, 50, MUSCLES)
+    g = pts.reflex["gain_length"]  # per muscle: the three reflex muscles draw their own gains
+    assert g.shape == (50, 3) and (g[:, 0] != g[:, 1]).all() and (g[:, 1] != g[:, 2]).all()
+    (tmp_path / "bad.toml").write_text("seed = \n")
+    with pytest.raises(CohortConfigError, match="TOML syntax"):
+        load_config(tmp_path / "bad.toml")
+
+
+def test_patients_table_records_each_profiles_timing():
+    from torchelbow.cohort.runner import patients_table
+
+    t = patients_table(parse_config({**SMALL, "reflex": {**SMALL["reflex"], "delay_ms": "profile"}}), 40, 3).to_pylist()
+    for row in t:
+        if row["profile"] == "published":
+            assert row["reflex_delay_ms"] == 0.0 and row["reflex_period_ms"] == 20.0
+        else:
+            assert row["reflex_delay_ms"] == pytest.approx(30.0) and math.isnan(row["reflex_period_ms"])
+    assert {r["profile"] for r in t} == {"published", "physiological"}
+    assert [r["shard"] for r in t] == sorted(r["shard"] for r in t) and t[-1]["shard"] == 2
