@@ -216,6 +216,13 @@ def shard_complete(root: Path, index: int, timeseries: bool) -> bool:
     return all(_file_sha256(root / f["path"]) == f["sha256"] for f in files.values())
 
 
+def _entry(index: int, patients: tuple[int, int], record: dict | None) -> dict:
+    entry = {"index": index, "patients": list(patients), "status": "pending", "rows": 0, "files": {}}
+    if record is not None:
+        entry.update(status="done", rows=record["rows"], files=record["files"])
+    return entry
+
+
 def _files_present(root: Path, record: dict, index: int, timeseries: bool) -> bool:
     # cheap (sizes only): the manifest is rebuilt after every shard; checksums are verified when a
     # run decides what to redo (pending_shards) and by the reader
@@ -245,7 +252,17 @@ def write_shard(root: Path, spec: DatasetSpec, index: int, tables: dict[str, byt
         files[kind] = {"path": rel, "sha256": sha256(tables[kind]), "bytes": len(tables[kind])}
     record = {"index": index, "status": "done", "rows": rows, "patients": list(patients), "files": files}
     atomic_write(_record_path(root, index), _json_bytes(record))
-    write_manifest(root, spec)
+    with _lock(root):  # one entry of the manifest (a full rebuild reads every record: O(shards))
+        try:
+            manifest = json.loads((root / MANIFEST).read_text())
+        except (OSError, json.JSONDecodeError):
+            manifest = None
+        if manifest is None or len(manifest.get("shards", ())) != spec.shards:
+            _write_manifest_locked(root, spec)
+            return
+        manifest["shards"][index] = _entry(index, patients, record)
+        manifest["complete"] = all(e["status"] == "done" for e in manifest["shards"]) and "sha256" in manifest["patients"]
+        atomic_write(root / MANIFEST, _json_bytes(manifest))
 
 
 def write_manifest(root: Path, spec: DatasetSpec) -> None:
@@ -259,14 +276,13 @@ def _write_manifest_locked(root: Path, spec: DatasetSpec) -> None:
 
     shards = []
     for i, (a, b) in enumerate(shard_ranges(spec.n, spec.shards)):
-        entry = {"index": i, "patients": [a, b], "status": "pending", "rows": 0, "files": {}}
         try:
             record = json.loads(_record_path(root, i).read_text())
         except (OSError, json.JSONDecodeError):
             record = None
-        if record is not None and _files_present(root, record, i, spec.timeseries):
-            entry.update(status="done", rows=record["rows"], files=record["files"])
-        shards.append(entry)
+        if record is not None and not _files_present(root, record, i, spec.timeseries):
+            record = None
+        shards.append(_entry(i, (a, b), record))
     patients = {"path": PATIENTS}
     digest = _file_sha256(root / PATIENTS)
     patients.update(sha256=digest, rows=spec.n) if digest else patients.update(status="pending")
