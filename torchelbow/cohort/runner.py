@@ -26,9 +26,16 @@ import torch
 
 from torchelbow.cohort.config import CohortConfig
 from torchelbow.cohort.sampling import PATIENT_FEEDBACK, Patients, sample_patients, shard_ranges
-from torchelbow.control.reflex import ReflexConfig, spasticity_preset
+from torchelbow.control.reflex import spasticity_preset
 from torchelbow.experiment.analysis import analyze, linear_fit
-from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, run_stretch
+from torchelbow.experiment.protocol import (
+    StretchProtocol,
+    StretchResult,
+    Trial,
+    calibrate_passive_compensation,
+    protocol_profile,
+    run_stretch,
+)
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.sim.rollout import Record
 
@@ -50,8 +57,9 @@ TRIAL_METRICS: tuple[tuple[str, pa.DataType], ...] = (
     ("onset_angle_deg", pa.float64()), ("onset_time_s", pa.float64()),
     ("reflex_stiffness_nm_per_deg", pa.float64()), ("end_reflex_torque_nm", pa.float64()),
     ("shape_after_peak", pa.string()), ("saturated", pa.bool_()), ("left_joint_range", pa.bool_()),
+    ("stalled", pa.bool_()), ("clonus", pa.bool_()),
     ("peak_resistance_torque_nm", pa.float64()), ("max_abs_exo_torque_nm", pa.float64()),
-    ("viscous_torque_nm", pa.float64()), ("n_ramp_samples", pa.int64()),
+    ("viscous_torque_nm", pa.float64()), ("n_ramp_samples", pa.int64()), ("trajectory_source", pa.string()),
 )
 # per-patient clinical summary, repeated on each of the patient's rows
 CLINICAL_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
@@ -74,19 +82,14 @@ _PARQUET_OPTIONS = dict(compression="zstd", compression_level=3, use_dictionary=
 
 def profile_protocol(profile: str, start_deg: float, end_deg: float, hold_before_s: float | None = None,
                      hold_after_s: float | None = None) -> StretchProtocol:
-    """The :class:`StretchProtocol` of a profile (``published``: the authors' code — reflex every
-    20 ms with zero-order hold, no delay, the paper's normalisers; ``physiological``: the paper's
-    text — 30 ms delay, reflex every step, normalisers derived from the model) at these angles."""
+    """The named profile's :class:`StretchProtocol` (docs/physics.md §5.3: ``published`` = the
+    authors' code, ``physiological`` = the paper's text) at these angles and holds."""
     over = dict(start_deg=float(start_deg), end_deg=float(end_deg))
     if hold_before_s is not None:
         over["hold_before_s"] = float(hold_before_s)
     if hold_after_s is not None:
         over["hold_after_s"] = float(hold_after_s)
-    if profile == "published":
-        return StretchProtocol(reflex=ReflexConfig(delay_s=0.0, period_s=0.020), normalizers="paper", **over)
-    if profile == "physiological":
-        return StretchProtocol(reflex=ReflexConfig(delay_s=0.030, period_s=None), normalizers="derived", **over)
-    raise ValueError(f"protocol.profile must be 'published' or 'physiological', got {profile!r}")
+    return protocol_profile(profile, **over)
 
 
 # ------------------------------------------------------------------------------------------ schemas
@@ -227,6 +230,11 @@ def simulate_shard(config: CohortConfig, n: int, shards: int, index: int, *, tim
             delays += [float(pts.delay_ms[j])] * (2 * V)
             fscale += [pts.force_scale[j]] * (2 * V)
             pscale += [pts.passive_scale[j]] * (2 * V)
+        if isinstance(protocol.passive_compensation, str) and protocol.passive_compensation == "model":
+            # the robot's feed-forward is calibrated on the model's relaxed arm, one table for all trials
+            # (PassiveCompensation is 1-D), not on each patient's; the published profile's paired reflex
+            # torque (docs/physics.md §5.2) cancels it except where the PID part saturates
+            protocol = replace(protocol, passive_compensation=calibrate_passive_compensation(plant, protocol))
         if not all(math.isnan(d) for d in delays):
             delay_s = torch.tensor(delays, dtype=dtype, device=plant.device) / 1000.0
             protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay_s))
@@ -257,15 +265,12 @@ def _rows_table(rows: list[dict], schema: pa.Schema) -> pa.Table:
 
 
 def _metric_reason(m) -> str:
-    reason = getattr(m, "reason", None)  # the analysis' own reason, where it gives one
-    if reason:
-        return str(reason)
-    parts = []
-    if m.saturated:
-        parts.append("saturated: the robot hit its torque limit")
-    if m.left_joint_range:
-        parts.append("left the joint range")
-    return "; ".join(parts)
+    """Why the trial's metrics are empty (the analysis' reason), else its flags in words."""
+    if m.reason:
+        return str(m.reason)
+    flags = (("saturated", "the robot hit its torque limit"), ("left_joint_range", "left the joint range"),
+             ("stalled", "stalled before the end angle"), ("clonus", "clonus"))
+    return "; ".join(text for name, text in flags if getattr(m, name))
 
 
 def _patient_rows(sub: StretchResult, plant: ElbowPlant, patient_id: int, V: int, stride: int):
@@ -276,7 +281,7 @@ def _patient_rows(sub: StretchResult, plant: ElbowPlant, patient_id: int, V: int
     angle = sub.angle_deg.detach().to("cpu", torch.float64).numpy()
     n_steps = sub.n_steps.cpu().numpy()
     max_angle = [float(angle[b, :n_steps[b]].max()) for b in range(V)]
-    usable = [not (m.saturated or m.left_joint_range) for m in metrics]
+    usable = [not (m.saturated or m.left_joint_range or m.stalled or m.clonus) for m in metrics]
     v = np.array([m.velocity_deg_s for m in metrics])
     fast, slow = int(np.argmax(v)), int(np.argmin(v))
     reasons = []
