@@ -48,7 +48,7 @@ def _write(path: Path, cfg: dict) -> Path:
 
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "torchelbow.app.cohort_command", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "torchelbow.app.cli", "cohort", *args], capture_output=True,
                           text=True, cwd=cwd, timeout=600)
 
 
@@ -125,9 +125,9 @@ def test_config_hash_ignores_name_and_changes_with_content():
 
 def _main(capsys, *args: str) -> tuple[int, str, str]:
     """The command in this process (the same code as the console script, without a new interpreter)."""
-    from torchelbow.app.cohort_command import main
+    from torchelbow.app.cli import main
 
-    code = main(list(args))
+    code = main(["cohort", *args])
     out = capsys.readouterr()
     return code, out.out, out.err
 
@@ -439,7 +439,7 @@ def test_ctrl_c_keeps_finished_shards(small_config, tmp_path):
     import time
 
     out = tmp_path / "I"
-    p = subprocess.Popen([sys.executable, "-m", "torchelbow.app.cohort_command", "--config", str(small_config),
+    p = subprocess.Popen([sys.executable, "-m", "torchelbow.app.cli", "cohort", "--config", str(small_config),
                           "--n", str(N), "--shards", str(SHARDS), "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300

@@ -12,7 +12,7 @@ import argparse
 import re
 import sys
 
-__all__ = ["register", "run", "parse_shard", "main"]
+__all__ = ["register", "run", "parse_shard"]
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -79,19 +79,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"{report.root}: {len(report.written)} shard(s) written, {len(report.skipped)} already complete "
           f"(of {total}) in {report.seconds:.1f} s; config {config.hash[:12]}", flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m torchelbow.app.cohort_command ...`` (the same as ``torchelbow cohort ...``)."""
-    parser = argparse.ArgumentParser(prog="torchelbow")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["cohort", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return run(args)
-    except (ValueError, TypeError, KeyError) as exc:
-        print(f"torchelbow: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())
