@@ -44,6 +44,7 @@ from torchelbow.experiment.fitting import (
     load_reference_csv,
 )
 from torchelbow.experiment.protocol import StretchProtocol
+from torchelbow.experiment.reference import read_angle_torque_csv
 from torchelbow.control.reflex import spasticity_preset
 
 SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
@@ -255,7 +256,7 @@ def test_tolerance_and_zero_iterations():
     flat = _FakeLoss(params, [1.0, 0.2])
     res = fit_reflex(flat, FitConfig(optimizer="adam", iterations=100, patience=3, tolerance=0.5, progress=False))
     assert res.iterations == 3  # no 50 % improvement over 3 iterations: stop
-    res0 = fit_reflex(_FakeLoss(params, [1.0, 0.2]), FitConfig(iterations=0, progress=False),
+    res0 = fit_reflex(_FakeLoss(params, [1.0, 0.2]), FitConfig(iterations=0, restarts=1, progress=False),
                       {"gain": 2.0, "threshold": 0.35})
     assert res0.iterations == 0 and res0.params == pytest.approx({"gain": 2.0, "threshold": 0.35})
     assert res0.rmse_nm == res0.initial_rmse_nm
@@ -314,10 +315,11 @@ def test_fit_diverged_names_last_good_parameters(optimizer):
     good = info.value.last_good_params
     assert set(good) == {"gain", "threshold"} and all(math.isfinite(v) for v in good.values())
     assert "last good parameters" in str(info.value)
-    # the best of the two finite evaluations
-    finite = loss.batches[:2]
-    losses = [float(_FakeLoss(params, [3.0, 0.3])(b)) for b in finite]
-    assert [good["gain"], good["threshold"]] == pytest.approx(finite[int(np.argmin(losses))][0].tolist())
+    # the best point of any restart (4, the default) in the two finite evaluations
+    finite = torch.cat(loss.batches[:2])
+    losses = _FakeLoss(params, [3.0, 0.3])(finite)
+    assert finite.shape == (8, 2)
+    assert [good["gain"], good["threshold"]] == pytest.approx(finite[int(torch.argmin(losses))].tolist())
     # a simulation that fails on non-finite values mid-fit is a divergence too
     with pytest.raises(FitDivergedError, match="simulation failed"):
         fit_reflex(_FakeLoss(params, [3.0, 0.3], error_at=2), FitConfig(optimizer=optimizer, progress=False))
@@ -387,7 +389,7 @@ def _write(path, text):
 @pytest.mark.parametrize("content, velocity, message", [
     ("", "90", "empty"),
     ("# only a comment\n", "90", "empty"),
-    ("angle_deg,torque_nm\n100,1\n110,abc\n120,3\n", "90", "row 3 is not numeric"),
+    ("angle_deg,torque_nm\n100,1\n110,abc\n120,3\n", "90", "line 3 is not numeric"),
     ("angle_deg,torque_nm\n100,1\n110,nan\n120,3\n", "90", "NaN or inf"),
     ("angle_deg,torque_nm\n100,1\n110,2\n", "90", "at least 3 points, got 2"),
     ("angle,torque\n100,1\n110,2\n120,3\n", "90", "expected header"),
@@ -418,6 +420,66 @@ def test_cli_bad_options(tmp_path, capsys):
         assert rc == 2 and message in err, (extra, err)
     rc = main(["fit", "--reference", str(tmp_path / "missing.csv"), "--velocity", "90"])
     assert rc == 2 and "not found" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- reference files
+POINTS = "100,1\n110,2.5\n120,3\n"
+
+
+def test_reader_accepts_a_byte_order_mark_and_extra_columns(tmp_path):
+    """A spreadsheet's "CSV UTF-8" export starts with a BOM; it reads like the plain file."""
+    plain = tmp_path / "plain.csv"
+    plain.write_text("angle_deg,torque_nm\n" + POINTS)
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes().replace(b"\n", b"\r\n"))  # BOM and Windows line ends
+    for path in (plain, bom):
+        t = read_angle_torque_csv(path)
+        assert t.angle_deg.tolist() == [100.0, 110.0, 120.0] and t.torque_nm.tolist() == [1.0, 2.5, 3.0]
+        assert t.source == str(path)
+    extra = tmp_path / "extra.csv"
+    extra.write_text("# note\ntorque_nm,subject,angle_deg\n3,a,120\n1,a,100\n")
+    t = read_angle_torque_csv(extra)
+    assert t.angle_deg.tolist() == [100.0, 120.0] and t.torque_nm.tolist() == [1.0, 3.0]
+    assert load_reference_csv(bom, 90).torque_nm.tolist() == [1.0, 2.5, 3.0]
+
+
+@pytest.mark.parametrize("data, message", [
+    (b"angle_deg;torque_nm\n100;1\n110;2,5\n120;3\n", "separated by semicolons"),
+    (b"angle_deg\ttorque_nm\n100\t1\n110\t2\n120\t3\n", "separated by tabs"),
+    (b"angle_deg,torque_nm\n100,1\n110,2,5\n120,3\n", "line 3 has 3 fields for the 2 columns"),
+    (b'angle_deg,torque_nm\n100,1\n110,"2,5"\n120,3\n', "line 3 is not numeric (decimal commas?"),
+    (b"PK\x03\x04\x14\x00\x06\x00\x08\x00\x00\x00!\x00", "not a text file"),  # an .xlsx (zip) header
+    (b"angle_deg,torque_nm\n100,1\n110,\xb02\n", "not UTF-8 text"),
+])
+def test_reader_refuses_spreadsheet_formats_with_the_file_and_a_fix(tmp_path, data, message):
+    path = tmp_path / "patient.csv"
+    path.write_bytes(data)
+    with pytest.raises(ReferenceCurveError) as info:
+        read_angle_torque_csv(path)
+    text = str(info.value)
+    assert message in text and str(path) in text, text
+    if "line 3" not in message:  # whole-file problems: say how to re-export
+        assert "'.' as the decimal point" in text, text
+
+
+def test_cli_reads_bom_reference(tmp_path, capsys, monkeypatch, generator):
+    """``torchelbow fit`` on a BOM file (zero iterations, passive terms reused): exit 0 and fit.json."""
+    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: generator.passive)
+    ref = tmp_path / "bom.csv"
+    ref.write_bytes(b"\xef\xbb\xbfangle_deg,torque_nm\r\n" + b"".join(f"{a:g},0.5\r\n".encode() for a in ANGLES))
+    rc = main(["fit", "--reference", str(ref), "--velocity", "90", "--model", "length", "--iterations", "0",
+               "--restarts", "1", "--no-compile", *SHORT_ARGS, "--out", str(tmp_path / "o")])
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads((tmp_path / "o" / "fit.json").read_text())["n_points_used"] == len(ANGLES)
+
+
+def test_mcpherson_loader_is_the_reference_reader():
+    from torchelbow.experiment.analysis import load_mcpherson_reference
+
+    a, t = load_mcpherson_reference()
+    table = read_angle_torque_csv(MCPHERSON)
+    assert a.tolist() == table.angle_deg.tolist() and t.tolist() == table.torque_nm.tolist()
+    assert bool(np.all(np.diff(a) >= 0)) and len(a) == 27
 
 
 def test_load_reference_csv_sorts_and_keeps_source():

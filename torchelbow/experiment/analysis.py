@@ -529,15 +529,10 @@ def load_mcpherson_reference() -> tuple[np.ndarray, np.ndarray]:
     """The shipped McPherson et al. 2019 reflex torque curve: ``(angle_deg, torque_nm)`` sorted by
     angle (clinical degrees; N·m, positive opposes extension)."""
     from torchelbow.assets import MCPHERSON_REFLEX_TORQUE_FILE, asset_path
+    from torchelbow.experiment.reference import read_angle_torque_csv
 
-    import csv
-
-    with open(asset_path(MCPHERSON_REFLEX_TORQUE_FILE), newline="") as fh:
-        rows = list(csv.DictReader(line for line in fh if line.strip() and not line.lstrip().startswith("#")))
-    angle = np.array([float(r["angle_deg"]) for r in rows])
-    torque = np.array([float(r["torque_nm"]) for r in rows])
-    order = np.argsort(angle, kind="stable")
-    return angle[order], torque[order]
+    table = read_angle_torque_csv(asset_path(MCPHERSON_REFLEX_TORQUE_FILE))
+    return table.angle_deg, table.torque_nm
 
 
 def reference_rmse(sim_angle_deg, sim_torque_nm, ref_angle_deg, ref_torque_nm) -> tuple[float, int]:

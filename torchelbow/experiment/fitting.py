@@ -39,7 +39,6 @@ the delay's whole number of plant steps (2 ms) changes the delay line's length a
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from collections.abc import Sequence
@@ -53,6 +52,8 @@ import torch
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
 from torchelbow.control.reflex import ReflexParams, spasticity_preset
+from torchelbow.experiment.lbfgs import batched_lbfgs
+from torchelbow.experiment.reference import ReferenceCurveError, read_angle_torque_csv
 
 __all__ = [
     "ReferenceCurveError",
@@ -65,6 +66,7 @@ __all__ = [
     "FitDivergedError",
     "PassiveTerms",
     "StretchLoss",
+    "check_initial",
     "fit_reflex",
     "interpolate_on_ramp",
 ]
@@ -74,10 +76,6 @@ _GAIN_FIELDS = ("gain_length", "gain_velocity", "gain_force")
 #: keeps a fit's backward from storing every muscle's series at every step
 LOSS_RECORD_FIELDS = ("time", "q", "qdot", "qacc", "motor_torque")
 _THRESHOLD_FIELDS = ("threshold_length", "threshold_velocity", "threshold_force")
-
-
-class ReferenceCurveError(ValueError):
-    """A reference curve that cannot be fitted (empty, non-numeric, too few points, ...)."""
 
 
 @dataclass(frozen=True)
@@ -95,34 +93,12 @@ class ReferenceCurve:
 
 
 def load_reference_csv(path: str | Path, velocity_deg_s: float) -> ReferenceCurve:
-    """Read ``angle_deg,torque_nm`` (``#`` comments allowed, points in any order)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ReferenceCurveError(f"reference file not found: {path}")
+    """A reference curve at ``velocity_deg_s`` from an ``angle_deg,torque_nm`` file (read by
+    :func:`~torchelbow.experiment.reference.read_angle_torque_csv`; at least 3 points)."""
     if not (math.isfinite(velocity_deg_s) and velocity_deg_s > 0):
         raise ReferenceCurveError(f"reference velocity must be > 0 deg/s, got {velocity_deg_s}")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise ReferenceCurveError(f"{path}: the file is empty (no header, no data)")
-    reader = csv.DictReader(lines)
-    cols = [c.strip() for c in reader.fieldnames or []]
-    if not {"angle_deg", "torque_nm"} <= set(cols):
-        raise ReferenceCurveError(f"{path}: expected header 'angle_deg,torque_nm', found {cols}")
-    angles, torques = [], []
-    for i, row in enumerate(reader, start=2):
-        row = {(k or "").strip(): v for k, v in row.items()}
-        try:
-            a, t = float(row["angle_deg"]), float(row["torque_nm"])
-        except (TypeError, ValueError):
-            raise ReferenceCurveError(f"{path}: data row {i} is not numeric: {row}") from None
-        if not (math.isfinite(a) and math.isfinite(t)):
-            raise ReferenceCurveError(f"{path}: data row {i} contains NaN or inf: {row}")
-        angles.append(a)
-        torques.append(t)
-    if len(angles) < 3:
-        raise ReferenceCurveError(f"{path}: a reference curve needs at least 3 points, got {len(angles)}")
-    order = np.argsort(angles, kind="stable")
-    return ReferenceCurve(float(velocity_deg_s), np.asarray(angles)[order], np.asarray(torques)[order], str(path))
+    table = read_angle_torque_csv(path, min_points=3)
+    return ReferenceCurve(float(velocity_deg_s), table.angle_deg, table.torque_nm, table.source)
 
 
 @dataclass(frozen=True)
@@ -197,17 +173,23 @@ def default_fit_parameters(model: str, *, per_muscle: bool = False, fit_delay: b
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Optimiser settings. ``restarts`` ≥ 1 (restart 0 starts at the parameters' initial values,
-    the others uniformly at random in each parameter's ``restart_range``, from ``seed``); stop after
+    """Optimiser settings; the defaults are the ``torchelbow fit`` defaults (the CLI reads them
+    from here). ``restarts`` ≥ 1 (restart 0 starts at the parameters' initial values, the others
+    uniformly at random in each parameter's ``restart_range``, from ``seed``); stop after
     ``iterations`` or when the best loss improved by less than ``tolerance`` (relative) over
-    ``patience`` iterations."""
+    ``patience`` iterations. ``learning_rate`` is Adam's; ``history_size`` and
+    ``max_line_search`` are L-BFGS's (:func:`~torchelbow.experiment.lbfgs.batched_lbfgs`).
 
-    optimizer: Literal["adam", "lbfgs"] = "adam"
-    iterations: int = 60
+    L-BFGS with 4 restarts by default: on the McPherson curve it converges in ≈ 20 iterations where
+    Adam needs hundreds, and the gain–threshold valley has local minima that one start can miss
+    (README "Fitting a virtual patient")."""
+
+    optimizer: Literal["adam", "lbfgs"] = "lbfgs"
+    iterations: int = 30
     learning_rate: float = 0.1
     tolerance: float = 1e-4
     patience: int = 10
-    restarts: int = 1
+    restarts: int = 4
     seed: int = 0
     progress: bool = True
     history_size: int = 10  # L-BFGS curvature pairs per restart
@@ -216,12 +198,15 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
-        if self.iterations < 0 or self.restarts < 1 or self.patience < 1:
-            raise ValueError("iterations must be ≥ 0, restarts ≥ 1, patience ≥ 1")
-        if self.history_size < 1 or self.max_line_search < 1:
-            raise ValueError("history_size and max_line_search must be ≥ 1")
-        if not (self.learning_rate > 0 and self.tolerance >= 0):
-            raise ValueError("learning_rate must be > 0 and tolerance ≥ 0")
+        for name, low in (("iterations", 0), ("restarts", 1), ("patience", 1), ("history_size", 1),
+                          ("max_line_search", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be a whole number ≥ {low}, got {v!r}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
+            raise ValueError(f"tolerance must be ≥ 0 (relative improvement), got {self.tolerance}")
 
 
 @dataclass
@@ -291,12 +276,21 @@ class StretchLoss:
                  plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None,
                  compile: bool = False, checkpoint_every: int | None = None,
                  passive: PassiveTerms | None = None):
+        if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
+                                             or checkpoint_every < 1):
+            raise ValueError(f"checkpoint_every must be a whole number of plant steps ≥ 1 (or None: no "
+                             f"checkpointing), got {checkpoint_every!r}")
+        if not (math.isfinite(baseline_velocity_deg_s) and baseline_velocity_deg_s > 0):
+            raise ValueError(f"baseline_velocity_deg_s must be > 0 deg/s, got {baseline_velocity_deg_s}")
         self.compile = compile
         self.checkpoint_every = checkpoint_every
         if not curves:
             raise ReferenceCurveError("at least one reference curve is needed")
         self.protocol = protocol or StretchProtocol()
         self.plant = plant or ElbowPlant(gravity=self.protocol.gravity, dtype=dtype, device=device)
+        # every protocol option is checked here, before anything is simulated
+        self.protocol.check(self.plant.q_range)
+        self.protocol.check_velocity(baseline_velocity_deg_s)
         self.curves = list(curves)
         self.parameters = list(parameters)
         self.base = base
@@ -310,7 +304,7 @@ class StretchLoss:
         self.n_excluded = int(sum((~m).sum() for m in self.masks))
         if self.n_used < 3:
             raise ReferenceCurveError(f"only {self.n_used} reference point(s) lie inside the stretch range "
-                                  f"[{lo}, {hi}] deg; at least 3 are needed (change --start-angle/--end-angle)")
+                                  f"[{lo}, {hi}] deg; at least 3 are needed (change the protocol's start_deg / end_deg)")
         J = max(int(m.sum()) for m in self.masks)
         dt, dev = self.plant.dtype, self.plant.device
         # padded reference points per curve: (C, J) angles, torques, weights
@@ -321,29 +315,50 @@ class StretchLoss:
             n = int(m.sum())
             ang[i, :n], tor[i, :n], wts[i, :n] = c.angle_deg[m], c.torque_nm[m], 1.0
             ang[i, n:] = c.angle_deg[m][-1]
-        if passive is None:
-            passive = self._passive_terms(baseline_velocity_deg_s)
-        else:
+        if passive is not None:
             missing = {c.velocity_deg_s for c in self.curves} - set(passive.velocities_deg_s)
             if missing:
                 raise ValueError(f"the given passive terms lack reflexes-off runs at {sorted(missing)} deg/s")
-        self.passive = passive
-        self.viscous_damping = passive.viscous_damping
-        self.effective_inertia = passive.effective_inertia
-        self.baseline_speed_rad_s = math.radians(passive.baseline_velocity_deg_s)
-        self._baseline_fn = passive.baseline
-        base_te = passive.baseline(ang)
+        self._passive = passive
+        self._baseline_velocity_deg_s = float(baseline_velocity_deg_s)
+        self._ref_angle_np = ang
         self.ref_angle = torch.as_tensor(ang, dtype=dt, device=dev)
         self.ref_reflex = torch.as_tensor(tor, dtype=dt, device=dev)
         self.weights = torch.as_tensor(wts, dtype=dt, device=dev)
-        self.baseline = torch.as_tensor(base_te, dtype=dt, device=dev)  # T_e at the reference angles
+        self._baseline_at_ref: torch.Tensor | None = None
+
+    @property
+    def passive(self) -> PassiveTerms:
+        """The reflexes-off terms (computed on first use: constructing a loss simulates nothing)."""
+        if self._passive is None:
+            self._passive = self._passive_terms(self._baseline_velocity_deg_s)
+        return self._passive
+
+    @property
+    def viscous_damping(self) -> float:
+        return self.passive.viscous_damping
+
+    @property
+    def effective_inertia(self) -> float:
+        return self.passive.effective_inertia
+
+    @property
+    def baseline_speed_rad_s(self) -> float:
+        return math.radians(self.passive.baseline_velocity_deg_s)
+
+    @property
+    def baseline(self) -> torch.Tensor:
+        """``T_e`` at the reference angles (C, J)."""
+        if self._baseline_at_ref is None:
+            self._baseline_at_ref = torch.as_tensor(self.passive.baseline(self._ref_angle_np),
+                                                    dtype=self.plant.dtype, device=self.plant.device)
+        return self._baseline_at_ref
 
     def _passive_terms(self, velocity: float) -> PassiveTerms:
         """Reflexes-off runs at ``v_0`` and at every reference velocity → :class:`PassiveTerms`
         (``T_e``, ``b_v``, ``I_eff`` exactly as :func:`torchelbow.experiment.analysis.analyze` computes them)."""
         from torchelbow.experiment.analysis import analyze
 
-        self.protocol.check_velocity(velocity)
         velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})
         with torch.no_grad():
             off = run_stretch([Trial(spasticity_preset("none"), v) for v in velocities], self.protocol,
@@ -408,7 +423,7 @@ class StretchLoss:
         for b in range(series.shape[0]):
             m = res.on_ramp[b]
             a = res.angle_deg[b][m].cpu().numpy()
-            out.append((a, series[b][m].cpu().numpy() - self._baseline_fn(a)))
+            out.append((a, series[b][m].cpu().numpy() - self.passive.baseline(a)))
         return out
 
     def predict(self, values: torch.Tensor) -> torch.Tensor:
@@ -457,211 +472,166 @@ def _from_raw(raw: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> to
     return lower + (upper - lower) * torch.sigmoid(raw)
 
 
-def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict[str, float] | None = None) -> FitResult:
-    """Minimise ``loss`` over its parameters with Adam or L-BFGS, several restarts in one batch.
+def check_initial(parameters: Sequence[FitParameter], initial: dict[str, float] | None) -> list[float]:
+    """Starting values of ``parameters`` (``initial`` by name, else each parameter's ``initial``);
+    raises ``ValueError`` naming an unknown parameter or a value outside its range."""
+    initial = dict(initial or {})
+    unknown = set(initial) - {p.name for p in parameters}
+    if unknown:
+        raise ValueError(f"initial values given for unknown parameter(s) {sorted(unknown)}; "
+                         f"fitted: {[p.name for p in parameters]}")
+    start = [initial.get(p.name, p.initial) for p in parameters]
+    for p, v in zip(parameters, start):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and p.lower <= v <= p.upper):
+            raise ValueError(f"initial value of {p.name} = {v} must lie in [{p.lower:g}, {p.upper:g}]")
+    return [float(v) for v in start]
 
-    The optimiser works on the unconstrained ``raw`` values (see the module docstring). Every loss
-    evaluation runs all restarts as one batch (a fixed batch size, so a compiled rollout compiles
-    once). *Adam* (``torch.optim.Adam``, elementwise, so the restarts are independent) takes one
-    evaluation per iteration. *L-BFGS* is a batched L-BFGS: each restart keeps its own curvature
-    history (``history_size`` pairs) and its own step length, found by a backtracking Armijo line
-    search whose trial points of all restarts are evaluated together (1 evaluation per iteration
-    when the full step is accepted, at most ``max_line_search``); a restart whose line search
-    fails restarts its history from steepest descent, and the fit stops when it fails for all.
-    The best point of every restart over *all* evaluations is kept.
+
+def _start_points(parameters: Sequence[FitParameter], start: list[float], cfg: FitConfig) -> torch.Tensor:
+    """Raw starting points (S, P), float64 CPU: restart 0 at ``start``, the others uniform in each
+    parameter's restart range (from ``cfg.seed``)."""
+    values = torch.tensor([start], dtype=torch.float64)
+    if cfg.restarts > 1:
+        gen = torch.Generator().manual_seed(cfg.seed)
+        u = torch.rand(cfg.restarts - 1, len(parameters), generator=gen, dtype=torch.float64)
+        rlo, rhi = (torch.tensor([p.restart_bounds[i] for p in parameters], dtype=torch.float64) for i in (0, 1))
+        values = torch.cat([values, rlo + (rhi - rlo) * u])
+    return torch.tensor([[_to_raw(float(x), p) for x, p in zip(row, parameters)] for row in values],
+                        dtype=torch.float64)
+
+
+class _Objective:
+    """The optimisers' objective: raw values (S, P) → (RMSE² (S,), its gradient (S, P)).
+
+    Keeps every restart's best point over all evaluations (``best_rmse`` (S,), ``best_values``
+    (S, P), on the CPU), counts evaluations and turns non-finite losses, gradients or a failed
+    simulation after the first evaluation into :class:`FitDivergedError` with the last good
+    parameters."""
+
+    def __init__(self, loss, raw0: torch.Tensor):
+        self.loss = loss
+        params = loss.parameters
+        dt, dev = loss.plant.dtype, loss.plant.device
+        self.lower = torch.tensor([p.lower for p in params], dtype=dt, device=dev)
+        self.upper = torch.tensor([p.upper for p in params], dtype=dt, device=dev)
+        self.best_rmse = torch.full((raw0.shape[0],), math.inf, dtype=torch.float64)
+        self.best_values = self.values(raw0).detach().cpu().double()
+        self.evaluations = 0
+        self.initial_rmse = math.nan
+        self.iteration = 0  # for messages; set by the optimiser loop
+
+    def values(self, raw: torch.Tensor) -> torch.Tensor:
+        return _from_raw(raw, self.lower, self.upper)
+
+    def named(self, values: torch.Tensor) -> dict[str, float]:
+        return {p.name: float(x) for p, x in zip(self.loss.parameters, values.detach().cpu())}
+
+    @property
+    def i_best(self) -> int:
+        return int(torch.argmin(self.best_rmse))
+
+    @property
+    def last_good(self) -> dict[str, float]:
+        return self.named(self.best_values[self.i_best])
+
+    def __call__(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        it = self.iteration
+        if not bool(torch.isfinite(raw).all()):
+            raise FitDivergedError(f"the parameters became non-finite at iteration {it}", self.last_good)
+        x = raw.detach().clone().requires_grad_(True)
+        try:
+            rmse = self.loss(self.values(x))
+        except (ValueError, RuntimeError) as exc:
+            if self.evaluations == 0:
+                raise
+            raise FitDivergedError(f"the simulation failed at iteration {it} ({exc})", self.last_good) from exc
+        if not bool(torch.isfinite(rmse.detach()).all()):
+            raise FitDivergedError(f"loss became non-finite at iteration {it}", self.last_good)
+        # minimise the MSE (RMSE²): the same minimiser per restart, but smooth where the residual
+        # vanishes (the RMSE is a cone there), so L-BFGS converges fast on exactly fittable curves
+        (grad,) = torch.autograd.grad(rmse.pow(2).sum(), x)
+        if not bool(torch.isfinite(grad).all()):
+            raise FitDivergedError(f"gradient became non-finite at iteration {it}", self.last_good)
+        rmse = rmse.detach()
+        self.evaluations += 1
+        if self.evaluations == 1:
+            self.initial_rmse = float(rmse[0])
+        fc = rmse.cpu().double()
+        improved = fc < self.best_rmse
+        self.best_rmse = torch.where(improved, fc, self.best_rmse)
+        self.best_values = torch.where(improved.unsqueeze(1), self.values(raw.detach()).cpu().double(),
+                                       self.best_values)
+        return rmse.pow(2), grad.detach()
+
+
+def _adam(objective: _Objective, raw: torch.Tensor, grad: torch.Tensor, cfg: FitConfig, after_iteration) -> None:
+    """``torch.optim.Adam`` on the raw values (elementwise, so the restarts stay independent)."""
+    leaf = raw.clone().requires_grad_(True)
+    opt = torch.optim.Adam([leaf], lr=cfg.learning_rate)
+    for it in range(1, cfg.iterations + 1):
+        leaf.grad = grad.clone()
+        opt.step()
+        objective.iteration = it
+        _, grad = objective(leaf.detach())
+        if after_iteration(it):
+            return
+
+
+def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict[str, float] | None = None) -> FitResult:
+    """Minimise ``loss`` over its parameters with L-BFGS or Adam, several restarts in one batch.
+
+    ``initial`` (by parameter name) is checked before anything is simulated. The optimiser works on
+    the unconstrained raw values (see the module docstring); every loss evaluation runs all
+    restarts as one batch (a fixed batch size, so a compiled rollout compiles once). *L-BFGS* is
+    :func:`~torchelbow.experiment.lbfgs.batched_lbfgs` (a curvature history and a line search per
+    restart, the first trial step moving no raw value by more than 2, i.e. 0.12 → 0.88 of a
+    parameter's range: a quasi-Newton step can otherwise throw a parameter deep into the sigmoid's
+    flat tails); *Adam* takes one evaluation per iteration. The result is the best point of any
+    restart over all evaluations.
 
     Raises:
+        ValueError: an unknown parameter or an initial value outside its range (before any simulation).
         FitDivergedError: the loss or a gradient became non-finite, or the simulation failed on
             non-finite values, after the first evaluation (with the last good parameters).
     """
     from tqdm.auto import tqdm
 
     cfg = config or FitConfig()
-    params = loss.parameters
-    P, S = len(params), cfg.restarts
+    start = check_initial(loss.parameters, initial)
     dt, dev = loss.plant.dtype, loss.plant.device
-    lower = torch.tensor([p.lower for p in params], dtype=dt, device=dev)
-    upper = torch.tensor([p.upper for p in params], dtype=dt, device=dev)
-    initial = dict(initial or {})
-    unknown = set(initial) - {p.name for p in params}
-    if unknown:
-        raise ValueError(f"initial values given for unknown parameter(s) {sorted(unknown)}; "
-                         f"fitted: {[p.name for p in params]}")
-    start = [initial.get(p.name, p.initial) for p in params]
-    for p, v in zip(params, start):
-        if not (math.isfinite(v) and p.lower <= v <= p.upper):
-            raise ValueError(f"initial value of {p.name} = {v} must lie in [{p.lower}, {p.upper}]")
-    gen = torch.Generator().manual_seed(cfg.seed)
-    raw0 = torch.empty(S, P, dtype=dt)
-    raw0[0] = torch.tensor([_to_raw(v, p) for v, p in zip(start, params)], dtype=dt)
-    if S > 1:  # uniform in each parameter's restart range
-        u = torch.rand(S - 1, P, generator=gen, dtype=dt)
-        rlo = torch.tensor([p.restart_bounds[0] for p in params], dtype=dt)
-        rhi = torch.tensor([p.restart_bounds[1] for p in params], dtype=dt)
-        v = rlo + (rhi - rlo) * u
-        raw0[1:] = torch.tensor([[_to_raw(float(x), p) for x, p in zip(row, params)] for row in v], dtype=dt)
-    raw0 = raw0.to(dev)
-
-    def values_of(r: torch.Tensor) -> torch.Tensor:
-        return _from_raw(r, lower, upper)
-
-    def named(v: torch.Tensor) -> dict[str, float]:
-        return {p.name: float(x) for p, x in zip(params, v.detach().cpu())}
-
-    t0 = time.perf_counter()
-    state = dict(best=torch.full((S,), math.inf, dtype=dt), best_vals=values_of(raw0).detach().cpu(),
-                 evals=0, initial=None, it=0)
-    state["last_good"] = named(state["best_vals"][0])
-
-    def evaluate(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Objective (S,) = RMSE² and its gradient (S, P) w.r.t. raw at ``r``; updates the best points."""
-        it = state["it"]
-        if not bool(torch.isfinite(r).all()):
-            raise FitDivergedError(f"the parameters became non-finite at iteration {it}", state["last_good"])
-        x = r.detach().clone().requires_grad_(True)
-        try:
-            per_set = loss(values_of(x))
-        except (ValueError, RuntimeError) as exc:
-            if state["evals"] == 0:
-                raise
-            raise FitDivergedError(f"the simulation failed at iteration {it} ({exc})", state["last_good"]) from exc
-        if not bool(torch.isfinite(per_set.detach()).all()):
-            raise FitDivergedError(f"loss became non-finite at iteration {it}", state["last_good"])
-        # the optimisers minimise the mean squared error (RMSE²): the same minimiser per restart, but
-        # smooth where the residual vanishes (the RMSE is a cone there), so L-BFGS converges fast on
-        # curves the model can fit exactly
-        (grad,) = torch.autograd.grad(per_set.pow(2).sum(), x)
-        if not bool(torch.isfinite(grad).all()):
-            raise FitDivergedError(f"gradient became non-finite at iteration {it}", state["last_good"])
-        rmse = per_set.detach()
-        state["evals"] += 1
-        if state["initial"] is None:
-            state["initial"] = float(rmse[0])
-        fc, vals = rmse.cpu(), values_of(r.detach()).cpu()
-        improved = fc < state["best"]
-        state["best"] = torch.where(improved, fc, state["best"])
-        state["best_vals"] = torch.where(improved.unsqueeze(1), vals, state["best_vals"])
-        state["last_good"] = named(state["best_vals"][int(torch.argmin(state["best"]))])
-        return rmse.pow(2), grad.detach()
-
+    raw0 = _start_points(loss.parameters, start, cfg).to(dtype=dt, device=dev)
+    objective = _Objective(loss, raw0)
     history: list[float] = []
-    bar = tqdm(total=cfg.iterations, desc=f"fit ({cfg.optimizer}, {S} restart{'s' * (S > 1)})",
-               disable=not cfg.progress, leave=False)
+    t0 = time.perf_counter()
+    S = cfg.restarts
+    with tqdm(total=cfg.iterations, desc=f"fit ({cfg.optimizer}, {S} restart{'s' * (S > 1)})",
+              disable=not cfg.progress, leave=False) as bar:
 
-    def record() -> bool:
-        """Append the best loss; True when the fit should stop (iterations or tolerance)."""
-        cur = float(state["best"].min())
-        history.append(cur)
-        bar.set_postfix(rmse_nm=f"{cur:.4f}", evals=state["evals"])
-        converged = (len(history) > cfg.patience
-                     and history[-cfg.patience - 1] - cur <= cfg.tolerance * max(cur, 1e-12))
-        return state["it"] >= cfg.iterations or converged
+        def after_iteration(it: int, *_) -> bool:
+            """Record the best loss; True when it improved by less than the tolerance over ``patience``."""
+            cur = float(objective.best_rmse.min())
+            history.append(cur)
+            bar.update(1)
+            bar.set_postfix(rmse_nm=f"{cur:.4f}", evals=objective.evaluations)
+            objective.iteration = it
+            return (len(history) > cfg.patience
+                    and history[-cfg.patience - 1] - cur <= cfg.tolerance * max(cur, 1e-12))
 
-    try:
-        raw = raw0.clone()
-        f, g = evaluate(raw)  # loss and gradient at the starting points
+        f, g = objective(raw0)
+        history.append(float(objective.best_rmse.min()))
         if cfg.optimizer == "adam":
-            leaf = raw.clone().requires_grad_(True)
-            opt = torch.optim.Adam([leaf], lr=cfg.learning_rate)
-            while not record():
-                leaf.grad = g.clone()
-                opt.step()
-                state["it"] += 1
-                bar.update(1)
-                f, g = evaluate(leaf.detach())
+            _adam(objective, raw0, g, cfg, after_iteration)
         else:
-            _lbfgs(evaluate, raw, f, g, cfg, state, record, bar)
-    finally:
-        bar.close()
-    best, best_vals = state["best"], state["best_vals"]
-    i_best = int(torch.argmin(best))
-    final = best_vals[i_best]
+            batched_lbfgs(objective, raw0, f0=f, g0=g, max_iterations=cfg.iterations, history_size=cfg.history_size,
+                          max_line_search=cfg.max_line_search, max_step=_MAX_RAW_STEP, callback=after_iteration)
+    i = objective.i_best
+    final = objective.best_values[i]
     rp, delay = loss.reflex_params(final.unsqueeze(0).to(dtype=dt, device=dev))
-    return FitResult(named(final), float(best[i_best]), float(state["initial"]), state["it"],
-                     time.perf_counter() - t0, [float(x) for x in best], loss.n_used, loss.n_excluded, history,
+    return FitResult(objective.named(final), float(objective.best_rmse[i]), objective.initial_rmse, len(history) - 1,
+                     time.perf_counter() - t0, objective.best_rmse.tolist(), loss.n_used, loss.n_excluded, history,
                      reflex_params=rp, delay_s=None if delay is None else float(delay[0]),
-                     n_evaluations=state["evals"])
+                     n_evaluations=objective.evaluations)
 
 
-_MAX_RAW_STEP = 2.0  # raw units: sigmoid(±2) = 0.12 / 0.88 of a parameter's range
-
-
-def _lbfgs(evaluate, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, cfg: FitConfig, state: dict, record,
-           bar, c1: float = 1e-4) -> None:
-    """Batched L-BFGS with a per-restart backtracking Armijo line search (see :func:`fit_reflex`).
-
-    ``x`` (S, P) raw values with loss ``f`` (S,) and gradient ``g`` (S, P). Curvature pairs of all
-    restarts are stored together; a restart without a valid pair at some slot has zeros there (and
-    ``rho = 0``), which leaves its two-loop recursion untouched. A restart whose line search fails
-    from steepest descent too, or whose predicted decrease is negligible, is *frozen* (it stays in
-    the batch, at its point, so the batch size does not change); the fit stops when all are.
-    """
-    S = x.shape[0]
-    pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (s, y, rho), each (S, P)/(S,)
-    gamma = torch.zeros(S, dtype=x.dtype, device=x.device)  # initial inverse-Hessian scale, 0 = none yet
-    frozen = torch.zeros(S, dtype=torch.bool, device=x.device)
-    while not record():
-        # two-loop recursion, per restart
-        q = g.clone()
-        alphas = []
-        for s_k, y_k, rho_k in reversed(pairs):
-            a = rho_k * (s_k * q).sum(1)
-            q = q - a.unsqueeze(1) * y_k
-            alphas.append(a)
-        fresh = gamma <= 0  # no curvature yet: a scaled steepest-descent step (as torch's L-BFGS)
-        scale = torch.where(fresh, 1.0 / g.abs().sum(1).clamp(min=1.0), gamma)
-        r = q * scale.unsqueeze(1)
-        for (s_k, y_k, rho_k), a in zip(pairs, reversed(alphas)):
-            b = rho_k * (y_k * r).sum(1)
-            r = r + (a - b).unsqueeze(1) * s_k
-        d = -r
-        slope = (g * d).sum(1)
-        bad = ~(slope < 0)  # not a descent direction: fall back to steepest descent
-        if bool(bad.any()):
-            d = torch.where(bad.unsqueeze(1), -g * scale.unsqueeze(1), d)
-            slope = (g * d).sum(1)
-            fresh = fresh | bad
-        # nothing to gain: zero gradient or a predicted decrease at round-off level
-        frozen = frozen | ~(-slope > 1e-12 * f.abs().clamp(min=1e-12))
-        if bool(frozen.all()):
-            break
-        # backtracking line search, all restarts' trial points in one batch; the first trial step
-        # moves no raw value by more than _MAX_RAW_STEP (a quasi-Newton step can otherwise throw a
-        # parameter deep into the sigmoid's flat tails, where its gradient vanishes)
-        t = (_MAX_RAW_STEP / d.abs().amax(1).clamp(min=1e-300)).clamp(max=1.0)
-        done = frozen.clone()
-        x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
-        for _ in range(cfg.max_line_search):
-            trial = torch.where(done.unsqueeze(1), x_new, x + t.unsqueeze(1) * d)
-            f_t, g_t = evaluate(trial)
-            ok = ~done & (f_t <= f + c1 * t * slope)
-            x_new = torch.where(ok.unsqueeze(1), trial, x_new)
-            f_new = torch.where(ok, f_t, f_new)
-            g_new = torch.where(ok.unsqueeze(1), g_t, g_new)
-            done = done | ok
-            if bool(done.all()):
-                break
-            # quadratic interpolation of the step, kept within [0.1, 0.5] of the last one
-            denom = 2 * (f_t - f - t * slope)
-            t_q = -slope * t * t / torch.where(denom > 0, denom, torch.ones_like(denom))
-            t = torch.where(done, t, torch.minimum(torch.maximum(t_q, 0.1 * t), 0.5 * t))
-        moved = done & ~frozen
-        failed = ~done
-        state["it"] += 1
-        bar.update(1)
-        # a failed line search: start over from steepest descent; failed from there too: freeze
-        frozen = frozen | (failed & fresh)
-        s_k = torch.where(moved.unsqueeze(1), x_new - x, torch.zeros_like(x))
-        y_k = torch.where(moved.unsqueeze(1), g_new - g, torch.zeros_like(g))
-        sy = (s_k * y_k).sum(1)
-        valid = moved & (sy > 1e-10 * (s_k.norm(dim=1) * y_k.norm(dim=1)).clamp(min=1e-300))
-        rho = torch.where(valid, 1.0 / torch.where(valid, sy, torch.ones_like(sy)), torch.zeros_like(sy))
-        pairs.append((torch.where(valid.unsqueeze(1), s_k, 0.0), torch.where(valid.unsqueeze(1), y_k, 0.0), rho))
-        pairs = pairs[-cfg.history_size:]
-        yy = (y_k * y_k).sum(1)
-        gamma = torch.where(valid, sy / torch.where(valid, yy, torch.ones_like(yy)), gamma)
-        if bool(failed.any()):
-            pairs = [(torch.where(failed.unsqueeze(1), 0.0, a), torch.where(failed.unsqueeze(1), 0.0, b),
-                      torch.where(failed, 0.0, c)) for a, b, c in pairs]
-            gamma = torch.where(failed, torch.zeros_like(gamma), gamma)
-        x, f, g = x_new, f_new, g_new
+#: raw units: sigmoid(±2) = 0.12 / 0.88 of a parameter's range
+_MAX_RAW_STEP = 2.0
