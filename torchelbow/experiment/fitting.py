@@ -429,15 +429,23 @@ class StretchLoss:
     def predict(self, values: torch.Tensor) -> torch.Tensor:
         """Simulated ``T_s`` at the reference angles, (S, C, J) (padding beyond each curve's points
         repeats its last angle; see ``weights``); differentiable in ``values``."""
-        S, C = values.shape[0], len(self.curves)
-        res = self.simulate(values)
-        sim = interpolate_on_ramp(res, self.ref_angle.repeat(S, 1), self._series(res))  # (S*C, J)
+        return self.predict_from(self.simulate(values))
+
+    def predict_from(self, result) -> torch.Tensor:
+        """:meth:`predict` of the S × C trials of a :meth:`simulate` result: (S, C, J)."""
+        C = len(self.curves)
+        S = len(result.trials) // C
+        sim = interpolate_on_ramp(result, self.ref_angle.repeat(S, 1), self._series(result))  # (S*C, J)
         return (sim - self.baseline.repeat(S, 1)).reshape(S, C, -1)
+
+    def rmse_from(self, result) -> torch.Tensor:
+        """Per-set RMSE (S,) in N·m of a :meth:`simulate` result (what :meth:`__call__` returns)."""
+        err = (self.predict_from(result) - self.ref_reflex) * self.weights
+        return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves."""
-        err = (self.predict(values) - self.ref_reflex) * self.weights
-        return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
+        return self.rmse_from(self.simulate(values))
 
 
 def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor | None = None) -> torch.Tensor:
