@@ -142,7 +142,8 @@ def test_fit_recovers_known_parameters(generator, gain, threshold, start_gain, s
                        compile=True, passive=generator.passive)
     truth = torch.tensor([[gain, threshold]], dtype=torch.float64, requires_grad=True)  # (grad: same graph)
     assert float(loss(truth).detach()) < 1e-9  # the generated curves are extracted exactly as the loss does
-    result = fit_reflex(loss, FitConfig(optimizer="lbfgs", iterations=20, restarts=1, tolerance=0.0, progress=False),
+    result = fit_reflex(loss, FitConfig(optimizer="lbfgs", iterations=20, restarts=1, tolerance=0.0, progress=False,
+                                              report_grid=False),
                         initial={"gain": start_gain, "threshold": start_threshold})
     msg = f"true G={gain:.4f} λ={threshold:.4f}, start {start_gain:.3f}/{start_threshold:.3f}: {result.params}"
     assert result.rmse_nm <= RMSE_TOL, msg
@@ -268,17 +269,41 @@ def test_tolerance_and_zero_iterations():
         FitConfig(optimizer="sgd")
 
 
-def test_delay_is_a_differentiable_parameter(generator):
-    """The reflex delay as a fitted parameter: finite, non-zero gradient through the rollout (eager,
-    one curve at 90 °/s)."""
-    params = [*default_fit_parameters("length"), FitParameter("delay_s", ("delay_s",), 0.0, 0.1, 0.03)]
-    ref = _generate(generator, [2.0, 0.2])[1]
-    loss = StretchLoss([ReferenceCurve(90.0, ANGLES, ref)], params, generator.base, SHORT, plant=generator.plant,
-                       passive=generator.passive)
-    x = torch.tensor([[2.0, 0.2, 0.045]], dtype=torch.float64, requires_grad=True)
-    value = loss(x)
-    (grad,) = torch.autograd.grad(value.sum(), x)
-    assert float(value.detach()) > 0.05 and bool(torch.isfinite(grad).all()) and abs(float(grad[0, 2])) > 1.0
+# (the delay's closed-loop gradient, like every other parameter type's, is checked against central
+# finite differences in tests/test_closed_loop_gradients.py)
+
+
+def _no_simulation(*args, **kwargs):
+    raise AssertionError("simulated before the options were checked")
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: fit_reflex(StretchLoss(_curves(np.ones((2, len(ANGLES)))), default_fit_parameters("hybrid"),
+                                    spasticity_preset("hybrid", 0.0), SHORT), FitConfig(progress=False),
+                        {"gain": 50.0}), "initial value of gain = 50.0 must lie in [0, 10]"),
+    (lambda: fit_reflex(StretchLoss(_curves(np.ones((2, len(ANGLES)))), default_fit_parameters("hybrid"),
+                                    spasticity_preset("hybrid", 0.0), SHORT), FitConfig(progress=False),
+                        {"lambda": 0.3}), "unknown parameter(s) ['lambda']"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
+                         checkpoint_every=0), "checkpoint_every must be a whole number of plant steps ≥ 1"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
+                         StretchProtocol(start_deg=160.0, end_deg=80.0)), "start_deg (160.0) must be smaller than end_deg"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
+                         StretchProtocol(end_deg=200.0)), "end_deg=200.0 must lie in the joint range"),
+    (lambda: FitConfig(restarts=0), "restarts must be a whole number ≥ 1, got 0"),
+    (lambda: FitConfig(iterations=-1), "iterations must be a whole number ≥ 0, got -1"),
+    (lambda: FitConfig(iterations=2.5), "iterations must be a whole number ≥ 0, got 2.5"),
+    (lambda: FitConfig(tolerance=-1.0), "tolerance must be ≥ 0"),
+    (lambda: FitConfig(learning_rate=0.0), "learning_rate must be > 0"),
+])
+def test_options_are_checked_before_any_simulation(monkeypatch, make, message):
+    """Each bad option is refused with its own name and range, before anything is simulated
+    (the rollouts are replaced by a function that fails the test)."""
+    monkeypatch.setattr(fitting, "run_stretch", _no_simulation)
+    with pytest.raises(ValueError) as info:
+        make()
+    assert message in str(info.value), str(info.value)
+    assert "patience" not in str(info.value) or "patience" in message
 
 
 def test_compiled_and_checkpointed_losses_match_eager(generator):
@@ -379,6 +404,15 @@ def test_cli_fit_end_to_end(tmp_path, capsys):
     angles = load_reference_csv(MCPHERSON, 90).angle_deg
     assert doc["rmse_nm"] <= doc["initial_rmse_nm"] and doc["n_points_used"] == 2 * int(((angles >= 80) & (angles <= 130)).sum())
     assert (out / "fit.png").stat().st_size > 10_000
+    # the reported RMSEs are the loss at the reported parameters and at the start, recomputed here
+    # independently (eager rollouts, a fresh loss with its own reflexes-off runs)
+    check = StretchLoss([load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)],
+                        default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT)
+    with torch.no_grad():
+        rmse = check(torch.tensor([[doc["params"]["gain"], doc["params"]["threshold"]], [2.0, 0.2]],
+                                  dtype=torch.float64))
+    assert float(rmse[0]) == pytest.approx(doc["rmse_nm"], rel=1e-9)
+    assert float(rmse[1]) == pytest.approx(doc["initial_rmse_nm"], rel=1e-9)
 
 
 def _write(path, text):

@@ -23,6 +23,12 @@ rollout is ≈ 10× faster after ≈ 1 min). ``--budget evals`` instead gives CM
 simulated parameter sets as the gradient fit used (each gradient evaluation of ``R`` restarts
 counts ``R``; a backward costs ≈ 2× a forward, so this favours CMA-ES in time).
 
+Seeds: ``--seeds 0,1,2`` runs every case once per seed (the seed draws the gradient fit's random
+restarts and CMA-ES's samples) and prints the spread over the seeds (median, min, max, std of the
+RMSE and the wall time; the first seed's gradient time includes compiling the rollout, later
+seeds reuse it). The McPherson rows also report the fit's ``rmse_grid_nm`` (81–148° grid) and the
+hand-picked G = 2, λ = 0.35's.
+
 The 18-parameter case runs the full paper protocol (the 10 °/s trial lasts 9.3 s, 4651 steps; one
 loss + gradient evaluation of 2 restarts × 9 velocities takes ≈ 7 s compiled);
 ``--many-protocol short`` uses 80°→130° with 0.2 s holds (2701 steps) instead. Sizes are flags;
@@ -134,7 +140,7 @@ def run_cma(loss: StretchLoss, initial: dict[str, float], *, time_budget_s: floa
         opts["popsize"] = popsize
     es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
     t0 = time.perf_counter()
-    best, best_x, n_sets, gens, hist = math.inf, x0, 0, 0, []
+    best, best_x, n_sets, gens, hist, hist_t = math.inf, x0, 0, 0, [], []
     while True:
         elapsed = time.perf_counter() - t0
         if time_budget_s is not None and elapsed >= time_budget_s:
@@ -155,15 +161,16 @@ def run_cma(loss: StretchLoss, initial: dict[str, float], *, time_budget_s: floa
         if f[k] < best:
             best, best_x = float(f[k]), np.asarray(X[k])
         hist.append(best)
+        hist_t.append(time.perf_counter() - t0)
     values = lo + (hi - lo) * best_x
     return dict(rmse_nm=best, params={p.name: float(v) for p, v in zip(params, values)}, wall_s=time.perf_counter() - t0,
-                parameter_sets=n_sets, generations=gens, popsize=es.popsize, history=hist)
+                parameter_sets=n_sets, generations=gens, popsize=es.popsize, history=hist, history_wall_s=hist_t)
 
 
 def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, truth: dict | None = None,
            log=print) -> dict:
-    log(f"\n== {name}: {len(loss.parameters)} parameters, {len(loss.curves)} curve(s), {loss.n_used} points; "
-        f"gradient: {cfg.optimizer} {cfg.restarts} restarts × ≤ {cfg.iterations} iterations")
+    log(f"\n== {name}, seed {cfg.seed}: {len(loss.parameters)} parameters, {len(loss.curves)} curve(s), "
+        f"{loss.n_used} points; gradient: {cfg.optimizer} {cfg.restarts} restarts × ≤ {cfg.iterations} iterations")
     t0 = time.perf_counter()
     grad = fit_reflex(loss, cfg, initial)
     grad_wall = time.perf_counter() - t0
@@ -171,11 +178,12 @@ def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, tr
     log(f"   gradient: RMSE {grad.rmse_nm:.4f} N·m (start {grad.initial_rmse_nm:.4f}) in {grad_wall:.1f} s, "
         f"{grad.iterations} iterations, {grad.n_evaluations} evaluations × {cfg.restarts} = {grad_sets} parameter sets")
     budget = dict(time_budget_s=grad_wall) if args.budget == "time" else dict(eval_budget=grad_sets)
-    cma_res = run_cma(loss, initial, popsize=args.popsize, seed=args.seed, **budget)
+    cma_res = run_cma(loss, initial, popsize=args.popsize, seed=cfg.seed, **budget)
     log(f"   CMA-ES:   RMSE {cma_res['rmse_nm']:.4f} N·m in {cma_res['wall_s']:.1f} s, {cma_res['generations']} "
         f"generations × {cma_res['popsize']} = {cma_res['parameter_sets']} parameter sets")
-    row = dict(case=name, n_parameters=len(loss.parameters), budget=args.budget,
+    row = dict(case=name, seed=cfg.seed, n_parameters=len(loss.parameters), budget=args.budget,
                gradient=dict(rmse_nm=grad.rmse_nm, initial_rmse_nm=grad.initial_rmse_nm, wall_s=grad_wall,
+                             rmse_grid_nm=grad.rmse_grid_nm, hand_picked_rmse_grid_nm=grad.hand_picked_rmse_grid_nm,
                              iterations=grad.iterations, evaluations=grad.n_evaluations, parameter_sets=grad_sets,
                              params=grad.params, history=grad.history),
                cma=cma_res)
@@ -188,16 +196,43 @@ def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, tr
 
 
 def _table(rows: list[dict]) -> str:
-    head = f"{'case':<10} {'P':>3} {'optimiser':<10} {'wall [s]':>9} {'param sets':>10} {'RMSE [N·m]':>11} {'start':>8}"
+    head = (f"{'case':<10} {'seed':>4} {'P':>3} {'optimiser':<10} {'wall [s]':>9} {'param sets':>10} "
+            f"{'RMSE [N·m]':>11} {'start':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         g, c = r["gradient"], r["cma"]
-        lines.append(f"{r['case']:<10} {r['n_parameters']:>3} {'L-BFGS':<10} {g['wall_s']:>9.1f} {g['parameter_sets']:>10d} "
-                     f"{g['rmse_nm']:>11.4f} {g['initial_rmse_nm']:>8.3f}")
-        lines.append(f"{'':<10} {'':>3} {'CMA-ES':<10} {c['wall_s']:>9.1f} {c['parameter_sets']:>10d} "
+        lines.append(f"{r['case']:<10} {r['seed']:>4} {r['n_parameters']:>3} {'L-BFGS':<10} {g['wall_s']:>9.1f} "
+                     f"{g['parameter_sets']:>10d} {g['rmse_nm']:>11.4f} {g['initial_rmse_nm']:>8.3f}")
+        lines.append(f"{'':<10} {'':>4} {'':>3} {'CMA-ES':<10} {c['wall_s']:>9.1f} {c['parameter_sets']:>10d} "
                      f"{c['rmse_nm']:>11.4f} {g['initial_rmse_nm']:>8.3f}")
         if "hand_picked_rmse_nm" in r:
             lines.append(f"{'':<10} {'':>3} {'hand-picked G=2, λ=0.35':<36} {r['hand_picked_rmse_nm']:>11.4f}")
+    return "\n".join(lines)
+
+
+def spread(rows: list[dict]) -> list[dict]:
+    """Per case and optimiser, over the seeds: median, min and max of the RMSE and the wall time."""
+    out = []
+    for case in dict.fromkeys(r["case"] for r in rows):
+        rs = [r for r in rows if r["case"] == case]
+        for key, label in (("gradient", "L-BFGS"), ("cma", "CMA-ES")):
+            entry = dict(case=case, optimiser=label, seeds=[r["seed"] for r in rs])
+            for q in ("rmse_nm", "wall_s"):
+                xs = np.array([r[key][q] for r in rs], dtype=np.float64)
+                entry[q] = dict(median=float(np.median(xs)), min=float(xs.min()), max=float(xs.max()),
+                                std=float(xs.std(ddof=1)) if xs.size > 1 else 0.0)
+            out.append(entry)
+    return out
+
+
+def _spread_table(entries: list[dict]) -> str:
+    head = f"{'case':<10} {'optimiser':<10} {'seeds':>5} {'RMSE median [min, max] (std) N·m':>44} {'wall median [min, max] s':>28}"
+    lines = [head, "-" * len(head)]
+    for e in entries:
+        r, w = e["rmse_nm"], e["wall_s"]
+        lines.append(f"{e['case']:<10} {e['optimiser']:<10} {len(e['seeds']):>5} "
+                     f"{r['median']:>12.4f} [{r['min']:.4f}, {r['max']:.4f}] ({r['std']:.2g}){'':>6}"
+                     f"{w['median']:>10.1f} [{w['min']:.1f}, {w['max']:.1f}]")
     return "\n".join(lines)
 
 
@@ -214,7 +249,10 @@ def main(argv=None) -> int:
     p.add_argument("--budget", choices=("time", "evals"), default="time",
                    help="CMA-ES budget: the gradient fit's wall time (default) or its number of parameter sets")
     p.add_argument("--popsize", type=int, default=None, help="CMA-ES population (default 4 + 3 ln P)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the restarts and of CMA-ES (default 0)")
+    p.add_argument("--seeds", default=None,
+                   help="several seeds, comma-separated (e.g. 0,1,2): each case runs once per seed and the spread "
+                        "(median, min, max, std of RMSE and wall time) is printed; overrides --seed")
     p.add_argument("--no-compile", action="store_true", help="eager rollouts")
     p.add_argument("--progress", action="store_true", help="progress bar of the gradient fit")
     p.add_argument("--no-landscape", action="store_true", help="skip the McPherson (G, λ) grid")
@@ -224,6 +262,12 @@ def main(argv=None) -> int:
     unknown = set(cases) - {"mcpherson", "many"}
     if unknown:
         p.error(f"unknown case(s) {sorted(unknown)}")
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [args.seed]
+    except ValueError:
+        p.error(f"--seeds expects comma-separated integers, got {args.seeds!r}")
+    if len(set(seeds)) != len(seeds) or any(x < 0 for x in seeds):
+        p.error(f"--seeds must be distinct integers ≥ 0, got {seeds}")
     compile = not args.no_compile
     rows = []
     t_all = time.perf_counter()
@@ -237,11 +281,12 @@ def main(argv=None) -> int:
             g, t, r = landscape(loss)
             _print_landscape(g, t, r)
             print(f"   ({r.size} parameter sets in one eager batch, {time.perf_counter() - t0:.1f} s; not part of the budget)")
-        cfg = FitConfig(optimizer=args.optimizer, iterations=args.iterations, restarts=args.restarts, seed=args.seed,
-                        progress=args.progress)
-        row = _bench("mcpherson", loss, initial, cfg, args)
-        row["hand_picked_rmse_nm"] = hand
-        rows.append(row)
+        for seed in seeds:
+            cfg = FitConfig(optimizer=args.optimizer, iterations=args.iterations, restarts=args.restarts, seed=seed,
+                            progress=args.progress)
+            row = _bench("mcpherson", loss, initial, cfg, args)
+            row["hand_picked_rmse_nm"] = hand
+            rows.append(row)
     if "many" in cases:
         protocol = (StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.2, hold_after_s=0.2)
                     if args.many_protocol == "short" else StretchProtocol())
@@ -249,12 +294,17 @@ def main(argv=None) -> int:
         loss, initial, truth = many_problem(protocol, compile)
         print(f"\n18-parameter references ({args.many_protocol} protocol {protocol.start_deg:g}→{protocol.end_deg:g}°, "
               f"9 velocities) generated in {time.perf_counter() - t0:.1f} s")
-        cfg = FitConfig(optimizer=args.optimizer, iterations=args.many_iterations, restarts=args.many_restarts,
-                        seed=args.seed, progress=args.progress)
-        rows.append(_bench("many", loss, initial, cfg, args, truth))
+        for seed in seeds:
+            cfg = FitConfig(optimizer=args.optimizer, iterations=args.many_iterations, restarts=args.many_restarts,
+                            seed=seed, progress=args.progress, report_grid=False)
+            rows.append(_bench("many", loss, initial, cfg, args, truth))
     print(f"\nbudget: CMA-ES gets {'the gradient fit' + chr(39) + 's wall time' if args.budget == 'time' else 'as many parameter sets as the gradient fit'}"
           f"; total {time.perf_counter() - t_all:.0f} s\n")
     print(_table(rows))
+    if len(seeds) > 1:
+        print(f"\nspread over seeds {seeds} (the first seed's gradient wall time includes compiling the rollout; "
+              "later seeds reuse it):\n")
+        print(_spread_table(spread(rows)))
     for r in rows:
         if "max_abs_param_error" in r["gradient"]:
             print(f"\n{r['case']}: max |parameter error| gradient {r['gradient']['max_abs_param_error']:.3f}, "

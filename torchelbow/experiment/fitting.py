@@ -52,6 +52,7 @@ import torch
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
 from torchelbow.control.reflex import ReflexParams, spasticity_preset
+from torchelbow.control.trajectory import Trajectory
 from torchelbow.experiment.lbfgs import batched_lbfgs
 from torchelbow.experiment.reference import ReferenceCurveError, read_angle_torque_csv
 
@@ -67,10 +68,16 @@ __all__ = [
     "PassiveTerms",
     "StretchLoss",
     "check_initial",
+    "hand_picked_values",
+    "RMSE_GRID_DEG",
     "fit_reflex",
     "interpolate_on_ramp",
 ]
 
+#: the angle grid of ``rmse_grid_nm`` (issue 12): 100 angles evenly spaced over 81–148°
+RMSE_GRID_DEG: np.ndarray = np.linspace(81.0, 148.0, 100)
+#: the paper's hand-picked hybrid match to McPherson 2019 (Fig. 5): G = 2, λ = 0.35
+HAND_PICKED_GAIN, HAND_PICKED_THRESHOLD = 2.0, 0.35
 _GAIN_FIELDS = ("gain_length", "gain_velocity", "gain_force")
 #: what the loss reads from a rollout (T_total, T_i, T_v and the angle); recording only these
 #: keeps a fit's backward from storing every muscle's series at every step
@@ -194,6 +201,9 @@ class FitConfig:
     progress: bool = True
     history_size: int = 10  # L-BFGS curvature pairs per restart
     max_line_search: int = 8  # L-BFGS loss evaluations per iteration at most
+    #: after the fit, score the result and the hand-picked G = 2, λ = 0.35 on the 81–148° grid
+    #: (``FitResult.rmse_grid_nm``, ``hand_picked_rmse_grid_nm``; one eager forward of 2 parameter sets)
+    report_grid: bool = True
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("adam", "lbfgs"):
@@ -225,9 +235,16 @@ class FitResult:
     reflex_params: ReflexParams | None = None
     delay_s: float | None = None
     n_evaluations: int = 0  # batched loss + gradient evaluations (each runs all restarts)
+    #: RMSE on the 81–148° grid (StretchLoss.grid_rmse) of the result and of the hand-picked
+    #: G = 2, λ = 0.35 under the same settings (None when not computed or not applicable)
+    rmse_grid_nm: float | None = None
+    hand_picked_rmse_grid_nm: float | None = None
+    profile: str | None = None  # the protocol's profile name
 
     def to_json(self) -> dict:
         return {"params": self.params, "rmse_nm": self.rmse_nm, "initial_rmse_nm": self.initial_rmse_nm,
+                "profile": self.profile, "rmse_grid_nm": self.rmse_grid_nm,
+                "hand_picked_rmse_grid_nm": self.hand_picked_rmse_grid_nm,
                 "iterations": self.iterations, "evaluations": self.n_evaluations, "wall_s": self.wall_s,
                 "restart_rmse_nm": self.restart_rmse_nm,
                 "n_points_used": self.n_points_used, "n_points_excluded": self.n_points_excluded,
@@ -275,7 +292,7 @@ class StretchLoss:
                  protocol: StretchProtocol | None = None, *, baseline_velocity_deg_s: float = 10.0,
                  plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None,
                  compile: bool = False, checkpoint_every: int | None = None,
-                 passive: PassiveTerms | None = None):
+                 passive: PassiveTerms | None = None, trajectories: Sequence[Trajectory] | None = None):
         if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
                                              or checkpoint_every < 1):
             raise ValueError(f"checkpoint_every must be a whole number of plant steps ≥ 1 (or None: no "
@@ -293,6 +310,15 @@ class StretchLoss:
         self.protocol.check_velocity(baseline_velocity_deg_s)
         self.curves = list(curves)
         self.parameters = list(parameters)
+        if trajectories is not None:
+            trajectories = list(trajectories)
+            if len(trajectories) != len(self.curves):
+                raise ValueError(f"trajectories: give one per reference curve ({len(self.curves)}), got "
+                                 f"{len(trajectories)}")
+            for i, tr in enumerate(trajectories):
+                if tr is None or tr.batch_size != 1:
+                    raise ValueError(f"trajectories[{i}] must be one trajectory (batch 1), got {tr!r}")
+        self.trajectories = trajectories
         self.base = base
         self.n_reflex = len(self.protocol.reflex.muscles)
         for c in self.curves:
@@ -359,15 +385,29 @@ class StretchLoss:
         (``T_e``, ``b_v``, ``I_eff`` exactly as :func:`torchelbow.experiment.analysis.analyze` computes them)."""
         from torchelbow.experiment.analysis import analyze
 
-        velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})
+        if self.trajectories is None:
+            velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})
+            trajectory = None
+        else:  # each curve's own trajectory; v_0 = the lowest reference velocity
+            velocities = [c.velocity_deg_s for c in self.curves]
+            trajectory = self._trajectory(1)
         with torch.no_grad():
             off = run_stretch([Trial(spasticity_preset("none"), v) for v in velocities], self.protocol,
-                              plant=self.plant)
-        passive = analyze(off, plant=self.plant)  # v_0 = the lowest velocity, as in the analysis
+                              plant=self.plant, trajectory=trajectory)
+        passive = analyze(off, plant=self.plant, trajectory=trajectory)  # v_0 = the lowest velocity, as in the analysis
         b_v = passive.settings["viscous_damping_nm_s_per_rad"]
         return PassiveTerms(passive.baseline, float(b_v) if math.isfinite(b_v) else 0.0,
                             float(passive.settings["effective_inertia_kg_m2"]),
-                            float(passive.settings["baseline_velocity_deg_s"]), tuple(velocities))
+                            float(passive.settings["baseline_velocity_deg_s"]), tuple(sorted(set(velocities))))
+
+    def _trajectory(self, S: int) -> Trajectory | None:
+        """The robot's reference of S × C trials (trial s * C + c follows curve c's trajectory), or
+        None: the protocol's ramp."""
+        if self.trajectories is None:
+            return None
+        if len(self.trajectories) == 1:
+            return self.trajectories[0]
+        return _CurveTrajectories(self.trajectories, S)
 
     def reflex_params(self, values: torch.Tensor) -> tuple[ReflexParams, torch.Tensor | None]:
         """(S, P) values → batched ReflexParams with (S, R) tensors, and delay (S,) or None."""
@@ -400,7 +440,7 @@ class StretchLoss:
         protocol = self.protocol
         if delay is not None:
             protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(C)))
-        return run_stretch(trials, protocol, plant=self.plant,
+        return run_stretch(trials, protocol, plant=self.plant, trajectory=self._trajectory(S),
                            compile=self.compile if compile is None else compile,
                            checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS)
 
@@ -433,10 +473,38 @@ class StretchLoss:
 
     def predict_from(self, result) -> torch.Tensor:
         """:meth:`predict` of the S × C trials of a :meth:`simulate` result: (S, C, J)."""
+        return self._at_angles(result, self.ref_angle, self.baseline)
+
+    def _at_angles(self, result, angles: torch.Tensor, baseline: torch.Tensor) -> torch.Tensor:
+        """``T_s`` of the S × C trials at ``angles`` (C, J) on the ramp, given ``T_e`` there
+        (``baseline`` (C, J)): (S, C, J)."""
         C = len(self.curves)
         S = len(result.trials) // C
-        sim = interpolate_on_ramp(result, self.ref_angle.repeat(S, 1), self._series(result))  # (S*C, J)
-        return (sim - self.baseline.repeat(S, 1)).reshape(S, C, -1)
+        sim = interpolate_on_ramp(result, angles.repeat(S, 1), self._series(result))  # (S*C, J)
+        return (sim - baseline.repeat(S, 1)).reshape(S, C, -1)
+
+    def grid_rmse(self, values: torch.Tensor, grid_deg: Sequence[float] | np.ndarray | None = None) -> torch.Tensor:
+        """RMSE (S,) in N·m on an angle grid, no gradient: the simulated ``T_s`` against each
+        reference linearly interpolated on its (angle-sorted) points, at the grid angles that lie
+        inside both the reference's angle range and the stretch (default grid :data:`RMSE_GRID_DEG`:
+        100 angles evenly spaced over 81–148°, the McPherson curve's range). A score that does not
+        depend on where a reference happens to have its points. Eager rollouts (one forward)."""
+        grid = np.asarray(RMSE_GRID_DEG if grid_deg is None else grid_deg, dtype=np.float64)
+        lo, hi = self.protocol.start_deg, self.protocol.end_deg
+        inside = [(grid >= max(c.angle_deg[0], lo)) & (grid <= min(c.angle_deg[-1], hi)) for c in self.curves]
+        n = sum(int(m.sum()) for m in inside)
+        if n == 0:
+            raise ValueError(f"no grid angle lies inside both the references' angle ranges and the stretch [{lo}, {hi}] deg")
+        ang = np.broadcast_to(grid, (len(self.curves), grid.size)).copy()
+        ref = np.stack([np.interp(grid, c.angle_deg, c.torque_nm) for c in self.curves])
+        w = np.stack(inside).astype(np.float64)
+        dt, dev = self.plant.dtype, self.plant.device
+        with torch.no_grad():
+            res = self.simulate(values.detach(), compile=False)
+            sim = self._at_angles(res, torch.as_tensor(ang, dtype=dt, device=dev),
+                                  torch.as_tensor(self.passive.baseline(ang), dtype=dt, device=dev))
+            err = (sim - torch.as_tensor(ref, dtype=dt, device=dev)) * torch.as_tensor(w, dtype=dt, device=dev)
+            return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / n)
 
     def rmse_from(self, result) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m of a :meth:`simulate` result (what :meth:`__call__` returns)."""
@@ -446,6 +514,31 @@ class StretchLoss:
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves."""
         return self.rmse_from(self.simulate(values))
+
+
+class _CurveTrajectories:
+    """The robot references of S × C trials, trial ``s * C + c`` following ``trajectories[c]``
+    (each of batch 1): ``reference(t)`` with ``t`` (..., S * C)."""
+
+    def __init__(self, trajectories: Sequence[Trajectory], S: int):
+        self.parts = list(trajectories)
+        self.S = S
+
+    @property
+    def batch_size(self) -> int:
+        return self.S * len(self.parts)
+
+    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        d = torch.stack([tr.duration_s(dtype, device).expand(self.S) for tr in self.parts], dim=1)  # (S, C)
+        return d.reshape(-1)
+
+    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        C = len(self.parts)
+        tt = t.reshape(*t.shape[:-1], self.S, C)
+        out = [tr.reference(tt[..., c]) for c, tr in enumerate(self.parts)]  # each (..., S)
+        theta = torch.stack([o[0].expand(tt.shape[:-1]) for o in out], dim=-1).reshape(t.shape)
+        dot = torch.stack([o[1].expand(tt.shape[:-1]) for o in out], dim=-1).reshape(t.shape)
+        return theta, dot
 
 
 def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor | None = None) -> torch.Tensor:
@@ -633,12 +726,43 @@ def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict
             batched_lbfgs(objective, raw0, f0=f, g0=g, max_iterations=cfg.iterations, history_size=cfg.history_size,
                           max_line_search=cfg.max_line_search, max_step=_MAX_RAW_STEP, callback=after_iteration)
     i = objective.i_best
-    final = objective.best_values[i]
-    rp, delay = loss.reflex_params(final.unsqueeze(0).to(dtype=dt, device=dev))
-    return FitResult(objective.named(final), float(objective.best_rmse[i]), objective.initial_rmse, len(history) - 1,
-                     time.perf_counter() - t0, objective.best_rmse.tolist(), loss.n_used, loss.n_excluded, history,
-                     reflex_params=rp, delay_s=None if delay is None else float(delay[0]),
-                     n_evaluations=objective.evaluations)
+    final = objective.best_values[i].unsqueeze(0).to(dtype=dt, device=dev)
+    rp, delay = loss.reflex_params(final)
+    result = FitResult(objective.named(final[0]), float(objective.best_rmse[i]), objective.initial_rmse,
+                       len(history) - 1, time.perf_counter() - t0, objective.best_rmse.tolist(), loss.n_used,
+                       loss.n_excluded, history, reflex_params=rp, delay_s=None if delay is None else float(delay[0]),
+                       n_evaluations=objective.evaluations)
+    if isinstance(loss, StretchLoss):
+        result.profile = getattr(loss.protocol, "profile", "custom")
+        if cfg.report_grid:
+            hand = hand_picked_values(loss.parameters, loss.protocol)
+            sets = final if hand is None else torch.cat([final, hand.to(dtype=dt, device=dev)])
+            grid = loss.grid_rmse(sets).tolist()
+            result.rmse_grid_nm = grid[0]
+            result.hand_picked_rmse_grid_nm = None if hand is None else grid[1]
+        result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def hand_picked_values(parameters: Sequence[FitParameter], protocol: StretchProtocol | None = None,
+                       gain: float = HAND_PICKED_GAIN, threshold: float = HAND_PICKED_THRESHOLD) -> torch.Tensor | None:
+    """The paper's hand-picked setting as values (1, P) of ``parameters``: every gain ``gain``,
+    every threshold ``threshold``, a fitted delay at the protocol's delay; None when a parameter
+    is none of these or the value lies outside its bounds."""
+    out = []
+    for p in parameters:
+        if p.fields == ("delay_s",):
+            v = float(torch.as_tensor((protocol or StretchProtocol()).reflex.delay_s).detach().reshape(-1)[0])
+        elif all(f in _GAIN_FIELDS for f in p.fields):
+            v = gain
+        elif all(f in _THRESHOLD_FIELDS for f in p.fields):
+            v = threshold
+        else:
+            return None
+        if not p.lower <= v <= p.upper:
+            return None
+        out.append(v)
+    return torch.tensor([out], dtype=torch.float64)
 
 
 #: raw units: sigmoid(±2) = 0.12 / 0.88 of a parameter's range
