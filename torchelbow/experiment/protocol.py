@@ -72,7 +72,7 @@ from torchelbow.control.reflex import (
 from torchelbow.control.robot import PositionController, RobotGains, TorqueProfile
 from torchelbow.sim.rollout import RECORD_FIELDS, Record, check_record_fields
 from torchelbow.sim.state import Observation
-from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError
+from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError, check_speed_limit
 
 __all__ = [
     "ProfileName",
@@ -469,10 +469,8 @@ def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], pro
                       trajectory: Trajectory, law: ReflexLaw | ConditionedReflexLaw | None, drive,
                       compensation=None):
     dtype, device = ref_plant.dtype, ref_plant.device
-    if compensation is None:
-        robot = PositionController(trajectory, plant.timestep, protocol.robot)
-    else:
-        robot = PositionController(trajectory, plant.timestep, protocol.robot, compensation=compensation)
+    check_speed_limit(trajectory, protocol.max_velocity_deg_s, plant.timestep)  # recorded/user ones too
+    robot = PositionController(trajectory, plant.timestep, protocol.robot, compensation=compensation)
     cfg = protocol.reflex
     if isinstance(protocol.normalizers, ReflexNormalizers):
         norms = protocol.normalizers
