@@ -50,7 +50,15 @@ import numpy as np
 import torch
 
 from torchelbow.sim.plant import ElbowPlant
-from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.experiment.analysis import ReflexTorqueTerms
+from torchelbow.experiment.protocol import (
+    StretchProtocol,
+    Trial,
+    calibrate_passive_compensation,
+    protocol_profile,
+    run_stretch,
+    validate_stretch,
+)
 from torchelbow.control.reflex import ReflexParams, spasticity_preset
 from torchelbow.control.trajectory import Trajectory
 from torchelbow.experiment.lbfgs import batched_lbfgs
@@ -262,17 +270,15 @@ class FitDivergedError(RuntimeError):
 @dataclass(frozen=True)
 class PassiveTerms:
     """The reflexes-off terms of the loss, computed once per protocol and set of velocities and not
-    differentiated: ``baseline`` = ``T_e(θ)`` (an :class:`~torchelbow.experiment.analysis.PassiveBaseline`),
-    the viscous damping ``b_v`` (N·m·s/rad, 0 when it cannot be estimated, e.g. one velocity),
-    the effective inertia ``I_eff`` (kg·m²) and the baseline velocity ``v_0`` (°/s).
+    differentiated: ``terms``, the :class:`~torchelbow.experiment.analysis.ReflexTorqueTerms` that
+    :func:`~torchelbow.experiment.analysis.reflex_torque` subtracts (``T_e``, ``b_v``, ``I_eff``,
+    ``v_0`` for the decomposition; the reflexes-off feedback torque per velocity for the
+    reflex-off difference), and the velocities of the reflexes-off runs.
 
     Reuse one (``StretchLoss(..., passive=other.passive)``) for new reference curves on the same
-    protocol and velocities: it saves the reflexes-off runs (the one at ``v_0`` is the longest)."""
+    protocol, trajectories and velocities: it saves the reflexes-off runs."""
 
-    baseline: object
-    viscous_damping: float
-    effective_inertia: float
-    baseline_velocity_deg_s: float
+    terms: ReflexTorqueTerms
     velocities_deg_s: tuple[float, ...]
 
 
@@ -289,7 +295,7 @@ class StretchLoss:
     """
 
     def __init__(self, curves: Sequence[ReferenceCurve], parameters: Sequence[FitParameter], base: ReflexParams,
-                 protocol: StretchProtocol | None = None, *, baseline_velocity_deg_s: float = 10.0,
+                 protocol: StretchProtocol | str | None = None, *, baseline_velocity_deg_s: float = 10.0,
                  plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None,
                  compile: bool = False, checkpoint_every: int | None = None,
                  passive: PassiveTerms | None = None, trajectories: Sequence[Trajectory] | None = None):
@@ -303,10 +309,12 @@ class StretchLoss:
         self.checkpoint_every = checkpoint_every
         if not curves:
             raise ReferenceCurveError("at least one reference curve is needed")
+        if isinstance(protocol, str):
+            protocol = protocol_profile(protocol)
         self.protocol = protocol or StretchProtocol()
         self.plant = plant or ElbowPlant(gravity=self.protocol.gravity, dtype=dtype, device=device)
         # every protocol option is checked here, before anything is simulated
-        self.protocol.check(self.plant.q_range)
+        self.protocol.check(self.plant.q_range, self.plant.timestep)
         self.protocol.check_velocity(baseline_velocity_deg_s)
         self.curves = list(curves)
         self.parameters = list(parameters)
@@ -347,11 +355,14 @@ class StretchLoss:
                 raise ValueError(f"the given passive terms lack reflexes-off runs at {sorted(missing)} deg/s")
         self._passive = passive
         self._baseline_velocity_deg_s = float(baseline_velocity_deg_s)
-        self._ref_angle_np = ang
         self.ref_angle = torch.as_tensor(ang, dtype=dt, device=dev)
         self.ref_reflex = torch.as_tensor(tor, dtype=dt, device=dev)
         self.weights = torch.as_tensor(wts, dtype=dt, device=dev)
-        self._baseline_at_ref: torch.Tensor | None = None
+        # every stretch option checked with the loss' trials (batch of one parameter set), no simulation
+        one = torch.tensor([[p.initial for p in self.parameters]], dtype=dt, device=dev)
+        validate_stretch(self._trials(one), self._protocol_for(one), self.plant, trajectory=self._trajectory(1),
+                         record=LOSS_RECORD_FIELDS)
+        self._resolved_protocol: StretchProtocol | None = None
 
     @property
     def passive(self) -> PassiveTerms:
@@ -361,44 +372,34 @@ class StretchLoss:
         return self._passive
 
     @property
-    def viscous_damping(self) -> float:
-        return self.passive.viscous_damping
-
-    @property
-    def effective_inertia(self) -> float:
-        return self.passive.effective_inertia
-
-    @property
-    def baseline_speed_rad_s(self) -> float:
-        return math.radians(self.passive.baseline_velocity_deg_s)
-
-    @property
-    def baseline(self) -> torch.Tensor:
-        """``T_e`` at the reference angles (C, J)."""
-        if self._baseline_at_ref is None:
-            self._baseline_at_ref = torch.as_tensor(self.passive.baseline(self._ref_angle_np),
-                                                    dtype=self.plant.dtype, device=self.plant.device)
-        return self._baseline_at_ref
+    def run_protocol(self) -> StretchProtocol:
+        """The protocol the rollouts run: ``protocol`` with a ``"model"`` passive compensation
+        calibrated once (not at every loss evaluation)."""
+        if self._resolved_protocol is None:
+            p = self.protocol
+            if isinstance(p.passive_compensation, str) and p.passive_compensation == "model":
+                p = replace(p, passive_compensation=calibrate_passive_compensation(self.plant, p))
+            self._resolved_protocol = p
+        return self._resolved_protocol
 
     def _passive_terms(self, velocity: float) -> PassiveTerms:
-        """Reflexes-off runs at ``v_0`` and at every reference velocity → :class:`PassiveTerms`
-        (``T_e``, ``b_v``, ``I_eff`` exactly as :func:`torchelbow.experiment.analysis.analyze` computes them)."""
-        from torchelbow.experiment.analysis import analyze
+        """Reflexes-off runs → :class:`PassiveTerms`, exactly as the analysis computes them
+        (:func:`~torchelbow.experiment.analysis.reflex_torque_terms`): at every reference velocity
+        (on each curve's trajectory when given) and, for the decomposition on the protocol's ramp,
+        at ``v_0`` (the lowest velocity of the runs is the baseline's, the analysis' rule)."""
+        from torchelbow.experiment.analysis import reflex_torque_terms
 
-        if self.trajectories is None:
-            velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})
-            trajectory = None
-        else:  # each curve's own trajectory; v_0 = the lowest reference velocity
-            velocities = [c.velocity_deg_s for c in self.curves]
-            trajectory = self._trajectory(1)
+        refs = [c.velocity_deg_s for c in self.curves]
+        if self.trajectories is None and self.protocol.reflex_torque == "decomposition":
+            velocities = sorted({float(velocity), *refs})
+        else:  # one run per curve: on its trajectory, or the protocol's ramp at its velocity
+            velocities = refs
+        trajectory = None if self.trajectories is None else self._trajectory(1)
         with torch.no_grad():
-            off = run_stretch([Trial(spasticity_preset("none"), v) for v in velocities], self.protocol,
-                              plant=self.plant, trajectory=trajectory)
-        passive = analyze(off, plant=self.plant, trajectory=trajectory)  # v_0 = the lowest velocity, as in the analysis
-        b_v = passive.settings["viscous_damping_nm_s_per_rad"]
-        return PassiveTerms(passive.baseline, float(b_v) if math.isfinite(b_v) else 0.0,
-                            float(passive.settings["effective_inertia_kg_m2"]),
-                            float(passive.settings["baseline_velocity_deg_s"]), tuple(sorted(set(velocities))))
+            off = run_stretch([Trial(spasticity_preset("none"), v, "reflex-off") for v in velocities],
+                              self.run_protocol, plant=self.plant, trajectory=trajectory)
+            terms, _, _ = reflex_torque_terms(off, plant=self.plant, trajectory=trajectory)
+        return PassiveTerms(terms, tuple(sorted(set(velocities))))
 
     def _trajectory(self, S: int) -> Trajectory | None:
         """The robot's reference of S × C trials (trial s * C + c follows curve c's trajectory), or
@@ -429,27 +430,36 @@ class StretchLoss:
                     fields[f] = torch.where(col, values[:, j : j + 1], fields[f])
         return ReflexParams(**fields, model=self.base.model), delay
 
+    def _trials(self, values: torch.Tensor) -> list[Trial]:
+        """The S × C trials of ``values`` (S, P): trial ``s * C + c`` = set ``s`` at curve ``c``'s velocity."""
+        S, C = values.shape[0], len(self.curves)
+        params, _ = self.reflex_params(values)
+        rows = {f: getattr(params, f).repeat_interleave(C, dim=0) for f in _GAIN_FIELDS + _THRESHOLD_FIELDS}
+        return [Trial(ReflexParams(**{f: v[b] for f, v in rows.items()}, model=self.base.model),
+                      self.curves[b % C].velocity_deg_s) for b in range(S * C)]
+
+    def _protocol_for(self, values: torch.Tensor, protocol: StretchProtocol | None = None) -> StretchProtocol:
+        """``protocol`` (default the loss') with a fitted delay (S × C,) when ``values`` carry one."""
+        protocol = protocol or self.protocol
+        _, delay = self.reflex_params(values)
+        if delay is None:
+            return protocol
+        return replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(len(self.curves))))
+
     def simulate(self, values: torch.Tensor, *, compile: bool | None = None):
         """Run the S × C trials; returns the StretchResult (trial index = s * C + c).
         ``compile`` overrides the loss' setting for this call."""
-        S, C = values.shape[0], len(self.curves)
-        params, delay = self.reflex_params(values)
-        rows = {f: getattr(params, f).repeat_interleave(C, dim=0) for f in _GAIN_FIELDS + _THRESHOLD_FIELDS}
-        trials = [Trial(ReflexParams(**{f: v[b] for f, v in rows.items()}, model=self.base.model),
-                        self.curves[b % C].velocity_deg_s) for b in range(S * C)]
-        protocol = self.protocol
-        if delay is not None:
-            protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(C)))
-        return run_stretch(trials, protocol, plant=self.plant, trajectory=self._trajectory(S),
-                           compile=self.compile if compile is None else compile,
+        S = values.shape[0]
+        return run_stretch(self._trials(values), self._protocol_for(values, self.run_protocol), plant=self.plant,
+                           trajectory=self._trajectory(S), compile=self.compile if compile is None else compile,
                            checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS)
 
-    def _series(self, res) -> torch.Tensor:
-        """(B, T) ``T_total - T_i - T_v``; ``T_s`` is this minus ``T_e(θ)``."""
-        rec = res.record
-        inertial = -self.effective_inertia * rec.qacc  # T_i, resistance sign
-        viscous = self.viscous_damping * (-rec.qdot - self.baseline_speed_rad_s)  # T_v relative to v_0
-        return res.resistance_torque_nm - inertial - viscous
+    def reflex_torque(self, result) -> torch.Tensor:
+        """``T_s`` (B, T) of a :meth:`simulate` result: THE reflex torque of the analysis
+        (:func:`~torchelbow.experiment.analysis.reflex_torque`) with this loss' reflexes-off terms."""
+        from torchelbow.experiment.analysis import reflex_torque
+
+        return reflex_torque(result, self.passive.terms)
 
     def reflex_curves(self, values: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
         """Simulated ``T_s`` vs angle on the ramp, per trial (parameter set-major), for plotting.
@@ -458,12 +468,11 @@ class StretchLoss:
         (tens of seconds), far more than one eager forward run."""
         with torch.no_grad():
             res = self.simulate(values, compile=False)
-            series = self._series(res)
+            series = self.reflex_torque(res)
         out = []
         for b in range(series.shape[0]):
             m = res.on_ramp[b]
-            a = res.angle_deg[b][m].cpu().numpy()
-            out.append((a, series[b][m].cpu().numpy() - self.passive.baseline(a)))
+            out.append((res.angle_deg[b][m].cpu().numpy(), series[b][m].cpu().numpy()))
         return out
 
     def predict(self, values: torch.Tensor) -> torch.Tensor:
@@ -473,15 +482,13 @@ class StretchLoss:
 
     def predict_from(self, result) -> torch.Tensor:
         """:meth:`predict` of the S × C trials of a :meth:`simulate` result: (S, C, J)."""
-        return self._at_angles(result, self.ref_angle, self.baseline)
+        return self._at_angles(result, self.ref_angle)
 
-    def _at_angles(self, result, angles: torch.Tensor, baseline: torch.Tensor) -> torch.Tensor:
-        """``T_s`` of the S × C trials at ``angles`` (C, J) on the ramp, given ``T_e`` there
-        (``baseline`` (C, J)): (S, C, J)."""
+    def _at_angles(self, result, angles: torch.Tensor) -> torch.Tensor:
+        """``T_s`` of the S × C trials at ``angles`` (C, J) on the ramp: (S, C, J)."""
         C = len(self.curves)
         S = len(result.trials) // C
-        sim = interpolate_on_ramp(result, angles.repeat(S, 1), self._series(result))  # (S*C, J)
-        return (sim - baseline.repeat(S, 1)).reshape(S, C, -1)
+        return interpolate_on_ramp(result, angles.repeat(S, 1), self.reflex_torque(result)).reshape(S, C, -1)
 
     def grid_rmse(self, values: torch.Tensor, grid_deg: Sequence[float] | np.ndarray | None = None) -> torch.Tensor:
         """RMSE (S,) in N·m on an angle grid, no gradient: the simulated ``T_s`` against each
@@ -501,8 +508,7 @@ class StretchLoss:
         dt, dev = self.plant.dtype, self.plant.device
         with torch.no_grad():
             res = self.simulate(values.detach(), compile=False)
-            sim = self._at_angles(res, torch.as_tensor(ang, dtype=dt, device=dev),
-                                  torch.as_tensor(self.passive.baseline(ang), dtype=dt, device=dev))
+            sim = self._at_angles(res, torch.as_tensor(ang, dtype=dt, device=dev))
             err = (sim - torch.as_tensor(ref, dtype=dt, device=dev)) * torch.as_tensor(w, dtype=dt, device=dev)
             return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / n)
 
@@ -550,7 +556,7 @@ def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor |
     ramp = result.on_ramp
     t = result.time_s
     with torch.no_grad():
-        before = t < result.ramp_start_s
+        before = result.before_ramp
         key = torch.where(ramp, theta, torch.where(before, torch.full_like(theta, -math.inf),
                                                    torch.full_like(theta, math.inf)))
         key = torch.cummax(key, dim=1).values  # sortable even if a reflex makes θ wobble
