@@ -80,10 +80,12 @@ def _eager_rmse(loss: StretchLoss, values: torch.Tensor) -> torch.Tensor:
         loss.compile = compiled
 
 
-def mcpherson_problem(compile: bool = True):
-    """(loss, initial values) of the McPherson case."""
+def mcpherson_problem(compile: bool = True, profile: str = "custom"):
+    """(loss, initial values) of the McPherson case under a protocol profile (``custom``: the plain
+    ``StretchProtocol()``; ``published`` replays the 90 °/s robot recording)."""
     curve = load_reference_csv(MCPHERSON, 90.0)
-    loss = StretchLoss([curve], default_fit_parameters("hybrid"), spasticity_preset("hybrid", 0.0), StretchProtocol(),
+    protocol = StretchProtocol() if profile == "custom" else profile
+    loss = StretchLoss([curve], default_fit_parameters("hybrid"), spasticity_preset("hybrid", 0.0), protocol,
                        compile=compile)
     return loss, {"gain": 2.0, "threshold": 0.35}
 
@@ -246,6 +248,8 @@ def main(argv=None) -> int:
     p.add_argument("--many-protocol", choices=("short", "full"), default="full",
                    help="18 parameters: the paper protocol (default) or 80→130° with 0.2 s holds")
     p.add_argument("--optimizer", choices=("lbfgs", "adam"), default="lbfgs")
+    p.add_argument("--profile", choices=("custom", "published", "physiological"), default="custom",
+                   help="McPherson: the protocol profile (default custom, the plain StretchProtocol())")
     p.add_argument("--budget", choices=("time", "evals"), default="time",
                    help="CMA-ES budget: the gradient fit's wall time (default) or its number of parameter sets")
     p.add_argument("--popsize", type=int, default=None, help="CMA-ES population (default 4 + 3 ln P)")
@@ -273,9 +277,9 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, compile={compile}, budget={args.budget}")
     if "mcpherson" in cases:
-        loss, initial = mcpherson_problem(compile)
+        loss, initial = mcpherson_problem(compile, args.profile)
         hand = float(_eager_rmse(loss, torch.tensor([[2.0, 0.35]], dtype=torch.float64))[0])
-        print(f"McPherson 90 °/s: hand-picked hybrid G = 2, λ = 0.35: RMSE {hand:.4f} N·m")
+        print(f"McPherson 90 °/s ({args.profile} profile): hand-picked hybrid G = 2, λ = 0.35: RMSE {hand:.4f} N·m")
         if not args.no_landscape:
             t0 = time.perf_counter()
             g, t, r = landscape(loss)

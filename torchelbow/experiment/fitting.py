@@ -2,24 +2,39 @@
 
 Loss (what is fitted)
 ---------------------
-The *reflex torque* ``T_s`` of the simulated stretch at each reference curve's velocity is compared
-with the reference torque at the reference angles. ``T_s`` is defined exactly as in
-:mod:`torchelbow.experiment.analysis` (one definition for analysis, figures and fitting):
-``T_s = T_total - T_i - T_v - T_e(θ)`` — resistance torque (positive opposes extension) minus the
-measured inertial torque ``I_eff θ̈``, minus the viscous torque ``b_v (θ̇ - v_0)`` and the passive
-elastic baseline ``T_e(θ)`` of a reflexes-off stretch at ``v_0`` = ``baseline_velocity_deg_s``
-(default 10 °/s, the paper's lowest velocity; a slower reference curve lowers ``v_0`` to its own
-velocity, as the analysis uses the sweep's lowest). ``T_e``, ``b_v`` and ``I_eff`` come from
-reflexes-off runs with the same protocol at ``v_0`` and at every reference velocity
-(:class:`PassiveTerms`), computed once and not differentiated; the per-step series is
-linearly interpolated at each reference angle on the constant-velocity part of the stretch and is
-differentiable in the reflex parameters. The loss is the RMSE over all points of all curves (N·m),
+The *reflex torque* ``T_s`` of the simulated stretch at each reference curve's velocity (on the
+protocol's ramp, or on the curve's own trajectory, ``StretchLoss(trajectories=)``) is compared with
+the reference torque at the reference angles. ``T_s`` is THE reflex torque of the analysis,
+:func:`torchelbow.experiment.analysis.reflex_torque`, with the definition the protocol names
+(``StretchProtocol.reflex_torque``; docs/physics.md §5):
+
+* ``"decomposition"`` (custom and physiological profiles): ``T_s = T_total - T_i - T_v - T_e(θ)``,
+  the resistance torque minus the measured inertial torque ``I_eff θ̈``, the viscous torque
+  ``b_v (θ̇ - v_0)`` and the passive elastic baseline ``T_e(θ)`` of a reflexes-off stretch at ``v_0``
+  = ``baseline_velocity_deg_s`` (default 10 °/s, the paper's lowest velocity; a slower reference
+  lowers it to its own, as the analysis uses the sweep's lowest; with trajectories ``v_0`` is the
+  lowest reference velocity);
+* ``"reflex-off difference"`` (published profile): the robot's feedback (PID) torque minus that of
+  the same stretch with reflexes off, step by step (the passive-torque feed-forward is in neither).
+
+The terms come from reflexes-off runs with the same protocol (:class:`PassiveTerms`, computed
+once by :func:`~torchelbow.experiment.analysis.reflex_torque_terms` on first use, not
+differentiated); the per-step series is linearly interpolated at each reference angle on the
+constant-velocity part of the stretch (``StretchResult.on_ramp``) and is differentiable in the
+reflex parameters. The loss is the RMSE over all points of all curves (N·m),
 ``sqrt(Σ_curves Σ_points (T_s,sim(θ_j) - T_s,ref(θ_j))² / N)``, every point weighted equally (a
 curve with more points weighs more). The optimisers minimise its square, the MSE (same minimiser,
 smooth where the residual vanishes); everything reported is the RMSE.
 Reference points outside the stretch's angle range cannot be simulated: they are excluded and
 counted (``FitResult.n_points_excluded``, printed by the CLI); fewer than 3 remaining points is an
-error.
+error. Beside it, :meth:`StretchLoss.grid_rmse` scores a result on 100 angles evenly spaced over
+81–148° (the reference interpolated linearly on its angle-sorted points): ``FitResult.rmse_grid_nm``
+and, for the paper's hand-picked G = 2, λ = 0.35 under the same settings,
+``hand_picked_rmse_grid_nm``.
+
+Every option (fit parameters' initial values, the optimiser's settings, the protocol, the
+trajectories, ``checkpoint_every``) is checked before anything is simulated; the options' names
+and ranges are in the messages.
 
 Parameters
 ----------
