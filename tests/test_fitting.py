@@ -48,8 +48,9 @@ from torchelbow.experiment.reference import read_angle_torque_csv
 from torchelbow.control.reflex import spasticity_preset
 
 SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
+#: the CLI's fit runs the physiological profile by default; with the step ramp it is SHORT's settings
 SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
-              "--no-progress"]
+              "--ramp", "step", "--no-progress"]
 VELOCITIES = (60.0, 90.0)
 ANGLES = np.arange(84.0, 129.0, 2.0)  # 23 reference angles inside the stretch
 MCPHERSON = Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv"
@@ -330,6 +331,29 @@ def test_compiled_and_checkpointed_losses_match_eager(generator):
         assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
 
 
+def test_grid_rmse_against_numpy(generator):
+    """``grid_rmse`` (fit.json's ``rmse_grid_nm``): the simulated T_s on the ramp (``reflex_curves``)
+    and the reference, both interpolated with numpy at the grid angles inside the reference's and
+    the stretch's range; ``hand_picked_values`` gives G = 2, λ = 0.35."""
+    ref = [ReferenceCurve(90.0, np.array([120.0, 85.0, 100.0, 110.0]), np.array([2.0, 0.1, 0.6, 1.2]))]
+    ref = [ReferenceCurve(90.0, np.sort(ref[0].angle_deg), ref[0].torque_nm[np.argsort(ref[0].angle_deg)])]
+    loss = StretchLoss(ref, generator.parameters, generator.base, SHORT, plant=generator.plant,
+                       passive=generator.passive)
+    hand = fitting.hand_picked_values(loss.parameters, SHORT)
+    assert hand.tolist() == [[2.0, 0.35]]
+    values = torch.cat([torch.tensor([[1.5, 0.2]], dtype=torch.float64), hand])
+    grid = loss.grid_rmse(values).numpy()
+    g = fitting.RMSE_GRID_DEG
+    assert g.size == 100 and g[0] == 81.0 and g[-1] == 148.0
+    inside = g[(g >= 85.0) & (g <= 120.0)]  # the reference's range (inside the stretch 80–130)
+    expected = []
+    for a, ts in loss.reflex_curves(values):
+        assert bool(np.all(np.diff(a) > 0))  # a monotonic ramp: np.interp applies
+        err = np.interp(inside, a, ts) - np.interp(inside, ref[0].angle_deg, ref[0].torque_nm)
+        expected.append(np.sqrt(np.mean(err**2)))
+    assert grid == pytest.approx(expected, rel=1e-9)
+
+
 # ---------------------------------------------------------------------------------------------- divergence
 @pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
 def test_fit_diverged_names_last_good_parameters(optimizer):
@@ -377,7 +401,8 @@ def test_cli_diverged_exits_1_without_fit_json(tmp_path, capsys, monkeypatch, ge
         return out * float("nan") if len(calls) >= 2 else out
 
     monkeypatch.setattr(StretchLoss, "__call__", nan_from_second)
-    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: generator.passive)  # skip the reflex-off runs
+    passive = generator.passive  # (computed before the patch: the generator's own terms are lazy)
+    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: passive)  # skip the reflex-off runs
     out = tmp_path / "fit"
     rc = main(["fit", "--reference", str(MCPHERSON), "--velocity", "90", "--iterations", "5", "--no-compile",
                *SHORT_ARGS, "--out", str(out)])
@@ -406,13 +431,21 @@ def test_cli_fit_end_to_end(tmp_path, capsys):
     assert (out / "fit.png").stat().st_size > 10_000
     # the reported RMSEs are the loss at the reported parameters and at the start, recomputed here
     # independently (eager rollouts, a fresh loss with its own reflexes-off runs)
+    protocol = StretchProtocol.physiological(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1,
+                                             ramp="step")  # what the CLI ran
+    assert doc["profile"] == "physiological"
     check = StretchLoss([load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)],
-                        default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT)
+                        default_fit_parameters("length"), spasticity_preset("length", 0.0), protocol)
     with torch.no_grad():
         rmse = check(torch.tensor([[doc["params"]["gain"], doc["params"]["threshold"]], [2.0, 0.2]],
                                   dtype=torch.float64))
     assert float(rmse[0]) == pytest.approx(doc["rmse_nm"], rel=1e-9)
     assert float(rmse[1]) == pytest.approx(doc["initial_rmse_nm"], rel=1e-9)
+    # the grid scores (issue 12): the fitted and the hand-picked G = 2, λ = 0.35, recomputed the same way
+    grid = check.grid_rmse(torch.tensor([[doc["params"]["gain"], doc["params"]["threshold"]], [2.0, 0.35]],
+                                        dtype=torch.float64))
+    assert float(grid[0]) == pytest.approx(doc["rmse_grid_nm"], rel=1e-9)
+    assert float(grid[1]) == pytest.approx(doc["hand_picked_rmse_grid_nm"], rel=1e-9)
 
 
 def _write(path, text):
@@ -498,7 +531,8 @@ def test_reader_refuses_spreadsheet_formats_with_the_file_and_a_fix(tmp_path, da
 
 def test_cli_reads_bom_reference(tmp_path, capsys, monkeypatch, generator):
     """``torchelbow fit`` on a BOM file (zero iterations, passive terms reused): exit 0 and fit.json."""
-    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: generator.passive)
+    passive = generator.passive  # (computed before the patch: the generator's own terms are lazy)
+    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: passive)
     ref = tmp_path / "bom.csv"
     ref.write_bytes(b"\xef\xbb\xbfangle_deg,torque_nm\r\n" + b"".join(f"{a:g},0.5\r\n".encode() for a in ANGLES))
     rc = main(["fit", "--reference", str(ref), "--velocity", "90", "--model", "length", "--iterations", "0",

@@ -222,7 +222,8 @@ def spread(rows: list[dict]) -> list[dict]:
             for q in ("rmse_nm", "wall_s"):
                 xs = np.array([r[key][q] for r in rs], dtype=np.float64)
                 entry[q] = dict(median=float(np.median(xs)), min=float(xs.min()), max=float(xs.max()),
-                                std=float(xs.std(ddof=1)) if xs.size > 1 else 0.0)
+                                std=float(xs.std(ddof=1)) if xs.size > 1 and np.isfinite(xs).all() else
+                                (0.0 if xs.size == 1 else float("nan")))
             out.append(entry)
     return out
 
