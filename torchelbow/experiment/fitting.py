@@ -2,24 +2,39 @@
 
 Loss (what is fitted)
 ---------------------
-The *reflex torque* ``T_s`` of the simulated stretch at each reference curve's velocity is compared
-with the reference torque at the reference angles. ``T_s`` is defined exactly as in
-:mod:`torchelbow.experiment.analysis` (one definition for analysis, figures and fitting):
-``T_s = T_total - T_i - T_v - T_e(θ)`` — resistance torque (positive opposes extension) minus the
-measured inertial torque ``I_eff θ̈``, minus the viscous torque ``b_v (θ̇ - v_0)`` and the passive
-elastic baseline ``T_e(θ)`` of a reflexes-off stretch at ``v_0`` = ``baseline_velocity_deg_s``
-(default 10 °/s, the paper's lowest velocity; a slower reference curve lowers ``v_0`` to its own
-velocity, as the analysis uses the sweep's lowest). ``T_e``, ``b_v`` and ``I_eff`` come from
-reflexes-off runs with the same protocol at ``v_0`` and at every reference velocity
-(:class:`PassiveTerms`), computed once and not differentiated; the per-step series is
-linearly interpolated at each reference angle on the constant-velocity part of the stretch and is
-differentiable in the reflex parameters. The loss is the RMSE over all points of all curves (N·m),
+The *reflex torque* ``T_s`` of the simulated stretch at each reference curve's velocity (on the
+protocol's ramp, or on the curve's own trajectory, ``StretchLoss(trajectories=)``) is compared with
+the reference torque at the reference angles. ``T_s`` is THE reflex torque of the analysis,
+:func:`torchelbow.experiment.analysis.reflex_torque`, with the definition the protocol names
+(``StretchProtocol.reflex_torque``; docs/physics.md §5):
+
+* ``"decomposition"`` (custom and physiological profiles): ``T_s = T_total - T_i - T_v - T_e(θ)``,
+  the resistance torque minus the measured inertial torque ``I_eff θ̈``, the viscous torque
+  ``b_v (θ̇ - v_0)`` and the passive elastic baseline ``T_e(θ)`` of a reflexes-off stretch at ``v_0``
+  = ``baseline_velocity_deg_s`` (default 10 °/s, the paper's lowest velocity; a slower reference
+  lowers it to its own, as the analysis uses the sweep's lowest; with trajectories ``v_0`` is the
+  lowest reference velocity);
+* ``"reflex-off difference"`` (published profile): the robot's feedback (PID) torque minus that of
+  the same stretch with reflexes off, step by step (the passive-torque feed-forward is in neither).
+
+The terms come from reflexes-off runs with the same protocol (:class:`PassiveTerms`, computed
+once by :func:`~torchelbow.experiment.analysis.reflex_torque_terms` on first use, not
+differentiated); the per-step series is linearly interpolated at each reference angle on the
+constant-velocity part of the stretch (``StretchResult.on_ramp``) and is differentiable in the
+reflex parameters. The loss is the RMSE over all points of all curves (N·m),
 ``sqrt(Σ_curves Σ_points (T_s,sim(θ_j) - T_s,ref(θ_j))² / N)``, every point weighted equally (a
 curve with more points weighs more). The optimisers minimise its square, the MSE (same minimiser,
 smooth where the residual vanishes); everything reported is the RMSE.
 Reference points outside the stretch's angle range cannot be simulated: they are excluded and
 counted (``FitResult.n_points_excluded``, printed by the CLI); fewer than 3 remaining points is an
-error.
+error. Beside it, :meth:`StretchLoss.grid_rmse` scores a result on 100 angles evenly spaced over
+81–148° (the reference interpolated linearly on its angle-sorted points): ``FitResult.rmse_grid_nm``
+and, for the paper's hand-picked G = 2, λ = 0.35 under the same settings,
+``hand_picked_rmse_grid_nm``.
+
+Every option (fit parameters' initial values, the optimiser's settings, the protocol, the
+trajectories, ``checkpoint_every``) is checked before anything is simulated; the options' names
+and ranges are in the messages.
 
 Parameters
 ----------
@@ -39,7 +54,6 @@ the delay's whole number of plant steps (2 ms) changes the delay line's length a
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from collections.abc import Sequence
@@ -51,8 +65,19 @@ import numpy as np
 import torch
 
 from torchelbow.sim.plant import ElbowPlant
-from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.experiment.analysis import ReflexTorqueTerms
+from torchelbow.experiment.protocol import (
+    StretchProtocol,
+    Trial,
+    calibrate_passive_compensation,
+    protocol_profile,
+    run_stretch,
+    validate_stretch,
+)
 from torchelbow.control.reflex import ReflexParams, spasticity_preset
+from torchelbow.control.trajectory import Trajectory
+from torchelbow.experiment.lbfgs import batched_lbfgs
+from torchelbow.experiment.reference import ReferenceCurveError, read_angle_torque_csv
 
 __all__ = [
     "ReferenceCurveError",
@@ -65,19 +90,22 @@ __all__ = [
     "FitDivergedError",
     "PassiveTerms",
     "StretchLoss",
+    "check_initial",
+    "hand_picked_values",
+    "RMSE_GRID_DEG",
     "fit_reflex",
     "interpolate_on_ramp",
 ]
 
+#: the angle grid of ``rmse_grid_nm`` (issue 12): 100 angles evenly spaced over 81–148°
+RMSE_GRID_DEG: np.ndarray = np.linspace(81.0, 148.0, 100)
+#: the paper's hand-picked hybrid match to McPherson 2019 (Fig. 5): G = 2, λ = 0.35
+HAND_PICKED_GAIN, HAND_PICKED_THRESHOLD = 2.0, 0.35
 _GAIN_FIELDS = ("gain_length", "gain_velocity", "gain_force")
 #: what the loss reads from a rollout (T_total, T_i, T_v and the angle); recording only these
 #: keeps a fit's backward from storing every muscle's series at every step
 LOSS_RECORD_FIELDS = ("time", "q", "qdot", "qacc", "motor_torque")
 _THRESHOLD_FIELDS = ("threshold_length", "threshold_velocity", "threshold_force")
-
-
-class ReferenceCurveError(ValueError):
-    """A reference curve that cannot be fitted (empty, non-numeric, too few points, ...)."""
 
 
 @dataclass(frozen=True)
@@ -95,34 +123,12 @@ class ReferenceCurve:
 
 
 def load_reference_csv(path: str | Path, velocity_deg_s: float) -> ReferenceCurve:
-    """Read ``angle_deg,torque_nm`` (``#`` comments allowed, points in any order)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ReferenceCurveError(f"reference file not found: {path}")
+    """A reference curve at ``velocity_deg_s`` from an ``angle_deg,torque_nm`` file (read by
+    :func:`~torchelbow.experiment.reference.read_angle_torque_csv`; at least 3 points)."""
     if not (math.isfinite(velocity_deg_s) and velocity_deg_s > 0):
         raise ReferenceCurveError(f"reference velocity must be > 0 deg/s, got {velocity_deg_s}")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise ReferenceCurveError(f"{path}: the file is empty (no header, no data)")
-    reader = csv.DictReader(lines)
-    cols = [c.strip() for c in reader.fieldnames or []]
-    if not {"angle_deg", "torque_nm"} <= set(cols):
-        raise ReferenceCurveError(f"{path}: expected header 'angle_deg,torque_nm', found {cols}")
-    angles, torques = [], []
-    for i, row in enumerate(reader, start=2):
-        row = {(k or "").strip(): v for k, v in row.items()}
-        try:
-            a, t = float(row["angle_deg"]), float(row["torque_nm"])
-        except (TypeError, ValueError):
-            raise ReferenceCurveError(f"{path}: data row {i} is not numeric: {row}") from None
-        if not (math.isfinite(a) and math.isfinite(t)):
-            raise ReferenceCurveError(f"{path}: data row {i} contains NaN or inf: {row}")
-        angles.append(a)
-        torques.append(t)
-    if len(angles) < 3:
-        raise ReferenceCurveError(f"{path}: a reference curve needs at least 3 points, got {len(angles)}")
-    order = np.argsort(angles, kind="stable")
-    return ReferenceCurve(float(velocity_deg_s), np.asarray(angles)[order], np.asarray(torques)[order], str(path))
+    table = read_angle_torque_csv(path, min_points=3)
+    return ReferenceCurve(float(velocity_deg_s), table.angle_deg, table.torque_nm, table.source)
 
 
 @dataclass(frozen=True)
@@ -197,31 +203,43 @@ def default_fit_parameters(model: str, *, per_muscle: bool = False, fit_delay: b
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Optimiser settings. ``restarts`` ≥ 1 (restart 0 starts at the parameters' initial values,
-    the others uniformly at random in each parameter's ``restart_range``, from ``seed``); stop after
+    """Optimiser settings; the defaults are the ``torchelbow fit`` defaults (the CLI reads them
+    from here). ``restarts`` ≥ 1 (restart 0 starts at the parameters' initial values, the others
+    uniformly at random in each parameter's ``restart_range``, from ``seed``); stop after
     ``iterations`` or when the best loss improved by less than ``tolerance`` (relative) over
-    ``patience`` iterations."""
+    ``patience`` iterations. ``learning_rate`` is Adam's; ``history_size`` and
+    ``max_line_search`` are L-BFGS's (:func:`~torchelbow.experiment.lbfgs.batched_lbfgs`).
 
-    optimizer: Literal["adam", "lbfgs"] = "adam"
-    iterations: int = 60
+    L-BFGS with 4 restarts by default: on the McPherson curve it converges in ≈ 20 iterations where
+    Adam needs hundreds, and the gain–threshold valley has local minima that one start can miss
+    (README "Fitting a virtual patient")."""
+
+    optimizer: Literal["adam", "lbfgs"] = "lbfgs"
+    iterations: int = 30
     learning_rate: float = 0.1
     tolerance: float = 1e-4
     patience: int = 10
-    restarts: int = 1
+    restarts: int = 4
     seed: int = 0
     progress: bool = True
     history_size: int = 10  # L-BFGS curvature pairs per restart
     max_line_search: int = 8  # L-BFGS loss evaluations per iteration at most
+    #: after the fit, score the result and the hand-picked G = 2, λ = 0.35 on the 81–148° grid
+    #: (``FitResult.rmse_grid_nm``, ``hand_picked_rmse_grid_nm``; one eager forward of 2 parameter sets)
+    report_grid: bool = True
 
     def __post_init__(self) -> None:
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
-        if self.iterations < 0 or self.restarts < 1 or self.patience < 1:
-            raise ValueError("iterations must be ≥ 0, restarts ≥ 1, patience ≥ 1")
-        if self.history_size < 1 or self.max_line_search < 1:
-            raise ValueError("history_size and max_line_search must be ≥ 1")
-        if not (self.learning_rate > 0 and self.tolerance >= 0):
-            raise ValueError("learning_rate must be > 0 and tolerance ≥ 0")
+        for name, low in (("iterations", 0), ("restarts", 1), ("patience", 1), ("history_size", 1),
+                          ("max_line_search", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be a whole number ≥ {low}, got {v!r}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
+            raise ValueError(f"tolerance must be ≥ 0 (relative improvement), got {self.tolerance}")
 
 
 @dataclass
@@ -240,9 +258,16 @@ class FitResult:
     reflex_params: ReflexParams | None = None
     delay_s: float | None = None
     n_evaluations: int = 0  # batched loss + gradient evaluations (each runs all restarts)
+    #: RMSE on the 81–148° grid (StretchLoss.grid_rmse) of the result and of the hand-picked
+    #: G = 2, λ = 0.35 under the same settings (None when not computed or not applicable)
+    rmse_grid_nm: float | None = None
+    hand_picked_rmse_grid_nm: float | None = None
+    profile: str | None = None  # the protocol's profile name
 
     def to_json(self) -> dict:
         return {"params": self.params, "rmse_nm": self.rmse_nm, "initial_rmse_nm": self.initial_rmse_nm,
+                "profile": self.profile, "rmse_grid_nm": self.rmse_grid_nm,
+                "hand_picked_rmse_grid_nm": self.hand_picked_rmse_grid_nm,
                 "iterations": self.iterations, "evaluations": self.n_evaluations, "wall_s": self.wall_s,
                 "restart_rmse_nm": self.restart_rmse_nm,
                 "n_points_used": self.n_points_used, "n_points_excluded": self.n_points_excluded,
@@ -260,17 +285,15 @@ class FitDivergedError(RuntimeError):
 @dataclass(frozen=True)
 class PassiveTerms:
     """The reflexes-off terms of the loss, computed once per protocol and set of velocities and not
-    differentiated: ``baseline`` = ``T_e(θ)`` (an :class:`~torchelbow.experiment.analysis.PassiveBaseline`),
-    the viscous damping ``b_v`` (N·m·s/rad, 0 when it cannot be estimated, e.g. one velocity),
-    the effective inertia ``I_eff`` (kg·m²) and the baseline velocity ``v_0`` (°/s).
+    differentiated: ``terms``, the :class:`~torchelbow.experiment.analysis.ReflexTorqueTerms` that
+    :func:`~torchelbow.experiment.analysis.reflex_torque` subtracts (``T_e``, ``b_v``, ``I_eff``,
+    ``v_0`` for the decomposition; the reflexes-off feedback torque per velocity for the
+    reflex-off difference), and the velocities of the reflexes-off runs.
 
     Reuse one (``StretchLoss(..., passive=other.passive)``) for new reference curves on the same
-    protocol and velocities: it saves the reflexes-off runs (the one at ``v_0`` is the longest)."""
+    protocol, trajectories and velocities: it saves the reflexes-off runs."""
 
-    baseline: object
-    viscous_damping: float
-    effective_inertia: float
-    baseline_velocity_deg_s: float
+    terms: ReflexTorqueTerms
     velocities_deg_s: tuple[float, ...]
 
 
@@ -287,18 +310,38 @@ class StretchLoss:
     """
 
     def __init__(self, curves: Sequence[ReferenceCurve], parameters: Sequence[FitParameter], base: ReflexParams,
-                 protocol: StretchProtocol | None = None, *, baseline_velocity_deg_s: float = 10.0,
+                 protocol: StretchProtocol | str | None = None, *, baseline_velocity_deg_s: float = 10.0,
                  plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None,
                  compile: bool = False, checkpoint_every: int | None = None,
-                 passive: PassiveTerms | None = None):
+                 passive: PassiveTerms | None = None, trajectories: Sequence[Trajectory] | None = None):
+        if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
+                                             or checkpoint_every < 1):
+            raise ValueError(f"checkpoint_every must be a whole number of plant steps ≥ 1 (or None: no "
+                             f"checkpointing), got {checkpoint_every!r}")
+        if not (math.isfinite(baseline_velocity_deg_s) and baseline_velocity_deg_s > 0):
+            raise ValueError(f"baseline_velocity_deg_s must be > 0 deg/s, got {baseline_velocity_deg_s}")
         self.compile = compile
         self.checkpoint_every = checkpoint_every
         if not curves:
             raise ReferenceCurveError("at least one reference curve is needed")
+        if isinstance(protocol, str):
+            protocol = protocol_profile(protocol)
         self.protocol = protocol or StretchProtocol()
         self.plant = plant or ElbowPlant(gravity=self.protocol.gravity, dtype=dtype, device=device)
+        # every protocol option is checked here, before anything is simulated
+        self.protocol.check(self.plant.q_range, self.plant.timestep)
+        self.protocol.check_velocity(baseline_velocity_deg_s)
         self.curves = list(curves)
         self.parameters = list(parameters)
+        if trajectories is not None:
+            trajectories = list(trajectories)
+            if len(trajectories) != len(self.curves):
+                raise ValueError(f"trajectories: give one per reference curve ({len(self.curves)}), got "
+                                 f"{len(trajectories)}")
+            for i, tr in enumerate(trajectories):
+                if tr is None or tr.batch_size != 1:
+                    raise ValueError(f"trajectories[{i}] must be one trajectory (batch 1), got {tr!r}")
+        self.trajectories = trajectories
         self.base = base
         self.n_reflex = len(self.protocol.reflex.muscles)
         for c in self.curves:
@@ -310,7 +353,7 @@ class StretchLoss:
         self.n_excluded = int(sum((~m).sum() for m in self.masks))
         if self.n_used < 3:
             raise ReferenceCurveError(f"only {self.n_used} reference point(s) lie inside the stretch range "
-                                  f"[{lo}, {hi}] deg; at least 3 are needed (change --start-angle/--end-angle)")
+                                  f"[{lo}, {hi}] deg; at least 3 are needed (change the protocol's start_deg / end_deg)")
         J = max(int(m.sum()) for m in self.masks)
         dt, dev = self.plant.dtype, self.plant.device
         # padded reference points per curve: (C, J) angles, torques, weights
@@ -321,38 +364,66 @@ class StretchLoss:
             n = int(m.sum())
             ang[i, :n], tor[i, :n], wts[i, :n] = c.angle_deg[m], c.torque_nm[m], 1.0
             ang[i, n:] = c.angle_deg[m][-1]
-        if passive is None:
-            passive = self._passive_terms(baseline_velocity_deg_s)
-        else:
+        if passive is not None:
             missing = {c.velocity_deg_s for c in self.curves} - set(passive.velocities_deg_s)
             if missing:
                 raise ValueError(f"the given passive terms lack reflexes-off runs at {sorted(missing)} deg/s")
-        self.passive = passive
-        self.viscous_damping = passive.viscous_damping
-        self.effective_inertia = passive.effective_inertia
-        self.baseline_speed_rad_s = math.radians(passive.baseline_velocity_deg_s)
-        self._baseline_fn = passive.baseline
-        base_te = passive.baseline(ang)
+        self._passive = passive
+        self._baseline_velocity_deg_s = float(baseline_velocity_deg_s)
         self.ref_angle = torch.as_tensor(ang, dtype=dt, device=dev)
         self.ref_reflex = torch.as_tensor(tor, dtype=dt, device=dev)
         self.weights = torch.as_tensor(wts, dtype=dt, device=dev)
-        self.baseline = torch.as_tensor(base_te, dtype=dt, device=dev)  # T_e at the reference angles
+        # every stretch option checked with the loss' trials (batch of one parameter set), no simulation
+        one = torch.tensor([[p.initial for p in self.parameters]], dtype=dt, device=dev)
+        validate_stretch(self._trials(one), self._protocol_for(one), self.plant, trajectory=self._trajectory(1),
+                         record=LOSS_RECORD_FIELDS)
+        self._resolved_protocol: StretchProtocol | None = None
+
+    @property
+    def passive(self) -> PassiveTerms:
+        """The reflexes-off terms (computed on first use: constructing a loss simulates nothing)."""
+        if self._passive is None:
+            self._passive = self._passive_terms(self._baseline_velocity_deg_s)
+        return self._passive
+
+    @property
+    def run_protocol(self) -> StretchProtocol:
+        """The protocol the rollouts run: ``protocol`` with a ``"model"`` passive compensation
+        calibrated once (not at every loss evaluation)."""
+        if self._resolved_protocol is None:
+            p = self.protocol
+            if isinstance(p.passive_compensation, str) and p.passive_compensation == "model":
+                p = replace(p, passive_compensation=calibrate_passive_compensation(self.plant, p))
+            self._resolved_protocol = p
+        return self._resolved_protocol
 
     def _passive_terms(self, velocity: float) -> PassiveTerms:
-        """Reflexes-off runs at ``v_0`` and at every reference velocity → :class:`PassiveTerms`
-        (``T_e``, ``b_v``, ``I_eff`` exactly as :func:`torchelbow.experiment.analysis.analyze` computes them)."""
-        from torchelbow.experiment.analysis import analyze
+        """Reflexes-off runs → :class:`PassiveTerms`, exactly as the analysis computes them
+        (:func:`~torchelbow.experiment.analysis.reflex_torque_terms`): at every reference velocity
+        (on each curve's trajectory when given) and, for the decomposition on the protocol's ramp,
+        at ``v_0`` (the lowest velocity of the runs is the baseline's, the analysis' rule)."""
+        from torchelbow.experiment.analysis import reflex_torque_terms
 
-        self.protocol.check_velocity(velocity)
-        velocities = sorted({float(velocity), *(c.velocity_deg_s for c in self.curves)})
+        refs = [c.velocity_deg_s for c in self.curves]
+        if self.trajectories is None and self.protocol.reflex_torque == "decomposition":
+            velocities = sorted({float(velocity), *refs})
+        else:  # one run per curve: on its trajectory, or the protocol's ramp at its velocity
+            velocities = refs
+        trajectory = None if self.trajectories is None else self._trajectory(1)
         with torch.no_grad():
-            off = run_stretch([Trial(spasticity_preset("none"), v) for v in velocities], self.protocol,
-                              plant=self.plant)
-        passive = analyze(off, plant=self.plant)  # v_0 = the lowest velocity, as in the analysis
-        b_v = passive.settings["viscous_damping_nm_s_per_rad"]
-        return PassiveTerms(passive.baseline, float(b_v) if math.isfinite(b_v) else 0.0,
-                            float(passive.settings["effective_inertia_kg_m2"]),
-                            float(passive.settings["baseline_velocity_deg_s"]), tuple(velocities))
+            off = run_stretch([Trial(spasticity_preset("none"), v, "reflex-off") for v in velocities],
+                              self.run_protocol, plant=self.plant, trajectory=trajectory)
+            terms, _, _ = reflex_torque_terms(off, plant=self.plant, trajectory=trajectory)
+        return PassiveTerms(terms, tuple(sorted(set(velocities))))
+
+    def _trajectory(self, S: int) -> Trajectory | None:
+        """The robot's reference of S × C trials (trial s * C + c follows curve c's trajectory), or
+        None: the protocol's ramp."""
+        if self.trajectories is None:
+            return None
+        if len(self.trajectories) == 1:
+            return self.trajectories[0]
+        return _CurveTrajectories(self.trajectories, S)
 
     def reflex_params(self, values: torch.Tensor) -> tuple[ReflexParams, torch.Tensor | None]:
         """(S, P) values → batched ReflexParams with (S, R) tensors, and delay (S,) or None."""
@@ -374,27 +445,36 @@ class StretchLoss:
                     fields[f] = torch.where(col, values[:, j : j + 1], fields[f])
         return ReflexParams(**fields, model=self.base.model), delay
 
+    def _trials(self, values: torch.Tensor) -> list[Trial]:
+        """The S × C trials of ``values`` (S, P): trial ``s * C + c`` = set ``s`` at curve ``c``'s velocity."""
+        S, C = values.shape[0], len(self.curves)
+        params, _ = self.reflex_params(values)
+        rows = {f: getattr(params, f).repeat_interleave(C, dim=0) for f in _GAIN_FIELDS + _THRESHOLD_FIELDS}
+        return [Trial(ReflexParams(**{f: v[b] for f, v in rows.items()}, model=self.base.model),
+                      self.curves[b % C].velocity_deg_s) for b in range(S * C)]
+
+    def _protocol_for(self, values: torch.Tensor, protocol: StretchProtocol | None = None) -> StretchProtocol:
+        """``protocol`` (default the loss') with a fitted delay (S × C,) when ``values`` carry one."""
+        protocol = protocol or self.protocol
+        _, delay = self.reflex_params(values)
+        if delay is None:
+            return protocol
+        return replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(len(self.curves))))
+
     def simulate(self, values: torch.Tensor, *, compile: bool | None = None):
         """Run the S × C trials; returns the StretchResult (trial index = s * C + c).
         ``compile`` overrides the loss' setting for this call."""
-        S, C = values.shape[0], len(self.curves)
-        params, delay = self.reflex_params(values)
-        rows = {f: getattr(params, f).repeat_interleave(C, dim=0) for f in _GAIN_FIELDS + _THRESHOLD_FIELDS}
-        trials = [Trial(ReflexParams(**{f: v[b] for f, v in rows.items()}, model=self.base.model),
-                        self.curves[b % C].velocity_deg_s) for b in range(S * C)]
-        protocol = self.protocol
-        if delay is not None:
-            protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(C)))
-        return run_stretch(trials, protocol, plant=self.plant,
-                           compile=self.compile if compile is None else compile,
+        S = values.shape[0]
+        return run_stretch(self._trials(values), self._protocol_for(values, self.run_protocol), plant=self.plant,
+                           trajectory=self._trajectory(S), compile=self.compile if compile is None else compile,
                            checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS)
 
-    def _series(self, res) -> torch.Tensor:
-        """(B, T) ``T_total - T_i - T_v``; ``T_s`` is this minus ``T_e(θ)``."""
-        rec = res.record
-        inertial = -self.effective_inertia * rec.qacc  # T_i, resistance sign
-        viscous = self.viscous_damping * (-rec.qdot - self.baseline_speed_rad_s)  # T_v relative to v_0
-        return res.resistance_torque_nm - inertial - viscous
+    def reflex_torque(self, result) -> torch.Tensor:
+        """``T_s`` (B, T) of a :meth:`simulate` result: THE reflex torque of the analysis
+        (:func:`~torchelbow.experiment.analysis.reflex_torque`) with this loss' reflexes-off terms."""
+        from torchelbow.experiment.analysis import reflex_torque
+
+        return reflex_torque(result, self.passive.terms)
 
     def reflex_curves(self, values: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
         """Simulated ``T_s`` vs angle on the ramp, per trial (parameter set-major), for plotting.
@@ -403,26 +483,83 @@ class StretchLoss:
         (tens of seconds), far more than one eager forward run."""
         with torch.no_grad():
             res = self.simulate(values, compile=False)
-            series = self._series(res)
+            series = self.reflex_torque(res)
         out = []
         for b in range(series.shape[0]):
             m = res.on_ramp[b]
-            a = res.angle_deg[b][m].cpu().numpy()
-            out.append((a, series[b][m].cpu().numpy() - self._baseline_fn(a)))
+            out.append((res.angle_deg[b][m].cpu().numpy(), series[b][m].cpu().numpy()))
         return out
 
     def predict(self, values: torch.Tensor) -> torch.Tensor:
         """Simulated ``T_s`` at the reference angles, (S, C, J) (padding beyond each curve's points
         repeats its last angle; see ``weights``); differentiable in ``values``."""
-        S, C = values.shape[0], len(self.curves)
-        res = self.simulate(values)
-        sim = interpolate_on_ramp(res, self.ref_angle.repeat(S, 1), self._series(res))  # (S*C, J)
-        return (sim - self.baseline.repeat(S, 1)).reshape(S, C, -1)
+        return self.predict_from(self.simulate(values))
+
+    def predict_from(self, result) -> torch.Tensor:
+        """:meth:`predict` of the S × C trials of a :meth:`simulate` result: (S, C, J)."""
+        return self._at_angles(result, self.ref_angle)
+
+    def _at_angles(self, result, angles: torch.Tensor) -> torch.Tensor:
+        """``T_s`` of the S × C trials at ``angles`` (C, J) on the ramp: (S, C, J)."""
+        C = len(self.curves)
+        S = len(result.trials) // C
+        return interpolate_on_ramp(result, angles.repeat(S, 1), self.reflex_torque(result)).reshape(S, C, -1)
+
+    def grid_rmse(self, values: torch.Tensor, grid_deg: Sequence[float] | np.ndarray | None = None) -> torch.Tensor:
+        """RMSE (S,) in N·m on an angle grid, no gradient: the simulated ``T_s`` against each
+        reference linearly interpolated on its (angle-sorted) points, at the grid angles that lie
+        inside both the reference's angle range and the stretch (default grid :data:`RMSE_GRID_DEG`:
+        100 angles evenly spaced over 81–148°, the McPherson curve's range). A score that does not
+        depend on where a reference happens to have its points. Eager rollouts (one forward)."""
+        grid = np.asarray(RMSE_GRID_DEG if grid_deg is None else grid_deg, dtype=np.float64)
+        lo, hi = self.protocol.start_deg, self.protocol.end_deg
+        inside = [(grid >= max(c.angle_deg[0], lo)) & (grid <= min(c.angle_deg[-1], hi)) for c in self.curves]
+        n = sum(int(m.sum()) for m in inside)
+        if n == 0:
+            raise ValueError(f"no grid angle lies inside both the references' angle ranges and the stretch [{lo}, {hi}] deg")
+        ang = np.broadcast_to(grid, (len(self.curves), grid.size)).copy()
+        ref = np.stack([np.interp(grid, c.angle_deg, c.torque_nm) for c in self.curves])
+        w = np.stack(inside).astype(np.float64)
+        dt, dev = self.plant.dtype, self.plant.device
+        with torch.no_grad():
+            res = self.simulate(values.detach(), compile=False)
+            sim = self._at_angles(res, torch.as_tensor(ang, dtype=dt, device=dev))
+            err = (sim - torch.as_tensor(ref, dtype=dt, device=dev)) * torch.as_tensor(w, dtype=dt, device=dev)
+            return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / n)
+
+    def rmse_from(self, result) -> torch.Tensor:
+        """Per-set RMSE (S,) in N·m of a :meth:`simulate` result (what :meth:`__call__` returns)."""
+        err = (self.predict_from(result) - self.ref_reflex) * self.weights
+        return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves."""
-        err = (self.predict(values) - self.ref_reflex) * self.weights
-        return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
+        return self.rmse_from(self.simulate(values))
+
+
+class _CurveTrajectories:
+    """The robot references of S × C trials, trial ``s * C + c`` following ``trajectories[c]``
+    (each of batch 1): ``reference(t)`` with ``t`` (..., S * C)."""
+
+    def __init__(self, trajectories: Sequence[Trajectory], S: int):
+        self.parts = list(trajectories)
+        self.S = S
+
+    @property
+    def batch_size(self) -> int:
+        return self.S * len(self.parts)
+
+    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        d = torch.stack([tr.duration_s(dtype, device).expand(self.S) for tr in self.parts], dim=1)  # (S, C)
+        return d.reshape(-1)
+
+    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        C = len(self.parts)
+        tt = t.reshape(*t.shape[:-1], self.S, C)
+        out = [tr.reference(tt[..., c]) for c, tr in enumerate(self.parts)]  # each (..., S)
+        theta = torch.stack([o[0].expand(tt.shape[:-1]) for o in out], dim=-1).reshape(t.shape)
+        dot = torch.stack([o[1].expand(tt.shape[:-1]) for o in out], dim=-1).reshape(t.shape)
+        return theta, dot
 
 
 def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor | None = None) -> torch.Tensor:
@@ -434,7 +571,7 @@ def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor |
     ramp = result.on_ramp
     t = result.time_s
     with torch.no_grad():
-        before = t < result.ramp_start_s
+        before = result.before_ramp
         key = torch.where(ramp, theta, torch.where(before, torch.full_like(theta, -math.inf),
                                                    torch.full_like(theta, math.inf)))
         key = torch.cummax(key, dim=1).values  # sortable even if a reflex makes θ wobble
@@ -457,211 +594,197 @@ def _from_raw(raw: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> to
     return lower + (upper - lower) * torch.sigmoid(raw)
 
 
-def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict[str, float] | None = None) -> FitResult:
-    """Minimise ``loss`` over its parameters with Adam or L-BFGS, several restarts in one batch.
+def check_initial(parameters: Sequence[FitParameter], initial: dict[str, float] | None) -> list[float]:
+    """Starting values of ``parameters`` (``initial`` by name, else each parameter's ``initial``);
+    raises ``ValueError`` naming an unknown parameter or a value outside its range."""
+    initial = dict(initial or {})
+    unknown = set(initial) - {p.name for p in parameters}
+    if unknown:
+        raise ValueError(f"initial values given for unknown parameter(s) {sorted(unknown)}; "
+                         f"fitted: {[p.name for p in parameters]}")
+    start = [initial.get(p.name, p.initial) for p in parameters]
+    for p, v in zip(parameters, start):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and p.lower <= v <= p.upper):
+            raise ValueError(f"initial value of {p.name} = {v} must lie in [{p.lower:g}, {p.upper:g}]")
+    return [float(v) for v in start]
 
-    The optimiser works on the unconstrained ``raw`` values (see the module docstring). Every loss
-    evaluation runs all restarts as one batch (a fixed batch size, so a compiled rollout compiles
-    once). *Adam* (``torch.optim.Adam``, elementwise, so the restarts are independent) takes one
-    evaluation per iteration. *L-BFGS* is a batched L-BFGS: each restart keeps its own curvature
-    history (``history_size`` pairs) and its own step length, found by a backtracking Armijo line
-    search whose trial points of all restarts are evaluated together (1 evaluation per iteration
-    when the full step is accepted, at most ``max_line_search``); a restart whose line search
-    fails restarts its history from steepest descent, and the fit stops when it fails for all.
-    The best point of every restart over *all* evaluations is kept.
+
+def _start_points(parameters: Sequence[FitParameter], start: list[float], cfg: FitConfig) -> torch.Tensor:
+    """Raw starting points (S, P), float64 CPU: restart 0 at ``start``, the others uniform in each
+    parameter's restart range (from ``cfg.seed``)."""
+    values = torch.tensor([start], dtype=torch.float64)
+    if cfg.restarts > 1:
+        gen = torch.Generator().manual_seed(cfg.seed)
+        u = torch.rand(cfg.restarts - 1, len(parameters), generator=gen, dtype=torch.float64)
+        rlo, rhi = (torch.tensor([p.restart_bounds[i] for p in parameters], dtype=torch.float64) for i in (0, 1))
+        values = torch.cat([values, rlo + (rhi - rlo) * u])
+    return torch.tensor([[_to_raw(float(x), p) for x, p in zip(row, parameters)] for row in values],
+                        dtype=torch.float64)
+
+
+class _Objective:
+    """The optimisers' objective: raw values (S, P) → (RMSE² (S,), its gradient (S, P)).
+
+    Keeps every restart's best point over all evaluations (``best_rmse`` (S,), ``best_values``
+    (S, P), on the CPU), counts evaluations and turns non-finite losses, gradients or a failed
+    simulation after the first evaluation into :class:`FitDivergedError` with the last good
+    parameters."""
+
+    def __init__(self, loss, raw0: torch.Tensor):
+        self.loss = loss
+        params = loss.parameters
+        dt, dev = loss.plant.dtype, loss.plant.device
+        self.lower = torch.tensor([p.lower for p in params], dtype=dt, device=dev)
+        self.upper = torch.tensor([p.upper for p in params], dtype=dt, device=dev)
+        self.best_rmse = torch.full((raw0.shape[0],), math.inf, dtype=torch.float64)
+        self.best_values = self.values(raw0).detach().cpu().double()
+        self.evaluations = 0
+        self.initial_rmse = math.nan
+        self.iteration = 0  # for messages; set by the optimiser loop
+
+    def values(self, raw: torch.Tensor) -> torch.Tensor:
+        return _from_raw(raw, self.lower, self.upper)
+
+    def named(self, values: torch.Tensor) -> dict[str, float]:
+        return {p.name: float(x) for p, x in zip(self.loss.parameters, values.detach().cpu())}
+
+    @property
+    def i_best(self) -> int:
+        return int(torch.argmin(self.best_rmse))
+
+    @property
+    def last_good(self) -> dict[str, float]:
+        return self.named(self.best_values[self.i_best])
+
+    def __call__(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        it = self.iteration
+        if not bool(torch.isfinite(raw).all()):
+            raise FitDivergedError(f"the parameters became non-finite at iteration {it}", self.last_good)
+        x = raw.detach().clone().requires_grad_(True)
+        try:
+            rmse = self.loss(self.values(x))
+        except (ValueError, RuntimeError) as exc:
+            if self.evaluations == 0:
+                raise
+            raise FitDivergedError(f"the simulation failed at iteration {it} ({exc})", self.last_good) from exc
+        if not bool(torch.isfinite(rmse.detach()).all()):
+            raise FitDivergedError(f"loss became non-finite at iteration {it}", self.last_good)
+        # minimise the MSE (RMSE²): the same minimiser per restart, but smooth where the residual
+        # vanishes (the RMSE is a cone there), so L-BFGS converges fast on exactly fittable curves
+        (grad,) = torch.autograd.grad(rmse.pow(2).sum(), x)
+        if not bool(torch.isfinite(grad).all()):
+            raise FitDivergedError(f"gradient became non-finite at iteration {it}", self.last_good)
+        rmse = rmse.detach()
+        self.evaluations += 1
+        if self.evaluations == 1:
+            self.initial_rmse = float(rmse[0])
+        fc = rmse.cpu().double()
+        improved = fc < self.best_rmse
+        self.best_rmse = torch.where(improved, fc, self.best_rmse)
+        self.best_values = torch.where(improved.unsqueeze(1), self.values(raw.detach()).cpu().double(),
+                                       self.best_values)
+        return rmse.pow(2), grad.detach()
+
+
+def _adam(objective: _Objective, raw: torch.Tensor, grad: torch.Tensor, cfg: FitConfig, after_iteration) -> None:
+    """``torch.optim.Adam`` on the raw values (elementwise, so the restarts stay independent)."""
+    leaf = raw.clone().requires_grad_(True)
+    opt = torch.optim.Adam([leaf], lr=cfg.learning_rate)
+    for it in range(1, cfg.iterations + 1):
+        leaf.grad = grad.clone()
+        opt.step()
+        objective.iteration = it
+        _, grad = objective(leaf.detach())
+        if after_iteration(it):
+            return
+
+
+def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict[str, float] | None = None) -> FitResult:
+    """Minimise ``loss`` over its parameters with L-BFGS or Adam, several restarts in one batch.
+
+    ``initial`` (by parameter name) is checked before anything is simulated. The optimiser works on
+    the unconstrained raw values (see the module docstring); every loss evaluation runs all
+    restarts as one batch (a fixed batch size, so a compiled rollout compiles once). *L-BFGS* is
+    :func:`~torchelbow.experiment.lbfgs.batched_lbfgs` (a curvature history and a line search per
+    restart, the first trial step moving no raw value by more than 2, i.e. 0.12 → 0.88 of a
+    parameter's range: a quasi-Newton step can otherwise throw a parameter deep into the sigmoid's
+    flat tails); *Adam* takes one evaluation per iteration. The result is the best point of any
+    restart over all evaluations.
 
     Raises:
+        ValueError: an unknown parameter or an initial value outside its range (before any simulation).
         FitDivergedError: the loss or a gradient became non-finite, or the simulation failed on
             non-finite values, after the first evaluation (with the last good parameters).
     """
     from tqdm.auto import tqdm
 
     cfg = config or FitConfig()
-    params = loss.parameters
-    P, S = len(params), cfg.restarts
+    start = check_initial(loss.parameters, initial)
     dt, dev = loss.plant.dtype, loss.plant.device
-    lower = torch.tensor([p.lower for p in params], dtype=dt, device=dev)
-    upper = torch.tensor([p.upper for p in params], dtype=dt, device=dev)
-    initial = dict(initial or {})
-    unknown = set(initial) - {p.name for p in params}
-    if unknown:
-        raise ValueError(f"initial values given for unknown parameter(s) {sorted(unknown)}; "
-                         f"fitted: {[p.name for p in params]}")
-    start = [initial.get(p.name, p.initial) for p in params]
-    for p, v in zip(params, start):
-        if not (math.isfinite(v) and p.lower <= v <= p.upper):
-            raise ValueError(f"initial value of {p.name} = {v} must lie in [{p.lower}, {p.upper}]")
-    gen = torch.Generator().manual_seed(cfg.seed)
-    raw0 = torch.empty(S, P, dtype=dt)
-    raw0[0] = torch.tensor([_to_raw(v, p) for v, p in zip(start, params)], dtype=dt)
-    if S > 1:  # uniform in each parameter's restart range
-        u = torch.rand(S - 1, P, generator=gen, dtype=dt)
-        rlo = torch.tensor([p.restart_bounds[0] for p in params], dtype=dt)
-        rhi = torch.tensor([p.restart_bounds[1] for p in params], dtype=dt)
-        v = rlo + (rhi - rlo) * u
-        raw0[1:] = torch.tensor([[_to_raw(float(x), p) for x, p in zip(row, params)] for row in v], dtype=dt)
-    raw0 = raw0.to(dev)
-
-    def values_of(r: torch.Tensor) -> torch.Tensor:
-        return _from_raw(r, lower, upper)
-
-    def named(v: torch.Tensor) -> dict[str, float]:
-        return {p.name: float(x) for p, x in zip(params, v.detach().cpu())}
-
-    t0 = time.perf_counter()
-    state = dict(best=torch.full((S,), math.inf, dtype=dt), best_vals=values_of(raw0).detach().cpu(),
-                 evals=0, initial=None, it=0)
-    state["last_good"] = named(state["best_vals"][0])
-
-    def evaluate(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Objective (S,) = RMSE² and its gradient (S, P) w.r.t. raw at ``r``; updates the best points."""
-        it = state["it"]
-        if not bool(torch.isfinite(r).all()):
-            raise FitDivergedError(f"the parameters became non-finite at iteration {it}", state["last_good"])
-        x = r.detach().clone().requires_grad_(True)
-        try:
-            per_set = loss(values_of(x))
-        except (ValueError, RuntimeError) as exc:
-            if state["evals"] == 0:
-                raise
-            raise FitDivergedError(f"the simulation failed at iteration {it} ({exc})", state["last_good"]) from exc
-        if not bool(torch.isfinite(per_set.detach()).all()):
-            raise FitDivergedError(f"loss became non-finite at iteration {it}", state["last_good"])
-        # the optimisers minimise the mean squared error (RMSE²): the same minimiser per restart, but
-        # smooth where the residual vanishes (the RMSE is a cone there), so L-BFGS converges fast on
-        # curves the model can fit exactly
-        (grad,) = torch.autograd.grad(per_set.pow(2).sum(), x)
-        if not bool(torch.isfinite(grad).all()):
-            raise FitDivergedError(f"gradient became non-finite at iteration {it}", state["last_good"])
-        rmse = per_set.detach()
-        state["evals"] += 1
-        if state["initial"] is None:
-            state["initial"] = float(rmse[0])
-        fc, vals = rmse.cpu(), values_of(r.detach()).cpu()
-        improved = fc < state["best"]
-        state["best"] = torch.where(improved, fc, state["best"])
-        state["best_vals"] = torch.where(improved.unsqueeze(1), vals, state["best_vals"])
-        state["last_good"] = named(state["best_vals"][int(torch.argmin(state["best"]))])
-        return rmse.pow(2), grad.detach()
-
+    raw0 = _start_points(loss.parameters, start, cfg).to(dtype=dt, device=dev)
+    objective = _Objective(loss, raw0)
     history: list[float] = []
-    bar = tqdm(total=cfg.iterations, desc=f"fit ({cfg.optimizer}, {S} restart{'s' * (S > 1)})",
-               disable=not cfg.progress, leave=False)
+    t0 = time.perf_counter()
+    S = cfg.restarts
+    with tqdm(total=cfg.iterations, desc=f"fit ({cfg.optimizer}, {S} restart{'s' * (S > 1)})",
+              disable=not cfg.progress, leave=False) as bar:
 
-    def record() -> bool:
-        """Append the best loss; True when the fit should stop (iterations or tolerance)."""
-        cur = float(state["best"].min())
-        history.append(cur)
-        bar.set_postfix(rmse_nm=f"{cur:.4f}", evals=state["evals"])
-        converged = (len(history) > cfg.patience
-                     and history[-cfg.patience - 1] - cur <= cfg.tolerance * max(cur, 1e-12))
-        return state["it"] >= cfg.iterations or converged
+        def after_iteration(it: int, *_) -> bool:
+            """Record the best loss; True when it improved by less than the tolerance over ``patience``."""
+            cur = float(objective.best_rmse.min())
+            history.append(cur)
+            bar.update(1)
+            bar.set_postfix(rmse_nm=f"{cur:.4f}", evals=objective.evaluations)
+            objective.iteration = it
+            return (len(history) > cfg.patience
+                    and history[-cfg.patience - 1] - cur <= cfg.tolerance * max(cur, 1e-12))
 
-    try:
-        raw = raw0.clone()
-        f, g = evaluate(raw)  # loss and gradient at the starting points
+        f, g = objective(raw0)
+        history.append(float(objective.best_rmse.min()))
         if cfg.optimizer == "adam":
-            leaf = raw.clone().requires_grad_(True)
-            opt = torch.optim.Adam([leaf], lr=cfg.learning_rate)
-            while not record():
-                leaf.grad = g.clone()
-                opt.step()
-                state["it"] += 1
-                bar.update(1)
-                f, g = evaluate(leaf.detach())
+            _adam(objective, raw0, g, cfg, after_iteration)
         else:
-            _lbfgs(evaluate, raw, f, g, cfg, state, record, bar)
-    finally:
-        bar.close()
-    best, best_vals = state["best"], state["best_vals"]
-    i_best = int(torch.argmin(best))
-    final = best_vals[i_best]
-    rp, delay = loss.reflex_params(final.unsqueeze(0).to(dtype=dt, device=dev))
-    return FitResult(named(final), float(best[i_best]), float(state["initial"]), state["it"],
-                     time.perf_counter() - t0, [float(x) for x in best], loss.n_used, loss.n_excluded, history,
-                     reflex_params=rp, delay_s=None if delay is None else float(delay[0]),
-                     n_evaluations=state["evals"])
+            batched_lbfgs(objective, raw0, f0=f, g0=g, max_iterations=cfg.iterations, history_size=cfg.history_size,
+                          max_line_search=cfg.max_line_search, max_step=_MAX_RAW_STEP, callback=after_iteration)
+    i = objective.i_best
+    final = objective.best_values[i].unsqueeze(0).to(dtype=dt, device=dev)
+    rp, delay = loss.reflex_params(final)
+    result = FitResult(objective.named(final[0]), float(objective.best_rmse[i]), objective.initial_rmse,
+                       len(history) - 1, time.perf_counter() - t0, objective.best_rmse.tolist(), loss.n_used,
+                       loss.n_excluded, history, reflex_params=rp, delay_s=None if delay is None else float(delay[0]),
+                       n_evaluations=objective.evaluations)
+    if isinstance(loss, StretchLoss):
+        result.profile = getattr(loss.protocol, "profile", "custom")
+        if cfg.report_grid:
+            hand = hand_picked_values(loss.parameters, loss.protocol)
+            sets = final if hand is None else torch.cat([final, hand.to(dtype=dt, device=dev)])
+            grid = loss.grid_rmse(sets).tolist()
+            result.rmse_grid_nm = grid[0]
+            result.hand_picked_rmse_grid_nm = None if hand is None else grid[1]
+        result.wall_s = time.perf_counter() - t0
+    return result
 
 
-_MAX_RAW_STEP = 2.0  # raw units: sigmoid(±2) = 0.12 / 0.88 of a parameter's range
+def hand_picked_values(parameters: Sequence[FitParameter], protocol: StretchProtocol | None = None,
+                       gain: float = HAND_PICKED_GAIN, threshold: float = HAND_PICKED_THRESHOLD) -> torch.Tensor | None:
+    """The paper's hand-picked setting as values (1, P) of ``parameters``: every gain ``gain``,
+    every threshold ``threshold``, a fitted delay at the protocol's delay; None when a parameter
+    is none of these or the value lies outside its bounds."""
+    out = []
+    for p in parameters:
+        if p.fields == ("delay_s",):
+            v = float(torch.as_tensor((protocol or StretchProtocol()).reflex.delay_s).detach().reshape(-1)[0])
+        elif all(f in _GAIN_FIELDS for f in p.fields):
+            v = gain
+        elif all(f in _THRESHOLD_FIELDS for f in p.fields):
+            v = threshold
+        else:
+            return None
+        if not p.lower <= v <= p.upper:
+            return None
+        out.append(v)
+    return torch.tensor([out], dtype=torch.float64)
 
 
-def _lbfgs(evaluate, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, cfg: FitConfig, state: dict, record,
-           bar, c1: float = 1e-4) -> None:
-    """Batched L-BFGS with a per-restart backtracking Armijo line search (see :func:`fit_reflex`).
-
-    ``x`` (S, P) raw values with loss ``f`` (S,) and gradient ``g`` (S, P). Curvature pairs of all
-    restarts are stored together; a restart without a valid pair at some slot has zeros there (and
-    ``rho = 0``), which leaves its two-loop recursion untouched. A restart whose line search fails
-    from steepest descent too, or whose predicted decrease is negligible, is *frozen* (it stays in
-    the batch, at its point, so the batch size does not change); the fit stops when all are.
-    """
-    S = x.shape[0]
-    pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []  # (s, y, rho), each (S, P)/(S,)
-    gamma = torch.zeros(S, dtype=x.dtype, device=x.device)  # initial inverse-Hessian scale, 0 = none yet
-    frozen = torch.zeros(S, dtype=torch.bool, device=x.device)
-    while not record():
-        # two-loop recursion, per restart
-        q = g.clone()
-        alphas = []
-        for s_k, y_k, rho_k in reversed(pairs):
-            a = rho_k * (s_k * q).sum(1)
-            q = q - a.unsqueeze(1) * y_k
-            alphas.append(a)
-        fresh = gamma <= 0  # no curvature yet: a scaled steepest-descent step (as torch's L-BFGS)
-        scale = torch.where(fresh, 1.0 / g.abs().sum(1).clamp(min=1.0), gamma)
-        r = q * scale.unsqueeze(1)
-        for (s_k, y_k, rho_k), a in zip(pairs, reversed(alphas)):
-            b = rho_k * (y_k * r).sum(1)
-            r = r + (a - b).unsqueeze(1) * s_k
-        d = -r
-        slope = (g * d).sum(1)
-        bad = ~(slope < 0)  # not a descent direction: fall back to steepest descent
-        if bool(bad.any()):
-            d = torch.where(bad.unsqueeze(1), -g * scale.unsqueeze(1), d)
-            slope = (g * d).sum(1)
-            fresh = fresh | bad
-        # nothing to gain: zero gradient or a predicted decrease at round-off level
-        frozen = frozen | ~(-slope > 1e-12 * f.abs().clamp(min=1e-12))
-        if bool(frozen.all()):
-            break
-        # backtracking line search, all restarts' trial points in one batch; the first trial step
-        # moves no raw value by more than _MAX_RAW_STEP (a quasi-Newton step can otherwise throw a
-        # parameter deep into the sigmoid's flat tails, where its gradient vanishes)
-        t = (_MAX_RAW_STEP / d.abs().amax(1).clamp(min=1e-300)).clamp(max=1.0)
-        done = frozen.clone()
-        x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
-        for _ in range(cfg.max_line_search):
-            trial = torch.where(done.unsqueeze(1), x_new, x + t.unsqueeze(1) * d)
-            f_t, g_t = evaluate(trial)
-            ok = ~done & (f_t <= f + c1 * t * slope)
-            x_new = torch.where(ok.unsqueeze(1), trial, x_new)
-            f_new = torch.where(ok, f_t, f_new)
-            g_new = torch.where(ok.unsqueeze(1), g_t, g_new)
-            done = done | ok
-            if bool(done.all()):
-                break
-            # quadratic interpolation of the step, kept within [0.1, 0.5] of the last one
-            denom = 2 * (f_t - f - t * slope)
-            t_q = -slope * t * t / torch.where(denom > 0, denom, torch.ones_like(denom))
-            t = torch.where(done, t, torch.minimum(torch.maximum(t_q, 0.1 * t), 0.5 * t))
-        moved = done & ~frozen
-        failed = ~done
-        state["it"] += 1
-        bar.update(1)
-        # a failed line search: start over from steepest descent; failed from there too: freeze
-        frozen = frozen | (failed & fresh)
-        s_k = torch.where(moved.unsqueeze(1), x_new - x, torch.zeros_like(x))
-        y_k = torch.where(moved.unsqueeze(1), g_new - g, torch.zeros_like(g))
-        sy = (s_k * y_k).sum(1)
-        valid = moved & (sy > 1e-10 * (s_k.norm(dim=1) * y_k.norm(dim=1)).clamp(min=1e-300))
-        rho = torch.where(valid, 1.0 / torch.where(valid, sy, torch.ones_like(sy)), torch.zeros_like(sy))
-        pairs.append((torch.where(valid.unsqueeze(1), s_k, 0.0), torch.where(valid.unsqueeze(1), y_k, 0.0), rho))
-        pairs = pairs[-cfg.history_size:]
-        yy = (y_k * y_k).sum(1)
-        gamma = torch.where(valid, sy / torch.where(valid, yy, torch.ones_like(yy)), gamma)
-        if bool(failed.any()):
-            pairs = [(torch.where(failed.unsqueeze(1), 0.0, a), torch.where(failed.unsqueeze(1), 0.0, b),
-                      torch.where(failed, 0.0, c)) for a, b, c in pairs]
-            gamma = torch.where(failed, torch.zeros_like(gamma), gamma)
-        x, f, g = x_new, f_new, g_new
+#: raw units: sigmoid(±2) = 0.12 / 0.88 of a parameter's range
+_MAX_RAW_STEP = 2.0
