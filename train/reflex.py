@@ -43,7 +43,7 @@ import math
 import sys
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,7 @@ from torchelbow.control.reflex import (
 from torchelbow.sim.rollout import LimitWarning
 from torchelbow.control.trajectory import RampAndHold
 
+from .evaluate import compare_trial, passive_analysis, reflex_torque, slice_result as _slice_result, summarise_split
 from .common import (
     ConfigError,
     Timer,
@@ -86,20 +87,31 @@ MODEL_TYPES = tuple(m for m in SPASTICITY_MODELS if m != "none")
 
 @dataclass(frozen=True)
 class ReflexTrainConfig:
-    """Everything ``python -m train.reflex`` does (defaults = the default configuration)."""
+    """Everything ``python -m train.reflex`` does (defaults = the default configuration).
+
+    Imitation trains on ``train_gains`` × ``train_thresholds`` × ``train_velocities`` (augmented
+    copies relabelled at gains drawn *uniformly in [min, max] of train_gains* and thresholds drawn
+    from ``train_thresholds``); the evaluation splits hold out gains outside that range, thresholds
+    between the trained ones, velocities, the published profile's reflex timing and another delay.
+    """
 
     models: tuple[str, ...] = MODEL_TYPES
-    threshold: float = 0.1  # λ of every trial (the paper's Table I)
-    train_velocities: tuple[float, ...] = (10.0, 30.0, 50.0, 70.0, 90.0)
-    eval_velocities: tuple[float, ...] = (20.0, 40.0, 60.0, 80.0)
-    train_gains: tuple[float, ...] = (1.0, 3.0)
-    eval_gains: tuple[float, ...] = (2.0,)
-    gain_eval_velocities: tuple[float, ...] = ()  # empty: the train velocities
+    archs: tuple[str, ...] = ("mlp", "gru")
+    train_gains: tuple[float, ...] = (1.0, 2.0)
+    train_thresholds: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4)
+    train_velocities: tuple[float, ...] = (20.0, 40.0, 60.0, 80.0)
+    # held-out splits
+    eval_gains: tuple[float, ...] = (0.5, 3.0)
+    eval_thresholds: tuple[float, ...] = (0.15, 0.35)
+    eval_velocities: tuple[float, ...] = (10.0, 50.0, 90.0)
+    split_velocities: tuple[float, ...] = (30.0, 70.0)  # velocities of the gain/threshold/profile/delay splits
+    eval_threshold: float = 0.1  # λ of the gain, velocity, profile and delay splits
+    other_delay_s: float = 0.060  # the "another reflex delay" split
+    other_period_s: float = 0.020  # the other profile (published): reflex every 20 ms (ZOH), no delay
     hold_before_s: float = 0.1
-    hold_after_s: float = 0.2
+    hold_after_s: float = 0.1
     delay_s: float = 0.030
     # architecture
-    arch: str = "mlp"
     hidden: int = 64
     layers: int = 3
     gru_hidden: int = 32
@@ -110,16 +122,24 @@ class ReflexTrainConfig:
     imitation_batch: int = 1024
     imitation_lr: float = 3e-3
     jitter: float = 0.02  # std of the jitter, in normalised input units (x_l, x_v, x_f)
-    augment_fraction: float = 0.5  # share of each batch jittered and relabelled at a random *train* gain
+    augment_fraction: float = 0.5  # share of each batch jittered and relabelled at a random *train* gain/λ
     gru_window: int = 200
     gru_burn_in: int = 40
-    # through the plant
-    plant_iters: int = 8
+    # through the plant (0: imitation only)
+    plant_iters: int = 0
     plant_lr: float = 2e-5
     plant_ramp_s: float = 0.5
     plant_velocities: tuple[float, ...] = ()  # empty: the train velocities
     plant_grad_clip: float = 1.0
     compile: bool = False  # run the through-the-plant rollouts with torch.compile (run_stretch(compile=True))
+    # learning from torque curves (train.from_torque); False skips it
+    from_torque: bool = True
+    torque_velocities: tuple[float, ...] = (30.0, 60.0, 90.0)
+    torque_eval_velocities: tuple[float, ...] = (10.0, 45.0, 75.0)
+    torque_iters: int = 60
+    torque_fit_iters: int = 40
+    torque_end_deg: float = 150.0
+    torque_mcpherson: bool = True
     # misc
     seed: int = 0
     threads: int = 1  # torch intra-op threads (0: torch's default). 1 is fastest for these small ops and
@@ -132,10 +152,13 @@ class ReflexTrainConfig:
         unknown = [m for m in self.models if m not in MODEL_TYPES]
         if unknown or not self.models:
             raise ValueError(f"models must be a non-empty subset of {MODEL_TYPES}, got {list(self.models)}")
-        for name in ("train_velocities", "train_gains"):
+        if not self.archs or any(a not in ("mlp", "gru") for a in self.archs):
+            raise ValueError(f"archs must be a non-empty subset of ('mlp', 'gru'), got {list(self.archs)}")
+        for name in ("train_velocities", "train_gains", "train_thresholds"):
             if not getattr(self, name):
                 raise ValueError(f"{name} must not be empty")
-        for name in ("train_velocities", "eval_velocities", "gain_eval_velocities", "plant_velocities"):
+        for name in ("train_velocities", "eval_velocities", "split_velocities", "plant_velocities",
+                     "torque_velocities", "torque_eval_velocities"):
             bad = [v for v in getattr(self, name) if not (math.isfinite(v) and v > 0)]
             if bad:
                 raise ValueError(f"{name} must be > 0 deg/s, got {bad}")
@@ -143,15 +166,28 @@ class ReflexTrainConfig:
             bad = [g for g in getattr(self, name) if not (math.isfinite(g) and g >= 0)]
             if bad:
                 raise ValueError(f"{name} must be ≥ 0, got {bad}")
-        overlap = set(self.train_gains) & set(self.eval_gains)
-        if overlap:
-            raise ValueError(f"eval_gains {sorted(overlap)} are also train_gains: they would not be held out")
-        overlap = set(self.train_velocities) & set(self.eval_velocities)
-        if overlap:
-            raise ValueError(f"eval_velocities {sorted(overlap)} are also train_velocities: not held out")
-        if not 0 <= self.threshold <= 1:
-            raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
-        for name in ("imitation_steps", "plant_iters", "threads", "gru_burn_in"):
+        for name in ("train_thresholds", "eval_thresholds"):
+            bad = [x for x in getattr(self, name) if not 0 <= x <= 1]
+            if bad:
+                raise ValueError(f"{name} must lie in [0, 1], got {bad}")
+        lo, hi = min(self.train_gains), max(self.train_gains)
+        inside = [g for g in self.eval_gains if lo <= g <= hi]
+        if inside:
+            raise ValueError(f"eval_gains {inside} lie inside the trained gain range [{lo}, {hi}]: they would not be "
+                             "held out")
+        for a, b in (("train_thresholds", "eval_thresholds"), ("train_velocities", "eval_velocities"),
+                     ("torque_velocities", "torque_eval_velocities")):
+            overlap = set(getattr(self, a)) & set(getattr(self, b))
+            if overlap:
+                raise ValueError(f"{b} {sorted(overlap)} are also {a}: they would not be held out")
+        if not 0 <= self.eval_threshold <= 1:
+            raise ValueError(f"eval_threshold must lie in [0, 1], got {self.eval_threshold}")
+        for name in ("delay_s", "other_delay_s"):
+            if not 0 <= getattr(self, name) <= 0.2:
+                raise ValueError(f"{name} must lie in [0, 0.2] s, got {getattr(self, name)}")
+        if not (math.isfinite(self.other_period_s) and self.other_period_s > 0):
+            raise ValueError(f"other_period_s must be > 0 s, got {self.other_period_s}")
+        for name in ("imitation_steps", "plant_iters", "threads", "gru_burn_in", "torque_iters", "torque_fit_iters"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be ≥ 0, got {getattr(self, name)}")
         for name in ("imitation_batch", "gru_window"):
@@ -165,11 +201,14 @@ class ReflexTrainConfig:
                 raise ValueError(f"{name} must be > 0, got {v}")
         if not (0 <= self.jitter and 0 <= self.augment_fraction <= 1):
             raise ValueError("jitter must be ≥ 0 and augment_fraction in [0, 1]")
+        if not 100.0 < self.torque_end_deg <= 160.0:
+            raise ValueError(f"torque_end_deg must lie in (100, 160] deg, got {self.torque_end_deg}")
         # architecture fields are checked by NeuralReflexConfig
-        self.net_config("custom")
+        for arch in self.archs:
+            self.net_config("custom", arch)
 
-    def net_config(self, model: str) -> NeuralReflexConfig:
-        return NeuralReflexConfig(arch=self.arch, hidden=self.hidden, layers=self.layers, gru_hidden=self.gru_hidden,
+    def net_config(self, model: str, arch: str = "mlp") -> NeuralReflexConfig:
+        return NeuralReflexConfig(arch=arch, hidden=self.hidden, layers=self.layers, gru_hidden=self.gru_hidden,
                                   activation=self.activation, conditioning=self.conditioning, model=model)
 
 
@@ -185,14 +224,16 @@ def make_protocol(cfg: ReflexTrainConfig, plant: ElbowPlant) -> tuple[StretchPro
 
 
 def make_trials(models: Sequence[str], gains: Sequence[float], velocities: Sequence[float],
-                threshold: float) -> list[Trial]:
-    """model-major, then gain, then velocity (contiguous per model, as ConcatLaw needs)."""
-    return [Trial(spasticity_preset(m, float(g), threshold), float(v), f"{m} G={g:g} v={v:g}")
-            for m in models for g in gains for v in velocities]
+                threshold: float | Sequence[float]) -> list[Trial]:
+    """model-major, then gain, then threshold, then velocity (contiguous per model, as ConcatLaw needs)."""
+    lams = [float(threshold)] if isinstance(threshold, (int, float)) else [float(x) for x in threshold]
+    return [Trial(spasticity_preset(m, float(g), lam), float(v), f"{m} G={g:g} λ={lam:g} v={v:g}")
+            for m in models for g in gains for lam in lams for v in velocities]
 
 
-def build_net(cfg: ReflexTrainConfig, model: str, norms: ReflexNormalizers, dtype=torch.float64) -> NeuralReflex:
-    return NeuralReflex(cfg.net_config(model), norms, dtype=dtype)
+def build_net(cfg: ReflexTrainConfig, model: str, norms: ReflexNormalizers, dtype=torch.float64,
+              arch: str = "mlp") -> NeuralReflex:
+    return NeuralReflex(cfg.net_config(model, arch), norms, dtype=dtype)
 
 
 def _params_from_condition(condition: torch.Tensor) -> ReflexParams:
@@ -334,20 +375,37 @@ def _jitter(net: NeuralReflex, length, velocity, force, scale: float, generator)
     return length, velocity, force
 
 
-def _regain(condition: torch.Tensor, gains: torch.Tensor, generator) -> torch.Tensor:
-    """The condition (n, ..., R, 6) with its model gain G (every nonzero gain field) replaced by a
-    gain drawn from ``gains`` per row (the spasticity presets use one G for all their gain fields)."""
+def _regain(condition: torch.Tensor, gains: torch.Tensor | None, generator, gain_range: tuple[float, float] | None = None,
+            thresholds: torch.Tensor | None = None) -> torch.Tensor:
+    """The condition (n, ..., R, 6) with its model gain G (every nonzero gain field) replaced per
+    row by a gain drawn uniformly in ``gain_range`` (or from the values ``gains``), and, with
+    ``thresholds``, the thresholds of those feedback types by one drawn from ``thresholds`` (the
+    spasticity presets use one G and one λ for all their active feedback types). Gains stay as
+    they are when neither ``gains`` nor ``gain_range`` is given."""
     n = condition.shape[0]
-    new = gains[torch.randint(len(gains), (n,), generator=generator)].to(condition.dtype)
-    new = new.reshape(n, *([1] * (condition.ndim - 1)))
-    g = condition[..., : len(ReflexParams.GAINS)]
-    g = torch.where(g > 0, new.expand_as(g), g)
-    return torch.cat([g, condition[..., len(ReflexParams.GAINS):]], dim=-1)
+    shape = (n, *([1] * (condition.ndim - 1)))
+    G = len(ReflexParams.GAINS)
+    if gain_range is None and gains is None:
+        new = None
+    elif gain_range is not None:
+        lo, hi = gain_range
+        new = lo + (hi - lo) * torch.rand(n, generator=generator, dtype=condition.dtype)
+    else:
+        new = gains[torch.randint(len(gains), (n,), generator=generator)].to(condition.dtype)
+    g, lam = condition[..., :G], condition[..., G:]
+    active = g > 0
+    if new is not None:
+        g = torch.where(active, new.reshape(shape).expand_as(g), g)
+    if thresholds is not None:
+        new_lam = thresholds[torch.randint(len(thresholds), (n,), generator=generator)].to(condition.dtype)
+        lam = torch.where(active, new_lam.reshape(shape).expand_as(lam), lam)
+    return torch.cat([g, lam], dim=-1)
 
 
 def train_imitation(net: NeuralReflex, data: ImitationData, norms: ReflexNormalizers, *, steps: int,
                     batch: int, lr: float, jitter: float = 0.0, augment_fraction: float = 0.0,
-                    relabel_gains: Sequence[float] | None = None, window: int = 200, burn_in: int = 40,
+                    relabel_gains: Sequence[float] | None = None, relabel_gain_range: bool = False,
+                    relabel_thresholds: Sequence[float] | None = None, window: int = 200, burn_in: int = 40,
                     generator: torch.Generator | None = None, progress: bool = False,
                     desc: str = "imitation") -> list[float]:
     """Supervised training on feedback → excitation pairs; returns the loss per step.
@@ -359,7 +417,8 @@ def train_imitation(net: NeuralReflex, data: ImitationData, norms: ReflexNormali
     Augmentation (an ``augment_fraction`` of each batch), labelled with the equation law, which
     can label any input: the feedback jittered by ``jitter`` (normalised units), and the gain
     replaced by one of ``relabel_gains`` (use the *training* gains only, so that held-out gains stay
-    held out). Relabelling gives every visited state a label at every training gain; without it
+    held out) — or, with ``relabel_gain_range``, by one drawn uniformly in their [min, max] — and
+    the threshold by one of ``relabel_thresholds`` (the trained ones: values between stay held out). Relabelling gives every visited state a label at every training gain; without it
     a state seen at one gain only leaves the gain dependence there undetermined.
     """
     from tqdm.auto import tqdm
@@ -371,7 +430,9 @@ def train_imitation(net: NeuralReflex, data: ImitationData, norms: ReflexNormali
     valid = data.mask.nonzero()  # (S, 2)
     lengths = data.mask.sum(1)
     gains = torch.as_tensor(list(relabel_gains), dtype=data.length.dtype) if relabel_gains else None
-    augment = augment_fraction > 0 and (jitter > 0 or gains is not None)
+    g_range = (min(relabel_gains), max(relabel_gains)) if relabel_gains and relabel_gain_range else None
+    lams = torch.as_tensor(list(relabel_thresholds), dtype=data.length.dtype) if relabel_thresholds else None
+    augment = augment_fraction > 0 and (jitter > 0 or gains is not None or lams is not None)
     losses: list[float] = []
     net.train()
     bar = tqdm(range(steps), desc=desc, disable=not progress, leave=False, mininterval=1.0)
@@ -402,8 +463,8 @@ def train_imitation(net: NeuralReflex, data: ImitationData, norms: ReflexNormali
             lk, vk, fk, ck = l[:k], v[:k], f[:k], c[:k]
             if jitter > 0:
                 lk, vk, fk = _jitter(net, lk, vk, fk, jitter, g)
-            if gains is not None:
-                ck = _regain(ck, gains, g)
+            if gains is not None or lams is not None:
+                ck = _regain(ck, gains, g, g_range, lams)
             law_c = ck if not net.recurrent else ck.unsqueeze(1)
             yk = equation_law(law_c, norms)(lk, vk, fk).clamp(0.0, 1.0)
             l, v, f = torch.cat([lk, l[k:]]), torch.cat([vk, v[k:]]), torch.cat([fk, f[k:]])
@@ -510,51 +571,99 @@ def train_through_plant(nets: dict[str, NeuralReflex], loss_fn: PlantLoss, *, it
 
 
 # ------------------------------------------------------------------------------------ evaluation
-def _trial_metrics(result: StretchResult, b: int, eq_torque: torch.Tensor, eq_mask: torch.Tensor) -> dict[str, float]:
-    m = eq_mask
-    tq_n = result.resistance_torque_nm[b][m]
-    tq_e = eq_torque[m]
-    rmse = float(torch.sqrt(((tq_n - tq_e) ** 2).mean()))
-    pe, pn = float(tq_e.max()), float(tq_n.max())
-    return {"torque_rmse_nm": rmse, "peak_eq_nm": pe, "peak_nn_nm": pn, "peak_rel_err": abs(pn - pe) / max(abs(pe), 1e-9)}
+@dataclass
+class EvalGroup:
+    """Trials of one protocol evaluated together: ``splits[b]`` names the split of ``trials[b]``."""
+
+    name: str
+    protocol: StretchProtocol
+    trials: list[Trial]
+    splits: list[str]
 
 
-def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    if not rows:
-        return {}
-    n = len(rows)
-    peak = sum(r["peak_eq_nm"] for r in rows) / n
-    rmse = sum(r["torque_rmse_nm"] for r in rows) / n
-    return {"torque_rmse_nm": rmse, "peak_torque_nm": peak,
-            "peak_torque_rel_err": sum(r["peak_rel_err"] for r in rows) / n,
-            "torque_rmse_rel": rmse / peak if peak else math.nan,
-            "n_trials": n, "n_saturated_eq": sum(int(r["saturated_eq"]) for r in rows),
-            "n_left_range_eq": sum(int(r["left_range_eq"]) for r in rows)}
+def eval_groups(cfg: ReflexTrainConfig, protocol: StretchProtocol) -> list[EvalGroup]:
+    """The evaluation trials, model-major within each protocol (see the module docstring):
+
+    * ``train``: trained gains × the extreme trained thresholds at one trained velocity (in distribution);
+    * ``heldout_gain``: ``eval_gains`` (outside the trained range) at ``split_velocities``;
+    * ``heldout_threshold``: ``eval_thresholds`` at the middle of the trained gain range;
+    * ``heldout_velocity``: trained gains at ``eval_velocities``;
+    * ``other_profile``: trained gains at ``split_velocities`` with the published profile's reflex
+      timing (update every ``other_period_s`` with a zero-order hold, no delay);
+    * ``other_delay``: the same trials with a reflex delay of ``other_delay_s``.
+    """
+    lam = cfg.eval_threshold
+    g_mid = 0.5 * (min(cfg.train_gains) + max(cfg.train_gains))
+    v_train = [cfg.train_velocities[len(cfg.train_velocities) // 2]]
+    lam_train = sorted({min(cfg.train_thresholds), max(cfg.train_thresholds)})
+    main_sets = [("train", cfg.train_gains, lam_train, v_train),
+                 ("heldout_gain", cfg.eval_gains, [lam], cfg.split_velocities),
+                 ("heldout_threshold", [g_mid], cfg.eval_thresholds, cfg.split_velocities),
+                 ("heldout_velocity", cfg.train_gains, [lam], cfg.eval_velocities)]
+    groups = []
+
+    def group(name, proto, sets):
+        trials, splits = [], []
+        for m in cfg.models:
+            for split, gains, lams, vels in sets:
+                if not gains or not lams or not vels:
+                    continue
+                ts = make_trials([m], gains, vels, lams)
+                trials += ts
+                splits += [split] * len(ts)
+        if trials:
+            groups.append(EvalGroup(name, proto, trials, splits))
+
+    group("training protocol", protocol, main_sets)
+    other = replace(protocol, reflex=replace(protocol.reflex, delay_s=0.0, period_s=cfg.other_period_s))
+    group("published reflex timing", other, [("other_profile", cfg.train_gains, [lam], cfg.split_velocities)])
+    delayed = replace(protocol, reflex=replace(protocol.reflex, delay_s=cfg.other_delay_s))
+    group(f"delay {cfg.other_delay_s * 1e3:g} ms", delayed,
+          [("other_delay", cfg.train_gains, [lam], cfg.split_velocities)])
+    return groups
 
 
-def evaluate(nets: dict[str, NeuralReflex], trials: Sequence[Trial], splits: Sequence[str],
-             eq_result: StretchResult, protocol: StretchProtocol, plant: ElbowPlant,
-             norms: ReflexNormalizers) -> tuple[dict, list[dict], StretchResult]:
-    """Run the networks on ``trials`` (one batch) and compare with ``eq_result`` (the equation
-    run of the same trials, same order). Returns (metrics per model and split, per-trial rows, result)."""
-    keys = [t.params.model for t in trials]
-    law = mixed_law(trials, keys, nets, norms, plant.dtype)
+SPLITS = ("train", "heldout_gain", "heldout_threshold", "heldout_velocity", "other_profile", "other_delay")
+
+
+def evaluate_group(group: EvalGroup, nets: dict[str, dict[str, NeuralReflex]], plant: ElbowPlant,
+                   norms: ReflexNormalizers) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Equation run and one batched run of every (arch, model) network on the group's trials;
+    per-trial rows (:func:`train.evaluate.compare_trial`) and the runs (for the figure)."""
+    archs = list(nets)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", LimitWarning)
-        result = run_stretch(list(trials), protocol, plant=plant, law=law)
+        passive = passive_analysis(group.protocol, [t.velocity_deg_s for t in group.trials], plant)
+        eq = run_stretch(group.trials, group.protocol, plant=plant)
+        # all architectures in one batch: arch-major copies of the trials
+        trials = [t for _ in archs for t in group.trials]
+        keys = [f"{a}:{t.params.model}" for a in archs for t in group.trials]
+        flat = {f"{a}:{m}": net for a, by in nets.items() for m, net in by.items()}
+        nn_all = run_stretch(trials, group.protocol, plant=plant, law=mixed_law(trials, keys, flat, norms, plant.dtype))
+    B = len(group.trials)
     rows = []
-    for b, (t, split) in enumerate(zip(trials, splits)):
-        r = _trial_metrics(result, b, eq_result.resistance_torque_nm[b], eq_result.on_ramp[b])
-        r.update(model=t.params.model, split=split, velocity_deg_s=t.velocity_deg_s, label=t.label,
-                 gain=_gain_of(t.params), saturated_eq=bool(eq_result.saturated[b]),
-                 saturated_nn=bool(result.saturated[b]), left_range_eq=bool(eq_result.record.left_joint_range[b]),
-                 left_range_nn=bool(result.record.left_joint_range[b]))
-        rows.append(r)
-    metrics: dict[str, dict] = {}
-    for model in dict.fromkeys(keys):
-        metrics[model] = {s: summarise([r for r in rows if r["model"] == model and r["split"] == s])
-                          for s in ("heldout_velocity", "heldout_gain", "train")}
-    return metrics, rows, result
+    for k, arch in enumerate(archs):
+        nn_k = _slice_result(nn_all, k * B, (k + 1) * B)
+        for b, (t, split) in enumerate(zip(group.trials, group.splits)):
+            r = compare_trial(passive, eq, nn_k, b)
+            r.update(model=t.params.model, arch=arch, split=split, group=group.name, velocity_deg_s=t.velocity_deg_s,
+                     gain=_gain_of(t.params), threshold=_threshold_of(t.params), label=t.label)
+            rows.append(r)
+    return rows, {"eq": eq, "nn": nn_all, "passive": passive, "archs": archs}
+
+
+def imitation_metrics(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """``{model: {arch: {split: summary}}}`` (issue 15's schema; :func:`train.evaluate.summarise_split`)."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for r in rows:
+        out.setdefault(r["model"], {}).setdefault(r["arch"], {})
+    for m, by in out.items():
+        for a in by:
+            for s in SPLITS:
+                sel = [r for r in rows if r["model"] == m and r["arch"] == a and r["split"] == s]
+                if sel:
+                    by[a][s] = summarise_split(sel)
+    return out
 
 
 def _gain_of(p: ReflexParams) -> float:
@@ -562,39 +671,115 @@ def _gain_of(p: ReflexParams) -> float:
     return float(max(d["gain_length"], d["gain_velocity"], d["gain_force"]))
 
 
-def plot_curves(path: Path, trials, splits, eq_result: StretchResult, nn_result: StretchResult) -> None:
+def _threshold_of(p: ReflexParams) -> float:
+    d = p.as_dict()
+    for g, lam in zip(ReflexParams.GAINS, ReflexParams.THRESHOLDS):
+        if d[g] != 0:
+            return float(d[lam])
+    return 0.0
+
+
+def plot_imitation(path: Path, group: EvalGroup, runs: dict[str, Any]) -> None:
+    """Reflex torque ``T_s`` vs angle on the ramp: rows = models, columns = the group's splits ×
+    architectures; solid = equation, dashed = learned."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    models = list(dict.fromkeys(t.params.model for t in trials))
-    cols = [s for s in ("heldout_velocity", "heldout_gain", "train") if s in splits]
-    fig, axs = plt.subplots(len(models), len(cols), figsize=(5 * len(cols), 3.2 * len(models)), squeeze=False)
-    for b, (t, s) in enumerate(zip(trials, splits)):
-        ax = axs[models.index(t.params.model), cols.index(s)]
-        m = eq_result.on_ramp[b]
-        ang = eq_result.angle_deg[b][m]
-        line, = ax.plot(ang, eq_result.resistance_torque_nm[b][m], lw=1.2,
-                        label=f"G={_gain_of(t.params):g} {t.velocity_deg_s:g}°/s")
-        mn = nn_result.on_ramp[b]
-        ax.plot(nn_result.angle_deg[b][mn], nn_result.resistance_torque_nm[b][mn], "--", lw=1.0, color=line.get_color())
+    eq, nn_all, passive, archs = runs["eq"], runs["nn"], runs["passive"], runs["archs"]
+    models = list(dict.fromkeys(t.params.model for t in group.trials))
+    splits = list(dict.fromkeys(group.splits))
+    cols = [(s, a) for s in splits for a in archs]
+    fig, axs = plt.subplots(len(models), len(cols), figsize=(3.6 * len(cols), 2.8 * len(models)), squeeze=False)
+    B = len(group.trials)
+    for b, (t, s) in enumerate(zip(group.trials, group.splits)):
+        m_eq = eq.on_ramp[b].cpu().numpy()
+        ang = eq.angle_deg[b].cpu().numpy()
+        ts = reflex_torque(passive, eq, b)
+        for k, a in enumerate(archs):
+            ax = axs[models.index(t.params.model), cols.index((s, a))]
+            n = int(eq.n_steps[b])
+            line, = ax.plot(ang[:n][m_eq[:n]], ts[m_eq[:n]], lw=1.2,
+                            label=f"G={_gain_of(t.params):g} λ={_threshold_of(t.params):g} {t.velocity_deg_s:g}°/s")
+            j = k * B + b
+            m_nn = nn_all.on_ramp[j].cpu().numpy()
+            n2 = int(nn_all.n_steps[j])
+            ts_nn = reflex_torque(passive, nn_all, j)
+            ax.plot(nn_all.angle_deg[j].cpu().numpy()[:n2][m_nn[:n2]], ts_nn[m_nn[:n2]], "--", lw=1.0,
+                    color=line.get_color())
     for i, model in enumerate(models):
-        for j, s in enumerate(cols):
+        for j, (s, a) in enumerate(cols):
             ax = axs[i, j]
-            ax.set_title(f"{model}: {s} (solid equation, dashed learned)", fontsize=9)
-            ax.set_xlabel("elbow angle (deg)")
-            ax.set_ylabel("resistance torque (N·m)")
-            ax.legend(fontsize=6, ncol=2)
+            ax.set_title(f"{model} {a}: {s}", fontsize=8)
+            ax.set_xlabel("elbow angle (deg)", fontsize=7)
+            ax.set_ylabel("reflex torque T_s (N·m)", fontsize=7)
+            ax.tick_params(labelsize=6)
+            ax.legend(fontsize=5)
+    fig.suptitle(f"{group.name}: solid equation, dashed learned", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
 # ------------------------------------------------------------------------------------ pipeline
+def train_imitation_nets(cfg: ReflexTrainConfig, protocol: StretchProtocol, plant: ElbowPlant,
+                         norms: ReflexNormalizers, gen: torch.Generator, timer: Timer, log=print
+                         ) -> tuple[dict[str, dict[str, NeuralReflex]], dict[str, Any]]:
+    """Record the equation runs of the training trials, then train one network per (arch, model) by
+    imitation (and through the plant with ``plant_iters``). Returns ``({arch: {model: net}}, history)``."""
+    models = list(cfg.models)
+    trials = make_trials(models, cfg.train_gains, cfg.train_velocities, cfg.train_thresholds)
+    log(f"[train.reflex] imitation data: {len(trials)} equation trials in one rollout ...", flush=True)
+    with timer("equation_rollout_s"), torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", LimitWarning)
+        R = len(norms.muscles)
+        recorder = RecordingLaw(equation_law(stack_condition(trials, R, plant.dtype), norms))
+        eq_result = run_stretch(trials, protocol, plant=plant, law=recorder)
+    period = 1 if protocol.reflex.period_s is None else round(protocol.reflex.period_s / plant.timestep)
+    index = list(range(len(trials)))
+    data = record_imitation(eq_result, recorder, index, period)
+    del recorder
+    log(f"  equation rollout: {timer.sections['equation_rollout_s']:.1f} s, {data.n_samples} imitation samples "
+        f"x {R} muscles", flush=True)
+    nets: dict[str, dict[str, NeuralReflex]] = {}
+    history: dict[str, Any] = {}
+    with timer("imitation_s"):
+        for arch in cfg.archs:
+            nets[arch] = {}
+            for m in models:
+                torch.manual_seed(cfg.seed + models.index(m) + 1 + 100 * cfg.archs.index(arch))
+                net = build_net(cfg, m, norms, plant.dtype, arch)
+                d = data.select(m)
+                before = imitation_loss(net, d)
+                losses = train_imitation(net, d, norms, steps=cfg.imitation_steps, batch=cfg.imitation_batch,
+                                         lr=cfg.imitation_lr, jitter=cfg.jitter, augment_fraction=cfg.augment_fraction,
+                                         relabel_gains=cfg.train_gains, relabel_gain_range=True,
+                                         relabel_thresholds=cfg.train_thresholds,
+                                         window=cfg.gru_window, burn_in=cfg.gru_burn_in, generator=gen,
+                                         progress=cfg.progress, desc=f"imitation {arch} {m}")
+                after = imitation_loss(net, d)
+                history[f"{arch}:{m}"] = {"mse_before": before, "mse_after": after, "curve": losses[::50]}
+                log(f"  imitation {arch} {m}: excitation MSE {before:.3e} -> {after:.3e}", flush=True)
+                nets[arch][m] = net
+    if cfg.plant_iters > 0:
+        pvel = set(cfg.plant_velocities or cfg.train_velocities)
+        pidx = [i for i in index if trials[i].velocity_deg_s in pvel]
+        ploss = PlantLoss([trials[i] for i in pidx], protocol, plant, norms, eq_result, pidx, cfg.plant_ramp_s,
+                          compile=cfg.compile)
+        with timer("through_plant_s"):
+            for arch in cfg.archs:
+                h = train_through_plant(nets[arch], ploss, iters=cfg.plant_iters, lr=cfg.plant_lr,
+                                        grad_clip=cfg.plant_grad_clip, progress=cfg.progress)
+                history[f"{arch}:plant"] = h
+                log(f"  through the plant ({arch}): normalised torque MSE {h[0]:.3e} -> best {min(h):.3e}", flush=True)
+    return nets, history
+
+
 def run(cfg: ReflexTrainConfig, out: str | Path) -> dict[str, Any]:
-    """The whole pipeline; writes ``out/metrics.json``, ``out/trials.json``, ``out/curves.png``,
-    ``out/checkpoints/<model>.pt``, ``out/config.json``, ``out/history.json``. Returns the summary."""
+    """The whole pipeline; writes ``out/metrics.json`` (issue 15's schema), ``out/trials.json`` (every
+    evaluated trial), ``out/imitation_<group>.png``, the from-torque outputs (:mod:`train.from_torque`),
+    ``out/checkpoints/<arch>_<model>.pt``, ``out/config.json``, ``out/history.json``. Returns the summary."""
     out = Path(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if cfg.threads:
@@ -604,102 +789,56 @@ def run(cfg: ReflexTrainConfig, out: str | Path) -> dict[str, Any]:
     write_json(out / "config.json", config_to_json(cfg))
     plant = ElbowPlant(gravity=False)
     protocol, norms = make_protocol(cfg, plant)
-    models = list(cfg.models)
-    gain_vel = cfg.gain_eval_velocities or cfg.train_velocities
-    split_trials = {"train": make_trials(models, cfg.train_gains, cfg.train_velocities, cfg.threshold),
-                    "heldout_velocity": make_trials(models, cfg.train_gains, cfg.eval_velocities, cfg.threshold),
-                    "heldout_gain": make_trials(models, cfg.eval_gains, gain_vel, cfg.threshold)}
-    if not cfg.evaluate:
-        split_trials = {"train": split_trials["train"]}
-    # model-major order over all splits, so that one ConcatLaw slice per model covers every split
-    trials, splits = [], []
-    for m in models:
-        for s, ts in split_trials.items():
-            for t in ts:
-                if t.params.model == m:
-                    trials.append(t)
-                    splits.append(s)
-    train_index = [i for i, s in enumerate(splits) if s == "train"]
     log = print
-    log(f"[train.reflex] {len(trials)} equation trials ({len(train_index)} train) in one rollout ...", flush=True)
-
-    # 1. equation runs, recording the law's inputs/outputs
-    with timer("equation_rollout_s"), torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", LimitWarning)
-        R = len(norms.muscles)
-        recorder = RecordingLaw(equation_law(stack_condition(trials, R, plant.dtype), norms))
-        eq_result = run_stretch(trials, protocol, plant=plant, law=recorder)
-    period = 1 if protocol.reflex.period_s is None else round(protocol.reflex.period_s / plant.timestep)
-    data = record_imitation(eq_result, recorder, train_index, period)
-    del recorder
-    log(f"  equation rollout: {timer.sections['equation_rollout_s']:.1f} s, {data.n_samples} imitation samples "
-        f"x {R} muscles", flush=True)
-
-    # 2. imitation, one network per model type
-    nets: dict[str, NeuralReflex] = {}
-    history: dict[str, Any] = {"imitation": {}, "plant": []}
-    with timer("imitation_s"):
-        for m in models:
-            torch.manual_seed(cfg.seed + models.index(m) + 1)
-            net = build_net(cfg, m, norms, plant.dtype)
-            d = data.select(m)
-            before = imitation_loss(net, d)
-            losses = train_imitation(net, d, norms, steps=cfg.imitation_steps, batch=cfg.imitation_batch,
-                                     lr=cfg.imitation_lr, jitter=cfg.jitter, augment_fraction=cfg.augment_fraction,
-                                     relabel_gains=cfg.train_gains,
-                                     window=cfg.gru_window, burn_in=cfg.gru_burn_in, generator=gen,
-                                     progress=cfg.progress, desc=f"imitation {m}")
-            after = imitation_loss(net, d)
-            history["imitation"][m] = {"mse_before": before, "mse_after": after, "curve": losses[::50]}
-            log(f"  imitation {m}: excitation MSE {before:.3e} -> {after:.3e}", flush=True)
-            nets[m] = net
-    # 3. through the plant
-    if cfg.plant_iters > 0:
-        pvel = set(cfg.plant_velocities or cfg.train_velocities)
-        pidx = [i for i in train_index if trials[i].velocity_deg_s in pvel]
-        ploss = PlantLoss([trials[i] for i in pidx], protocol, plant, norms, eq_result, pidx, cfg.plant_ramp_s,
-                          compile=cfg.compile)
-        log(f"  through the plant: {len(pidx)} trials x {ploss.n_steps} steps, {cfg.plant_iters} iterations "
-            f"({int(ploss.excluded.sum())} excluded: left the joint range)", flush=True)
-        with timer("through_plant_s"):
-            history["plant"] = train_through_plant(nets, ploss, iters=cfg.plant_iters, lr=cfg.plant_lr,
-                                                   grad_clip=cfg.plant_grad_clip, progress=cfg.progress)
-        log(f"  through the plant: normalised torque MSE {history['plant'][0]:.3e} -> best {min(history['plant']):.3e} "
-            f"({timer.sections['through_plant_s']:.1f} s)", flush=True)
-        for m in models:
-            history["imitation"][m]["mse_after_plant"] = imitation_loss(nets[m], data.select(m))
-    # 4. checkpoints
-    for m, net in nets.items():
-        save_checkpoint(net, out / "checkpoints" / f"{m}.pt",
-                        metadata={"train_config": config_to_json(cfg), "model": m,
-                                  "train_gains": list(cfg.train_gains), "train_velocities": list(cfg.train_velocities)})
-    summary: dict[str, Any] = {"history": history}
-    # 5. evaluation
+    nets, history = train_imitation_nets(cfg, protocol, plant, norms, gen, timer, log)
+    for arch, by in nets.items():
+        for m, net in by.items():
+            save_checkpoint(net, out / "checkpoints" / f"{arch}_{m}.pt",
+                            metadata={"train_config": config_to_json(cfg), "model": m, "arch": arch,
+                                      "train_gains": list(cfg.train_gains),
+                                      "train_thresholds": list(cfg.train_thresholds),
+                                      "train_velocities": list(cfg.train_velocities)})
+    metrics: dict[str, Any] = {}
+    rows: list[dict[str, Any]] = []
     if cfg.evaluate:
         with timer("evaluation_s"):
-            metrics, rows, nn_result = evaluate(nets, trials, splits, eq_result, protocol, plant, norms)
-        write_json(out / "metrics.json", metrics)
-        write_json(out / "trials.json", rows)
-        summary["metrics"] = metrics
-        if cfg.figure:
-            with timer("figure_s"):
-                plot_curves(out / "curves.png", trials, splits, eq_result, nn_result)
+            for k, group in enumerate(eval_groups(cfg, protocol)):
+                log(f"  evaluating '{group.name}': {len(group.trials)} trials x {len(nets)} architectures", flush=True)
+                g_rows, runs = evaluate_group(group, nets, plant, norms)
+                rows += g_rows
+                if cfg.figure:
+                    plot_imitation(out / f"imitation_{k}_{group.name.replace(' ', '_')}.png", group, runs)
+        metrics["imitation"] = imitation_metrics(rows)
+    if cfg.from_torque:
+        from .from_torque import run_from_torque
+
+        with timer("from_torque_s"):
+            ft, ft_rows = run_from_torque(cfg, plant, out, log=log)
+        metrics["from_torque"] = ft
+        rows += ft_rows
+    summary: dict[str, Any] = {"history": history, "metrics": metrics}
     summary["timing_s"] = timer.as_dict()
+    metrics["timing_s"] = summary["timing_s"]
+    write_json(out / "metrics.json", metrics)
+    write_json(out / "trials.json", rows)
     write_json(out / "history.json", {"history": history, "timing_s": summary["timing_s"]})
-    if cfg.evaluate:
-        log(format_table(summary["metrics"]))
+    if "imitation" in metrics:
+        log(format_table(metrics["imitation"]))
     log(f"[train.reflex] wall times: {summary['timing_s']}", flush=True)
     return summary
 
 
+def _fmt(x: float | None, spec: str = "7.3f") -> str:
+    return format(x, spec) if x is not None else " " * (int(spec.split(".")[0]) - 1) + "-"
+
+
 def format_table(metrics: dict) -> str:
-    lines = [f"{'model':<9} {'split':<17} {'rmse Nm':>8} {'rmse/pk':>8} {'peak Nm':>8} {'peak err':>8} {'sat':>4}"]
-    for m, by in metrics.items():
-        for s, v in by.items():
-            if v:
-                lines.append(f"{m:<9} {s:<17} {v['torque_rmse_nm']:8.3f} {v['torque_rmse_rel']:8.3f} "
-                             f"{v['peak_torque_nm']:8.2f} {v['peak_torque_rel_err']:8.3f} "
-                             f"{v['n_saturated_eq']:>2}/{v['n_trials']}")
+    lines = [f"{'model':<9} {'arch':<4} {'split':<18} {'Ts err':>7} {'exc err':>7} {'small':>5} {'sat':>7}"]
+    for m, by_arch in metrics.items():
+        for a, by in by_arch.items():
+            for s, v in by.items():
+                lines.append(f"{m:<9} {a:<4} {s:<18} {_fmt(v['reflex_rel_err'])} {_fmt(v['excitation_rel_err'])} "
+                             f"{v['n_small_reflex']:>5} {v['n_saturated'] + v['n_out_of_range']:>3}/{v['n_trials']:<3}")
     return "\n".join(lines)
 
 
