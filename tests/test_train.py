@@ -355,3 +355,171 @@ def test_binding_to_another_model_type_warns(norms):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         net.bind([Trial(spasticity_preset("length", 2.0), 50.0)])
+
+
+# ----------------------------------------------------------------------------------- honest evaluation (issue 15)
+def test_reflex_torque_is_the_analysis_definition(plant, norms):
+    """train.evaluate's T_s of a run equals analyze()'s own T_s of the same sweep, and the error
+    of one trial against another is the RMSE of analyze()'s two T_s traces over the reflex peak."""
+    from torchelbow.experiment.analysis import analyze
+    from train.evaluate import compare_trial, passive_analysis, reflex_torque, slice_result
+
+    protocol = _protocol(norms)
+    trials = [Trial(spasticity_preset("none"), 90.0), Trial(spasticity_preset("length", 2.0), 90.0),
+              Trial(spasticity_preset("length", 2.4), 90.0)]
+    with torch.no_grad():
+        res = run_stretch(trials, protocol, plant=plant)
+    reference = analyze(res, plant=plant)  # baseline = the reflexes-off trial of the sweep
+    passive = passive_analysis(protocol, [90.0], plant)  # its own reflexes-off run
+    for b in (1, 2):
+        ramp = res.on_ramp[b, : int(res.n_steps[b])].numpy()
+        ours = reflex_torque(passive, res, b)[ramp]
+        assert ours.shape == reference.ramp_reflex_torque_nm[b].shape
+        assert abs(ours - reference.ramp_reflex_torque_nm[b]).max() < 1e-12
+    eq, nn = slice_result(res, 1, 2), slice_result(res, 2, 3)
+    row = compare_trial(passive, eq, nn, 0)
+    a, b = reference.ramp_reflex_torque_nm[1], reference.ramp_reflex_torque_nm[2]
+    expected = float(((b - a) ** 2).mean() ** 0.5)
+    assert row["reflex_peak_nm"] == pytest.approx(float(a.max()), abs=1e-12)
+    assert row["reflex_peak_nm"] > 0.5 and not row["small_reflex"]  # a reflex worth a ratio
+    assert row["reflex_rmse_nm"] == pytest.approx(expected, rel=1e-12)
+    assert row["reflex_rel_err"] == pytest.approx(expected / float(a.max()), rel=1e-12)
+    ex = res.excitation[:, :, 3:]  # BIClong, BICshort, BRA: the reflex muscles (columns 3..5)
+    assert [res.muscle_names[i] for i in range(3, 6)] == list(res.reflex_muscles)
+    m = res.on_ramp[1]
+    expected_ex = float(((ex[2][m] - ex[1][m]) ** 2).mean().sqrt() / ex[1][m].max())
+    assert row["excitation_rel_err"] == pytest.approx(expected_ex, rel=1e-12)
+
+
+def test_saturated_trials_are_counted_apart(plant, norms):
+    """A robot that cannot apply the torque saturates: the trial is counted, its error never used."""
+    from dataclasses import replace
+
+    from train.evaluate import compare_trial, passive_analysis, summarise_split
+
+    weak = replace(_protocol(norms), robot=replace(_protocol(norms).robot, torque_limit_nm=1.0))
+    trials = [Trial(spasticity_preset("length", 3.0), 90.0)]
+    with torch.no_grad():
+        eq = run_stretch(trials, weak, plant=plant)
+        other = run_stretch([Trial(spasticity_preset("length", 1.0), 90.0)], weak, plant=plant)
+    passive = passive_analysis(weak, [90.0], plant)
+    row = compare_trial(passive, eq, other, 0)
+    assert row["saturated"] and row["saturated_eq"]
+    good = dict(row, saturated=False, out_of_range=False, small_reflex=False, reflex_rel_err=0.05,
+                excitation_rel_err=0.02)
+    small = dict(good, small_reflex=True, reflex_rel_err=None, excitation_rel_err=None, reflex_rmse_nm=0.07,
+                 excitation_rmse=0.003)
+    s = summarise_split([row, good, dict(good, reflex_rel_err=0.08), small])
+    assert s["n_trials"] == 4 and s["n_saturated"] == 1 and s["n_small_reflex"] == 1 and s["n_rel"] == 2
+    assert s["reflex_rel_err"] == 0.08 and s["reflex_rel_err_mean"] == pytest.approx(0.065)  # worst, not mean
+    assert s["small_reflex_abs_err_nm"] == 0.07 and s["small_excitation_abs_err"] == 0.003
+    assert summarise_split([row])["reflex_rel_err"] is None  # never a number from a clamped trace
+
+
+def test_held_out_splits_are_really_held_out():
+    cfg = ReflexTrainConfig()
+    assert all(not min(cfg.train_gains) <= g <= max(cfg.train_gains) for g in cfg.eval_gains)
+    with pytest.raises(ValueError, match=r"eval_gains \[1.5\] lie inside the trained gain range"):
+        ReflexTrainConfig(eval_gains=(1.5, 3.0))
+    with pytest.raises(ValueError, match="eval_thresholds .* not be held out"):
+        ReflexTrainConfig(eval_thresholds=(0.2,))
+    with pytest.raises(ValueError, match="torque_eval_velocities .* not be held out"):
+        ReflexTrainConfig(torque_eval_velocities=(30.0,))
+
+
+def test_relabelling_keeps_held_out_thresholds_out():
+    from train.reflex import _regain
+
+    cond = stack_condition([spasticity_preset("hybrid", 1.0, 0.1)] * 500, 3)
+    g = torch.Generator().manual_seed(0)
+    new = _regain(cond, torch.tensor([1.0, 2.0]), g, (1.0, 2.0), torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64))
+    gains, lams = new[..., 0], new[..., 3]
+    assert bool(((gains >= 1.0) & (gains <= 2.0)).all()) and float(gains.std()) > 0.2  # uniform in [1, 2]
+    assert torch.equal(new[..., 1], gains) and torch.equal(new[..., 2], torch.zeros_like(gains))  # hybrid: l+v
+    assert set(lams.flatten().tolist()) == {0.1, 0.2, 0.3, 0.4} and torch.equal(new[..., 4], lams)
+
+
+# ----------------------------------------------------------------------------------- learning from torque (issue 15)
+@pytest.fixture(scope="module")
+def torque_setup(plant, norms):
+    """Patients' T_s curves on a short stretch (80 -> 100 deg) at 90 deg/s."""
+    from train.from_torque import patient_curves
+
+    protocol = StretchProtocol(start_deg=80.0, end_deg=100.0, hold_before_s=0.02, hold_after_s=0.02,
+                               normalizers=norms)
+    patients = {"length": (2.0, 0.1), "velocity": (1.5, 0.1)}
+    curves, bad, passive = patient_curves(plant, protocol, None, [90.0], patients)
+    return protocol, curves, bad, passive
+
+
+def test_patient_curves_are_the_fitting_loss_definition(plant, torque_setup):
+    """The fitting loss (an independent implementation of T_s) at the patient's true parameters
+    reproduces the patient's curve; a joint loss gives each fit's own RMSE and gradient."""
+    from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
+    from train.from_torque import JointStretchLoss
+
+    protocol, curves, bad, passive = torque_setup
+    assert not any(bad[m][90.0] for m in bad) and curves["length"][90.0].torque_nm.max() > 0.5
+    losses = {m: StretchLoss([curves[m][90.0]], default_fit_parameters(m), spasticity_preset(m, 1.0), protocol,
+                             plant=plant, passive=passive) for m in ("length", "velocity")}
+    for m, loss in losses.items():  # the patients' own (G, λ)
+        truth = torch.tensor([[{"length": 2.0, "velocity": 1.5}[m], 0.1]], dtype=torch.float64)
+        assert float(loss(truth)) < 1e-9, m
+    joint = JointStretchLoss(losses)
+    values = torch.tensor([[1.3, 0.2, 0.8, 0.15]], dtype=torch.float64, requires_grad=True)
+    per = joint.per_loss_rmse(values)
+    alone = torch.stack([losses["length"](values[:, :2]), losses["velocity"](values[:, 2:])], dim=1)
+    assert torch.allclose(per, alone, rtol=1e-10, atol=0)
+    (g_joint,) = torch.autograd.grad(joint(values).pow(2).sum(), values)
+    (g_alone,) = torch.autograd.grad(alone.pow(2).sum(), values)
+    assert torch.allclose(g_joint, g_alone, rtol=1e-8, atol=1e-12)
+    assert [p.name for p in joint.parameters] == ["length/gain", "length/threshold", "velocity/gain",
+                                                  "velocity/threshold"]
+
+
+def test_neural_torque_loss_of_a_silent_network_is_the_reflexes_off_error(plant, norms, torque_setup):
+    """A network with no output is a reflexes-off arm: its loss is the fitting loss at G = 0,
+    squared and over the curve's squared peak."""
+    from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
+    from train.from_torque import NeuralTorqueLoss, make_torque_net
+
+    protocol, curves, _, passive = torque_setup
+    net = make_torque_net("mlp", norms)
+    with torch.no_grad():
+        net.head.bias.fill_(-10.0)
+    target = [curves["length"][90.0]]
+    loss = NeuralTorqueLoss({"p": target}, protocol, plant, passive)
+    with torch.no_grad():
+        value, per = loss({"p": net})
+    ref = StretchLoss(target, default_fit_parameters("length"), spasticity_preset("length", 1.0), protocol,
+                      plant=plant, passive=passive)
+    off = float(ref(torch.tensor([[0.0, 0.1]], dtype=torch.float64)))
+    peak = float(curves["length"][90.0].torque_nm.max())
+    assert per["p"] == pytest.approx(off ** 2 / peak ** 2, rel=1e-9)
+    assert float(value) == pytest.approx(per["p"], rel=1e-12)
+
+
+def test_train_reflex_writes_the_issue_schema(tmp_path):
+    """A tiny end-to-end run of ``python -m train.reflex``: metrics.json in issue 15's schema, figures."""
+    from train.reflex import main
+
+    args = ["--out", str(tmp_path), "--models", "length", "--archs", "mlp", "--end-deg", "100",
+            "--train-velocities", "90", "--eval-velocities", "60", "--split-velocities", "90",
+            "--train-thresholds", "0.1", "--eval-thresholds", "0.2", "--imitation-steps", "20",
+            "--imitation-batch", "64", "--hidden", "8", "--layers", "1",
+            "--torque-velocities", "90", "--torque-eval-velocities", "60", "--torque-end-deg", "110",
+            "--torque-iters", "1", "--torque-fit-iters", "1", "--torque-mcpherson", "false", "--progress", "false"]
+    assert main(args) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    splits = m["imitation"]["length"]["mlp"]
+    assert set(splits) == {"train", "heldout_gain", "heldout_threshold", "heldout_velocity", "other_profile",
+                           "other_delay"}
+    for s in splits.values():
+        assert {"reflex_rel_err", "excitation_rel_err", "n_trials", "n_saturated"} <= set(s)
+        assert s["n_trials"] >= 1
+    ft = m["from_torque"]["length"]["mlp"]
+    assert set(ft["equation_fit_rel_err"]) == {"length", "velocity", "force", "hybrid"}
+    assert "reflex_rel_err" in ft["heldout_velocity"]
+    assert ft["heldout_velocity"]["per_velocity"]["60"]["peak_nm"] > 0.5
+    assert (tmp_path / "from_torque_heldout.png").stat().st_size > 0
+    assert len(list(tmp_path.glob("imitation_*.png"))) == 3

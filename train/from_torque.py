@@ -112,7 +112,7 @@ def patient_curves(plant: ElbowPlant, protocol: StretchProtocol, passive: Passiv
     if passive is None:  # the fitting loss' reflexes-off terms (the analysis' T_e, b_v, I_eff)
         dummy = [ReferenceCurve(float(v), grid, np.zeros_like(grid)) for v in velocities]
         passive = StretchLoss(dummy, default_fit_parameters("length"), spasticity_preset("length", 1.0), protocol,
-                              plant=plant).passive
+                              plant=plant, baseline_velocity_deg_s=min(velocities)).passive
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", LimitWarning)
         res = run_stretch(trials, protocol, plant=plant)
@@ -269,7 +269,7 @@ def make_torque_net(arch: str, norms: ReflexNormalizers, dtype=torch.float64, se
 
 
 def train_from_torque(nets: dict[str, NeuralReflex], loss: NeuralTorqueLoss, *, iters: int, lr: float = 1e-2,
-                      grad_clip: float = 1.0, progress: bool = False) -> dict[str, list[float]]:
+                      grad_clip: float = 1.0, progress: bool = False, log=None) -> dict[str, list[float]]:
     """Adam through the plant; every network keeps its own best iterate. Returns each loss history."""
     from tqdm.auto import tqdm
 
@@ -280,6 +280,8 @@ def train_from_torque(nets: dict[str, NeuralReflex], loss: NeuralTorqueLoss, *, 
         last = it == iters
         with torch.set_grad_enabled(not last):
             total, per = loss(nets)
+        if log is not None and (it % 5 == 0 or last):
+            log(f"    from torque, iteration {it}: " + ", ".join(f"{k} {v:.3g}" for k, v in per.items()), flush=True)
         for k, v in per.items():
             history[k].append(v)
             if math.isfinite(v) and v < best[k][0]:
@@ -352,7 +354,7 @@ def run_from_torque(cfg, plant: ElbowPlant, out: Path, log=print) -> tuple[dict[
     from .common import Timer
 
     timer = Timer()
-    norms = derive_normalizers(plant)  # the default stretch's (80 -> 160 deg), as the imitation networks
+    norms = derive_normalizers(plant)  # the default stretch's (80 -> 160 deg) for every stretch length
     protocol = torque_protocol(cfg, norms)
     grid = angle_grid(protocol)
     v_train, v_eval = tuple(cfg.torque_velocities), tuple(cfg.torque_eval_velocities)
@@ -389,7 +391,7 @@ def run_from_torque(cfg, plant: ElbowPlant, out: Path, log=print) -> tuple[dict[
     nloss = NeuralTorqueLoss({k: targets[k.split("|")[0]] for k in nets}, protocol, plant, passive,
                              compile=cfg.compile)
     with timer("neural_s"):
-        hist = train_from_torque(nets, nloss, iters=cfg.torque_iters, progress=cfg.progress)
+        hist = train_from_torque(nets, nloss, iters=cfg.torque_iters, progress=cfg.progress, log=log)
     log(f"  neural from torque: {len(nets)} networks, {cfg.torque_iters} iterations, "
         f"{timer.sections['neural_s']:.0f} s", flush=True)
 

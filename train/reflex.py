@@ -108,6 +108,7 @@ class ReflexTrainConfig:
     eval_threshold: float = 0.1  # λ of the gain, velocity, profile and delay splits
     other_delay_s: float = 0.060  # the "another reflex delay" split
     other_period_s: float = 0.020  # the other profile (published): reflex every 20 ms (ZOH), no delay
+    end_deg: float = 160.0  # the stretch ends here (80 -> end_deg); the normalisers are derived for it
     hold_before_s: float = 0.1
     hold_after_s: float = 0.1
     delay_s: float = 0.030
@@ -132,6 +133,7 @@ class ReflexTrainConfig:
     plant_velocities: tuple[float, ...] = ()  # empty: the train velocities
     plant_grad_clip: float = 1.0
     compile: bool = False  # run the through-the-plant rollouts with torch.compile (run_stretch(compile=True))
+    imitation: bool = True  # False skips part 1 (imitation and its evaluation)
     # learning from torque curves (train.from_torque); False skips it
     from_torque: bool = True
     torque_velocities: tuple[float, ...] = (30.0, 60.0, 90.0)
@@ -201,6 +203,8 @@ class ReflexTrainConfig:
                 raise ValueError(f"{name} must be > 0, got {v}")
         if not (0 <= self.jitter and 0 <= self.augment_fraction <= 1):
             raise ValueError("jitter must be ≥ 0 and augment_fraction in [0, 1]")
+        if not 90.0 <= self.end_deg <= 160.0:
+            raise ValueError(f"end_deg must lie in [90, 160] deg, got {self.end_deg}")
         if not 100.0 < self.torque_end_deg <= 160.0:
             raise ValueError(f"torque_end_deg must lie in (100, 160] deg, got {self.torque_end_deg}")
         # architecture fields are checked by NeuralReflexConfig
@@ -214,12 +218,11 @@ class ReflexTrainConfig:
 
 # ------------------------------------------------------------------------------------ building blocks
 def make_protocol(cfg: ReflexTrainConfig, plant: ElbowPlant) -> tuple[StretchProtocol, ReflexNormalizers]:
-    """The training protocol (paper defaults except the holds and the delay) with its derived
-    normalisers fixed explicitly (the networks store the same ones)."""
-    base = StretchProtocol(hold_before_s=cfg.hold_before_s, hold_after_s=cfg.hold_after_s,
-                           reflex=ReflexConfig(delay_s=cfg.delay_s))
+    """The training protocol (paper defaults except the holds, the end angle and the delay) with its
+    derived normalisers fixed explicitly (the networks store the same ones)."""
+    base = StretchProtocol(end_deg=cfg.end_deg)
     norms = derive_normalizers(plant, base.reflex.muscles, base.start_deg, base.end_deg)
-    return StretchProtocol(hold_before_s=cfg.hold_before_s, hold_after_s=cfg.hold_after_s,
+    return StretchProtocol(end_deg=cfg.end_deg, hold_before_s=cfg.hold_before_s, hold_after_s=cfg.hold_after_s,
                            reflex=ReflexConfig(delay_s=cfg.delay_s), normalizers=norms), norms
 
 
@@ -790,7 +793,7 @@ def run(cfg: ReflexTrainConfig, out: str | Path) -> dict[str, Any]:
     plant = ElbowPlant(gravity=False)
     protocol, norms = make_protocol(cfg, plant)
     log = print
-    nets, history = train_imitation_nets(cfg, protocol, plant, norms, gen, timer, log)
+    nets, history = train_imitation_nets(cfg, protocol, plant, norms, gen, timer, log) if cfg.imitation else ({}, {})
     for arch, by in nets.items():
         for m, net in by.items():
             save_checkpoint(net, out / "checkpoints" / f"{arch}_{m}.pt",
@@ -800,7 +803,7 @@ def run(cfg: ReflexTrainConfig, out: str | Path) -> dict[str, Any]:
                                       "train_velocities": list(cfg.train_velocities)})
     metrics: dict[str, Any] = {}
     rows: list[dict[str, Any]] = []
-    if cfg.evaluate:
+    if cfg.evaluate and cfg.imitation:
         with timer("evaluation_s"):
             for k, group in enumerate(eval_groups(cfg, protocol)):
                 log(f"  evaluating '{group.name}': {len(group.trials)} trials x {len(nets)} architectures", flush=True)
