@@ -391,7 +391,8 @@ def run_from_torque(cfg, plant: ElbowPlant, out: Path, log=print) -> tuple[dict[
     nloss = NeuralTorqueLoss({k: targets[k.split("|")[0]] for k in nets}, protocol, plant, passive,
                              compile=cfg.compile)
     with timer("neural_s"):
-        hist = train_from_torque(nets, nloss, iters=cfg.torque_iters, progress=cfg.progress, log=log)
+        hist = train_from_torque(nets, nloss, iters=cfg.torque_iters, lr=cfg.torque_lr,
+                                 progress=cfg.progress, log=log)
     log(f"  neural from torque: {len(nets)} networks, {cfg.torque_iters} iterations, "
         f"{timer.sections['neural_s']:.0f} s", flush=True)
 

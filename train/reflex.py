@@ -139,6 +139,7 @@ class ReflexTrainConfig:
     torque_velocities: tuple[float, ...] = (30.0, 60.0, 90.0)
     torque_eval_velocities: tuple[float, ...] = (10.0, 45.0, 75.0)
     torque_iters: int = 60
+    torque_lr: float = 2e-2  # Adam, the from-torque networks
     torque_fit_iters: int = 40
     torque_end_deg: float = 150.0
     torque_mcpherson: bool = True
@@ -197,7 +198,7 @@ class ReflexTrainConfig:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
         if self.gru_burn_in >= self.gru_window:
             raise ValueError(f"gru_burn_in ({self.gru_burn_in}) must be smaller than gru_window ({self.gru_window})")
-        for name in ("imitation_lr", "plant_lr", "plant_ramp_s", "plant_grad_clip"):
+        for name in ("imitation_lr", "plant_lr", "plant_ramp_s", "plant_grad_clip", "torque_lr"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
