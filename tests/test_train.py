@@ -317,15 +317,15 @@ def test_training_configs_with_unknown_or_bad_fields_are_rejected(tmp_path):
     with pytest.raises(ConfigError, match="typo_field"):
         load_config(ReflexTrainConfig, tmp_path / "c.json")
     with pytest.raises(ConfigError, match="not held out"):
-        load_config(ReflexTrainConfig, {"eval_velocities": [30.0]})
+        load_config(ReflexTrainConfig, {"eval_velocities": [40.0]})
     with pytest.raises(ConfigError, match="models must be"):
         load_config(ReflexTrainConfig, {"models": ["spastic"]})
     with pytest.raises(ConfigError, match=r"unknown field\(s\) \['horizon'\]"):
         load_config(VoluntaryTrainConfig, {"horizon": 1.0})
     with pytest.raises(ConfigError, match="not held out"):
         load_config(VoluntaryTrainConfig, {"eval_targets_deg": [60.0]})
-    cfg = load_config(ReflexTrainConfig, {"train_gains": [1, 3]}, {"plant_iters": 3})
-    assert cfg.train_gains == (1, 3) and cfg.plant_iters == 3
+    cfg = load_config(ReflexTrainConfig, {"train_gains": [1, 2.5]}, {"plant_iters": 3})
+    assert cfg.train_gains == (1, 2.5) and cfg.plant_iters == 3
 
 
 def test_imitation_data_with_nan_is_rejected(recorded):
@@ -342,6 +342,8 @@ def test_imitation_data_with_nan_is_rejected(recorded):
 
 
 def test_bad_module_configs_are_rejected(norms):
+    with pytest.raises(ValueError, match="conditioning must be .film., .gain. or .concat."):
+        NeuralReflexConfig(conditioning="mul")
     with pytest.raises(ValueError, match="hidden must be an integer"):
         NeuralReflexConfig(hidden=0)
     with pytest.raises(ValueError, match="per-trial normalisers"):
@@ -424,9 +426,9 @@ def test_held_out_splits_are_really_held_out():
     assert all(not min(cfg.train_gains) <= g <= max(cfg.train_gains) for g in cfg.eval_gains)
     with pytest.raises(ValueError, match=r"eval_gains \[1.5\] lie inside the trained gain range"):
         ReflexTrainConfig(eval_gains=(1.5, 3.0))
-    with pytest.raises(ValueError, match="eval_thresholds .* not be held out"):
+    with pytest.raises(ValueError, match="eval_thresholds .* not held out"):
         ReflexTrainConfig(eval_thresholds=(0.2,))
-    with pytest.raises(ValueError, match="torque_eval_velocities .* not be held out"):
+    with pytest.raises(ValueError, match="torque_eval_velocities .* not held out"):
         ReflexTrainConfig(torque_eval_velocities=(30.0,))
 
 
@@ -526,3 +528,27 @@ def test_train_reflex_writes_the_issue_schema(tmp_path):
     assert ft["heldout_velocity"]["per_velocity"]["60"]["peak_nm"] > 0.5
     assert (tmp_path / "from_torque_heldout.png").stat().st_size > 0
     assert len(list(tmp_path.glob("imitation_*.png"))) == 3
+
+
+@pytest.mark.parametrize("arch", ["mlp", "gru"])
+def test_gain_conditioning_is_proportional_to_the_gain(norms, arch):
+    """conditioning="gain" has E5's structure Σ_k G_k·s_k: no reflex at G = 0, exactly 3x the
+    pre-clip output at 3x the gain (for every feedback and threshold), unlike FiLM's affine gate."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(4, 6, 3, generator=g, dtype=torch.float64)
+    l, v, f = 0.3 + 0.02 * x, 0.5 * x - 0.1, 300 * x
+    for conditioning, proportional in (("gain", True), ("film", False)):
+        net = _net(norms, arch, seed=7, conditioning=conditioning)
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.05 * torch.randn(p.shape, generator=g, dtype=p.dtype))  # any weights
+
+        def raw(gain):
+            cond = stack_condition([spasticity_preset("hybrid", gain, 0.25)] * 4, 3)
+            return net.sequence(l, v, f, cond, clip=False)[0]
+
+        err = float((raw(3.0) - 3 * raw(1.0)).abs().max())
+        if proportional:
+            assert err < 1e-12 and float(raw(0.0).abs().max()) == 0.0
+        else:
+            assert err > 1e-3  # FiLM's intercept: affine, not proportional

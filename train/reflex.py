@@ -176,13 +176,12 @@ class ReflexTrainConfig:
         lo, hi = min(self.train_gains), max(self.train_gains)
         inside = [g for g in self.eval_gains if lo <= g <= hi]
         if inside:
-            raise ValueError(f"eval_gains {inside} lie inside the trained gain range [{lo}, {hi}]: they would not be "
-                             "held out")
+            raise ValueError(f"eval_gains {inside} lie inside the trained gain range [{lo}, {hi}]: not held out")
         for a, b in (("train_thresholds", "eval_thresholds"), ("train_velocities", "eval_velocities"),
                      ("torque_velocities", "torque_eval_velocities")):
             overlap = set(getattr(self, a)) & set(getattr(self, b))
             if overlap:
-                raise ValueError(f"{b} {sorted(overlap)} are also {a}: they would not be held out")
+                raise ValueError(f"{b} {sorted(overlap)} are also {a}: not held out")
         if not 0 <= self.eval_threshold <= 1:
             raise ValueError(f"eval_threshold must lie in [0, 1], got {self.eval_threshold}")
         for name in ("delay_s", "other_delay_s"):

@@ -149,6 +149,13 @@ class NeuralReflexConfig:
     hidden features are scaled by an affine function of all six, ``h * (1 + W c + b)``, before the
     linear output layer — so the excitation before the clip is *affine in the gains* for a given
     feedback, as in E5, and a gain between two trained gains is interpolated, not guessed.
+    Affine is *not* proportional: the FiLM output keeps a gain-independent intercept, which data at
+    G ∈ [1, 2] pins only approximately, and its error grows with the distance from the trained gains.
+    ``"gain"``: E5's own structure, ``raw = Σ_k G_k · head_k(h(x, λ))`` with one head per feedback
+    type k (length, velocity, force) — the thresholds are trunk inputs, the gains multiply: zero
+    excitation at G = 0 and exact proportionality in each gain hold by construction, so a held-out
+    gain *outside* the trained range is an exact rescaling of what was learned (measured in the
+    README, "Learned reflexes").
     ``"concat"``: all six are plain trunk inputs (the network may use the gains non-linearly). activation: ``relu`` (default: the equations are
     piecewise linear), ``tanh``, ``silu``, ``elu``. leak: gradient slope of the output clip outside
     [0, 1] (value unaffected; default 0. Imitation trains on the pre-clip output with a loss that
@@ -175,8 +182,9 @@ class NeuralReflexConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"NeuralReflexConfig.{name} must be an integer ≥ 1, got {v!r}")
-        if self.conditioning not in ("film", "concat"):
-            raise ValueError(f"NeuralReflexConfig.conditioning must be 'film' or 'concat', got {self.conditioning!r}")
+        if self.conditioning not in ("film", "gain", "concat"):
+            raise ValueError(f"NeuralReflexConfig.conditioning must be 'film', 'gain' or 'concat', "
+                             f"got {self.conditioning!r}")
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"NeuralReflexConfig.activation must be one of {sorted(_ACTIVATIONS)}, "
                              f"got {self.activation!r}")
@@ -261,7 +269,7 @@ class NeuralReflex(nn.Module):
                                  f"got {value.tolist()}")
             self.register_buffer(name, value.clone())
         self.register_buffer("muscle_code", torch.eye(R, dtype=dtype, device=device))
-        n_cond = len(ReflexParams.THRESHOLDS) if config.conditioning == "film" else len(PARAM_FIELDS)
+        n_cond = len(ReflexParams.THRESHOLDS) if config.conditioning in ("film", "gain") else len(PARAM_FIELDS)
         self.n_features = 3 + n_cond + R
         c = config
         self.encoder = _mlp(self.n_features, c.hidden, c.layers, None, c.activation)
@@ -274,13 +282,18 @@ class NeuralReflex(nn.Module):
             with torch.no_grad():
                 self.film.weight.mul_(0.1)
                 self.film.bias.zero_()
-        self.head = nn.Linear(n_head, 1)
+        # "gain": one output per feedback type, weighted by its gain (E5: Σ_k G_k · s_k)
+        self.head = nn.Linear(n_head, len(ReflexParams.GAINS) if c.conditioning == "gain" else 1)
         self.to(dtype=dtype, device=device)
 
     def _head(self, h: torch.Tensor, condition: torch.Tensor, clip: bool = True) -> torch.Tensor:
         if self.config.conditioning == "film":
             h = h * (1 + self.film(condition.expand(*h.shape[:-1], condition.shape[-1])))
-        raw = self.head(h).squeeze(-1)
+        if self.config.conditioning == "gain":
+            gains = condition[..., : len(ReflexParams.GAINS)].expand(*h.shape[:-1], len(ReflexParams.GAINS))
+            raw = (self.head(h) * gains).sum(-1)
+        else:
+            raw = self.head(h).squeeze(-1)
         return leaky_clip(raw, self.config.leak) if clip else raw
 
     # ---------------------------------------------------------------- helpers
@@ -311,7 +324,7 @@ class NeuralReflex(nn.Module):
         gains enter through the FiLM gate only), and the muscle code."""
         x = torch.stack([(length - self.l_0) / self.l_r, velocity / self.v_max, force / self.f_max], dim=-1)
         lead = x.shape[:-1]
-        if self.config.conditioning == "film":
+        if self.config.conditioning in ("film", "gain"):
             condition = condition[..., len(ReflexParams.GAINS):]
         cond = condition.expand(*lead, condition.shape[-1])
         code = self.muscle_code.expand(*lead, self.n_muscles)
