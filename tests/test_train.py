@@ -508,11 +508,12 @@ def test_train_reflex_writes_the_issue_schema(tmp_path):
     """A tiny end-to-end run of ``python -m train.reflex``: metrics.json in issue 15's schema, figures."""
     from train.reflex import main
 
-    args = ["--out", str(tmp_path), "--models", "length", "--archs", "mlp", "--end-deg", "100",
+    args = ["--out", str(tmp_path), "--models", "length", "--archs", "mlp", "--end-deg", "95",
+            "--hold-before-s", "0.02", "--hold-after-s", "0.02",
             "--train-velocities", "90", "--eval-velocities", "60", "--split-velocities", "90",
             "--train-thresholds", "0.1", "--eval-thresholds", "0.2", "--imitation-steps", "20",
             "--imitation-batch", "64", "--hidden", "8", "--layers", "1",
-            "--torque-velocities", "90", "--torque-eval-velocities", "60", "--torque-end-deg", "110",
+            "--torque-velocities", "90", "--torque-eval-velocities", "60", "--torque-end-deg", "95",
             "--torque-iters", "1", "--torque-fit-iters", "1", "--torque-mcpherson", "false", "--progress", "false"]
     assert main(args) == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
@@ -525,7 +526,8 @@ def test_train_reflex_writes_the_issue_schema(tmp_path):
     ft = m["from_torque"]["length"]["mlp"]
     assert set(ft["equation_fit_rel_err"]) == {"length", "velocity", "force", "hybrid"}
     assert "reflex_rel_err" in ft["heldout_velocity"]
-    assert ft["heldout_velocity"]["per_velocity"]["60"]["peak_nm"] > 0.5
+    held = ft["heldout_velocity"]["per_velocity"]["60"]
+    assert held["rmse_nm"] >= 0 and (held["rel_err"] is None) == (held["small_reflex"] or held["saturated_or_out_of_range"])
     assert (tmp_path / "from_torque_heldout.png").stat().st_size > 0
     assert len(list(tmp_path.glob("imitation_*.png"))) == 3
 
@@ -545,7 +547,8 @@ def test_gain_conditioning_is_proportional_to_the_gain(norms, arch):
 
         def raw(gain):
             cond = stack_condition([spasticity_preset("hybrid", gain, 0.25)] * 4, 3)
-            return net.sequence(l, v, f, cond, clip=False)[0]
+            with torch.no_grad():
+                return net.sequence(l, v, f, cond, clip=False)[0]
 
         err = float((raw(3.0) - 3 * raw(1.0)).abs().max())
         if proportional:

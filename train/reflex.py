@@ -205,8 +205,8 @@ class ReflexTrainConfig:
             raise ValueError("jitter must be ≥ 0 and augment_fraction in [0, 1]")
         if not 90.0 <= self.end_deg <= 160.0:
             raise ValueError(f"end_deg must lie in [90, 160] deg, got {self.end_deg}")
-        if not 100.0 < self.torque_end_deg <= 160.0:
-            raise ValueError(f"torque_end_deg must lie in (100, 160] deg, got {self.torque_end_deg}")
+        if not 90.0 <= self.torque_end_deg <= 160.0:
+            raise ValueError(f"torque_end_deg must lie in [90, 160] deg, got {self.torque_end_deg}")
         # architecture fields are checked by NeuralReflexConfig
         for arch in self.archs:
             self.net_config("custom", arch)
