@@ -2,10 +2,10 @@
 
 What is compared, per trial (both runs share the protocol, the trajectory and the time grid):
 
-* the **reflex torque** ``T_s`` — the analysis' definition (:mod:`torchelbow.experiment.analysis`,
-  ``StretchAnalysis.reflex_torque_series``: ``T_total - T_e(θ) - T_v - T_i``, with ``T_e``, ``b_v``
-  and ``I_eff`` from reflexes-off runs of the same protocol, see :func:`passive_analysis`) — on the
-  equation run's ramp; ``reflex_rel_err`` = RMSE(``T_s,nn - T_s,eq``) / ``max T_s,eq``;
+* the **reflex torque** ``T_s`` — THE definition, :func:`torchelbow.experiment.analysis.reflex_torque`
+  with the terms :func:`~torchelbow.experiment.analysis.reflex_torque_terms` computes from
+  reflexes-off runs of the same protocol (:func:`passive_analysis`; ``T_total - T_e(θ) - T_v - T_i``
+  under the protocol's default "decomposition") — on the equation run's ramp; ``reflex_rel_err`` = RMSE(``T_s,nn - T_s,eq``) / ``max T_s,eq``;
 * the **reflex excitation** of the reflex muscles (what the law sent, after the loop's clip) on the
   ramp; ``excitation_rel_err`` = RMSE over steps and muscles / its peak in the equation run.
 
@@ -29,31 +29,36 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchelbow.experiment.analysis import StretchAnalysis, analyze
+from torchelbow.experiment.analysis import ReflexTorqueTerms, reflex_torque as _reflex_torque, reflex_torque_terms
 from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, run_stretch
 from torchelbow.control.reflex import spasticity_preset
 
 __all__ = ["SMALL_REFLEX_NM", "passive_analysis", "reflex_torque", "reflex_excitation", "compare_trial",
-           "summarise_split", "slice_result", "worst_finite"]
+           "summarise_split", "slice_result", "worst_finite", "reflex_torque_all"]
 
 #: below this equation reflex peak (N·m) a trial's errors are reported in absolute terms only
 SMALL_REFLEX_NM = 0.5
 
 
-def passive_analysis(protocol: StretchProtocol, velocities_deg_s: Sequence[float], plant) -> StretchAnalysis:
-    """The analysis of reflexes-off runs at ``velocities_deg_s`` (one batch): its ``T_e``, viscous
-    damping and inertia define ``T_s`` for any run of the same protocol and trajectory at those
-    velocities (the reflex timing does not matter: no reflex)."""
+def passive_analysis(protocol: StretchProtocol, velocities_deg_s: Sequence[float], plant) -> ReflexTorqueTerms:
+    """The reflex-torque terms (:func:`~torchelbow.experiment.analysis.reflex_torque_terms`) of
+    reflexes-off runs at ``velocities_deg_s`` (one batch): they define ``T_s`` for any run of the
+    same protocol and trajectory at those velocities (the reflex timing does not matter: no reflex)."""
     trials = [Trial(spasticity_preset("none"), float(v), "reflex-off") for v in sorted(set(velocities_deg_s))]
     with torch.no_grad():
         off = run_stretch(trials, protocol, plant=plant)
-    return analyze(off, plant=plant)
+    return reflex_torque_terms(off, plant=plant)[0]
 
 
-def reflex_torque(passive: StretchAnalysis, result: StretchResult, b: int) -> np.ndarray:
-    """``T_s`` (T_b,) of trial ``b`` of ``result`` at every valid step, by the analysis' own formula
-    (``StretchAnalysis.reflex_torque_series``) with ``passive``'s baseline and corrections."""
-    return replace(passive, result=result).reflex_torque_series(b)[1]
+def reflex_torque_all(terms: ReflexTorqueTerms, result: StretchResult) -> np.ndarray:
+    """(B, T) ``T_s`` of every trial of ``result`` at every step (float64 numpy)."""
+    with torch.no_grad():
+        return _reflex_torque(result, terms).detach().to("cpu", torch.float64).numpy()
+
+
+def reflex_torque(terms: ReflexTorqueTerms, result: StretchResult, b: int) -> np.ndarray:
+    """``T_s`` (T_b,) of trial ``b`` of ``result`` at its valid steps."""
+    return reflex_torque_all(terms, result)[b, : int(result.n_steps[b])]
 
 
 def reflex_excitation(result: StretchResult, b: int) -> np.ndarray:
@@ -67,11 +72,15 @@ def _out_of_range(result: StretchResult, b: int) -> tuple[bool, bool]:
     return bool(result.saturated[b]), bool(result.record.left_joint_range[b])
 
 
-def compare_trial(passive: StretchAnalysis, eq: StretchResult, nn: StretchResult, b: int) -> dict[str, Any]:
-    """Errors of trial ``b`` of ``nn`` against the same trial of ``eq`` (see the module docstring)."""
+def compare_trial(terms: ReflexTorqueTerms, eq: StretchResult, nn: StretchResult, b: int,
+                  ts_eq: np.ndarray | None = None, ts_nn: np.ndarray | None = None) -> dict[str, Any]:
+    """Errors of trial ``b`` of ``nn`` against the same trial of ``eq`` (see the module docstring).
+    ``ts_eq``/``ts_nn``: the runs' (B, T) ``T_s`` if already computed (:func:`reflex_torque_all`)."""
     n = min(int(eq.n_steps[b]), int(nn.n_steps[b]))
     ramp = eq.on_ramp[b, :n].cpu().numpy()
-    ts_eq, ts_nn = reflex_torque(passive, eq, b)[:n][ramp], reflex_torque(passive, nn, b)[:n][ramp]
+    ts_eq = reflex_torque_all(terms, eq) if ts_eq is None else ts_eq
+    ts_nn = reflex_torque_all(terms, nn) if ts_nn is None else ts_nn
+    ts_eq, ts_nn = ts_eq[b, :n][ramp], ts_nn[b, :n][ramp]
     ex_eq, ex_nn = reflex_excitation(eq, b)[:n][ramp], reflex_excitation(nn, b)[:n][ramp]
     sat_eq, left_eq = _out_of_range(eq, b)
     sat_nn, left_nn = _out_of_range(nn, b)

@@ -65,7 +65,7 @@ from torchelbow.control.reflex import (
 from torchelbow.sim.rollout import LimitWarning
 from torchelbow.control.trajectory import RampAndHold
 
-from .evaluate import compare_trial, passive_analysis, reflex_torque, slice_result as _slice_result, summarise_split
+from .evaluate import compare_trial, passive_analysis, reflex_torque_all, slice_result as _slice_result, summarise_split
 from .common import (
     ConfigError,
     Timer,
@@ -651,8 +651,9 @@ def evaluate_group(group: EvalGroup, nets: dict[str, dict[str, NeuralReflex]], p
     rows = []
     for k, arch in enumerate(archs):
         nn_k = _slice_result(nn_all, k * B, (k + 1) * B)
+        ts_eq, ts_nn = reflex_torque_all(passive, eq), reflex_torque_all(passive, nn_k)
         for b, (t, split) in enumerate(zip(group.trials, group.splits)):
-            r = compare_trial(passive, eq, nn_k, b)
+            r = compare_trial(passive, eq, nn_k, b, ts_eq, ts_nn)
             r.update(model=t.params.model, arch=arch, split=split, group=group.name, velocity_deg_s=t.velocity_deg_s,
                      gain=_gain_of(t.params), threshold=_threshold_of(t.params), label=t.label)
             rows.append(r)
@@ -700,10 +701,11 @@ def plot_imitation(path: Path, group: EvalGroup, runs: dict[str, Any]) -> None:
     cols = [(s, a) for s in splits for a in archs]
     fig, axs = plt.subplots(len(models), len(cols), figsize=(3.6 * len(cols), 2.8 * len(models)), squeeze=False)
     B = len(group.trials)
+    ts_eq_all, ts_nn_all = reflex_torque_all(passive, eq), reflex_torque_all(passive, nn_all)
     for b, (t, s) in enumerate(zip(group.trials, group.splits)):
         m_eq = eq.on_ramp[b].cpu().numpy()
         ang = eq.angle_deg[b].cpu().numpy()
-        ts = reflex_torque(passive, eq, b)
+        ts = ts_eq_all[b, : int(eq.n_steps[b])]
         for k, a in enumerate(archs):
             ax = axs[models.index(t.params.model), cols.index((s, a))]
             n = int(eq.n_steps[b])
@@ -712,7 +714,7 @@ def plot_imitation(path: Path, group: EvalGroup, runs: dict[str, Any]) -> None:
             j = k * B + b
             m_nn = nn_all.on_ramp[j].cpu().numpy()
             n2 = int(nn_all.n_steps[j])
-            ts_nn = reflex_torque(passive, nn_all, j)
+            ts_nn = ts_nn_all[j, :n2]
             ax.plot(nn_all.angle_deg[j].cpu().numpy()[:n2][m_nn[:n2]], ts_nn[m_nn[:n2]], "--", lw=1.0,
                     color=line.get_color())
     for i, model in enumerate(models):
