@@ -129,13 +129,18 @@ def worst_finite(values: Sequence[float | None]) -> float | None:
 
 
 def slice_result(result: StretchResult, start: int, stop: int) -> StretchResult:
-    """Trials ``start:stop`` of a result (views: same protocol, every per-trial series sliced on the
-    batch axis)."""
+    """Trials ``start:stop`` of a result: every per-trial field of the result and of its record
+    (tensors and lists whose first dimension is the batch) sliced, the rest shared."""
     B = len(result.trials)
-    rec = result.record
-    sliced = {f.name: getattr(rec, f.name)[start:stop] for f in fields(rec)
-              if isinstance(getattr(rec, f.name), torch.Tensor) and getattr(rec, f.name).ndim >= 1
-              and getattr(rec, f.name).shape[0] == B}
-    return replace(result, trials=result.trials[start:stop], record=replace(rec, **sliced),
-                   n_steps=result.n_steps[start:stop], ramp_end_s=result.ramp_end_s[start:stop],
-                   reference_deg=result.reference_deg[start:stop])
+
+    def cut(obj):
+        out = {}
+        for f in fields(obj):
+            v = getattr(obj, f.name)
+            if isinstance(v, torch.Tensor) and v.ndim >= 1 and v.shape[0] == B:
+                out[f.name] = v[start:stop]
+            elif isinstance(v, list) and len(v) == B:
+                out[f.name] = v[start:stop]
+        return out
+
+    return replace(result, **cut(result), record=replace(result.record, **cut(result.record)))

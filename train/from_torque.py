@@ -226,9 +226,13 @@ class NeuralTorqueLoss:
             self.trials += [Trial(spasticity_preset("none"), c.velocity_deg_s, key) for c in curves]
             self.spans[key] = (start, len(self.trials))
         dt = plant.dtype
-        self.angles = np.stack([c.angle_deg for cs in targets.values() for c in cs])  # (B, J)
-        self.ref = torch.as_tensor(np.stack([c.torque_nm for cs in targets.values() for c in cs]), dtype=dt)
-        self.scale = {k: max(float(np.abs(np.stack([c.torque_nm for c in cs])).max()), SMALL_REFLEX_NM)
+        flat = [c for cs in targets.values() for c in cs]
+        J = max(c.angle_deg.size for c in flat)  # curves padded to J points (last angle, weight 0)
+        self.angles = np.stack([np.pad(c.angle_deg, (0, J - c.angle_deg.size), mode="edge") for c in flat])
+        self.ref = torch.as_tensor(np.stack([np.pad(c.torque_nm, (0, J - c.torque_nm.size), mode="edge")
+                                             for c in flat]), dtype=dt)
+        self.weights = torch.as_tensor(np.stack([np.arange(J) < c.angle_deg.size for c in flat]), dtype=dt)
+        self.scale = {k: max(float(max(np.abs(c.torque_nm).max() for c in cs)), SMALL_REFLEX_NM)
                       for k, cs in targets.items()}
 
     def law(self, nets: dict[str, NeuralReflex]) -> ConcatLaw:
@@ -248,10 +252,11 @@ class NeuralTorqueLoss:
         a = torch.as_tensor(self.angles, dtype=dt, device=dev)
         te = torch.as_tensor(self.passive.baseline(self.angles), dtype=dt, device=dev)
         pred = interpolate_on_ramp(res, a, reflex_series(self.passive, res)) - te
-        err2 = (pred - self.ref.to(dev)) ** 2
+        w = self.weights.to(dev)
+        err2 = (pred - self.ref.to(dev)) ** 2 * w
         total, per = 0.0, {}
         for k, (lo, hi) in self.spans.items():
-            lk = err2[lo:hi].mean() / self.scale[k] ** 2
+            lk = err2[lo:hi].sum() / w[lo:hi].sum() / self.scale[k] ** 2
             per[k] = float(lk.detach())
             total = total + lk
         return total, per

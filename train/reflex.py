@@ -117,7 +117,7 @@ class ReflexTrainConfig:
     layers: int = 3
     gru_hidden: int = 32
     activation: str = "relu"
-    conditioning: str = "film"
+    conditioning: str = "gain"
     # imitation
     imitation_steps: int = 1500
     imitation_batch: int = 1024

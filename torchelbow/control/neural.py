@@ -145,13 +145,13 @@ class NeuralReflexConfig:
 
     arch: ``"mlp"`` or ``"gru"``. hidden/layers: width and number of hidden layers of the MLP (the
     GRU's encoder). gru_hidden: GRU state size. conditioning: how the six reflex parameters enter.
-    ``"film"`` (default): the thresholds λ are trunk inputs (they shape the response), and the last
+    ``"film"``: the thresholds λ are trunk inputs (they shape the response), and the last
     hidden features are scaled by an affine function of all six, ``h * (1 + W c + b)``, before the
     linear output layer — so the excitation before the clip is *affine in the gains* for a given
     feedback, as in E5, and a gain between two trained gains is interpolated, not guessed.
     Affine is *not* proportional: the FiLM output keeps a gain-independent intercept, which data at
     G ∈ [1, 2] pins only approximately, and its error grows with the distance from the trained gains.
-    ``"gain"``: E5's own structure, ``raw = Σ_k G_k · head_k(h(x, λ))`` with one head per feedback
+    ``"gain"`` (default): E5's own structure, ``raw = Σ_k G_k · head_k(h(x, λ))`` with one head per feedback
     type k (length, velocity, force) — the thresholds are trunk inputs, the gains multiply: zero
     excitation at G = 0 and exact proportionality in each gain hold by construction, so a held-out
     gain *outside* the trained range is an exact rescaling of what was learned (measured in the
@@ -170,7 +170,7 @@ class NeuralReflexConfig:
     layers: int = 3
     gru_hidden: int = 32
     activation: str = "relu"
-    conditioning: str = "film"
+    conditioning: str = "gain"
     leak: float = 0.0
     muscles: tuple[str, ...] = field(default=DEFAULT_REFLEX_MUSCLES)
     model: str = "custom"
