@@ -263,10 +263,12 @@ class NeuralTorqueLoss:
 
 
 def make_torque_net(arch: str, norms: ReflexNormalizers, dtype=torch.float64, seed: int = 0) -> NeuralReflex:
-    """A small unconditioned network (the condition is a patient's: all zeros). The output clip's
-    straight-through leak lets a network that starts with no reflex receive a gradient."""
+    """A small unconditioned network: the condition is a patient's, all zeros, so FiLM's gate is
+    the constant ``1 + b`` (``"gain"`` conditioning would multiply the output by the zero gains). The
+    output clip's straight-through leak lets a network that starts with no reflex receive a gradient."""
     torch.manual_seed(seed)
-    net = NeuralReflex(NeuralReflexConfig(arch=arch, hidden=32, layers=2, gru_hidden=16, leak=0.1), norms, dtype=dtype)
+    net = NeuralReflex(NeuralReflexConfig(arch=arch, hidden=32, layers=2, gru_hidden=16, leak=0.1, conditioning="film"),
+                       norms, dtype=dtype)
     with torch.no_grad():
         net.head.weight.mul_(0.1)
         net.head.bias.fill_(0.0)
