@@ -489,6 +489,12 @@ def test_neural_torque_loss_of_a_silent_network_is_the_reflexes_off_error(plant,
     from train.from_torque import NeuralTorqueLoss, make_torque_net
 
     protocol, curves, _, passive = torque_setup
+    live = make_torque_net("gru", norms)  # its all-zero (patient) condition must not silence it
+    with torch.no_grad():
+        live.head.bias.fill_(0.2)
+        x = torch.full((1, 3), 0.3, dtype=torch.float64)
+        out, _ = live(x, x, 100 * x, stack_condition([spasticity_preset("none")], 3))
+    assert bool((out > 0.1).all())
     net = make_torque_net("mlp", norms)
     with torch.no_grad():
         net.head.bias.fill_(-10.0)
