@@ -304,7 +304,7 @@ def test_wrong_kind_or_file_is_rejected(tmp_path, plant, norms):
     with pytest.raises(CheckpointError, match="not found"):
         load_reflex_checkpoint(tmp_path / "missing.pt")
     p = _payload(save_checkpoint(_net(norms), tmp_path / "a.pt"))
-    p["state_dict"]["head.bias"] = torch.tensor([float("nan")], dtype=torch.float64)
+    p["state_dict"]["head.bias"] = torch.full_like(p["state_dict"]["head.bias"], float("nan"))
     torch.save(p, tmp_path / "nan.pt")
     with pytest.raises(CheckpointError, match=r"NaN/inf: \['head.bias'\]"):
         load_reflex_checkpoint(tmp_path / "nan.pt")
