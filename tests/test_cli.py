@@ -71,8 +71,9 @@ def _png_title(path) -> str:
 def test_paper_small_sweep_writes_the_paper_figures(tmp_path, capsys, profile):
     """Issue 12: the paper's figures, and every output records the profile it was made under."""
     out = tmp_path / "paper"
+    short = [] if profile == "published" else ["--end-angle", "130"]  # published replays the 80–160° recording
     rc = main(["paper", "--profile", profile, "--velocities", "90", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
-               "--no-progress", "--no-timeseries", "--dpi", "40", "--out", str(out)])
+               *short, "--no-progress", "--no-timeseries", "--dpi", "40", "--out", str(out)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     # 4 models × G = 1, 2, 3, the three Fig. 5 hybrid variants, reflexes off
@@ -212,7 +213,8 @@ def _one_error_line(proc: subprocess.CompletedProcess, *words: str) -> str:
     return lines[0]
 
 
-SHORT_PAPER = ["--hold-before-s", "0.1", "--hold-after-s", "0.1", "--end-angle", "100", "--no-progress"]
+SHORT_PAPER = ["--ramp", "smooth", "--hold-before-s", "0.1", "--hold-after-s", "0.1", "--end-angle", "100",
+               "--no-progress", "--no-timeseries", "--dpi", "40"]
 MCPHERSON = str(Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv")
 TRAJ90 = str(Path(__file__).resolve().parents[1] / "assets" / "robot_trajectories" / "stretch_90_deg_s.csv")
 
