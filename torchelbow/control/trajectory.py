@@ -16,6 +16,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from torchelbow.conventions import clinical_deg_to_joint_rad, joint_rad_to_clinical_deg
+
 from torchelbow.control.csvtable import read_numeric_columns
 
 __all__ = [
@@ -36,18 +38,8 @@ class TrajectoryError(ValueError):
     """Bad trajectory parameters or a malformed trajectory file."""
 
 
-def theta_to_q(theta_deg: torch.Tensor | float) -> torch.Tensor | float:
-    """Clinical elbow angle (deg, 180 = extended) → joint angle q (rad, 0 = extended)."""
-    if isinstance(theta_deg, torch.Tensor):
-        return torch.deg2rad(180.0 - theta_deg)
-    return math.radians(180.0 - theta_deg)
-
-
-def q_to_theta(q: torch.Tensor | float) -> torch.Tensor | float:
-    """Joint angle q (rad) → clinical elbow angle (deg)."""
-    if isinstance(q, torch.Tensor):
-        return 180.0 - torch.rad2deg(q)
-    return 180.0 - math.degrees(q)
+theta_to_q = clinical_deg_to_joint_rad  # clinical angle (deg, 180 = extended) → q (rad); torchelbow.conventions
+q_to_theta = joint_rad_to_clinical_deg  # q (rad) → clinical angle (deg); torchelbow.conventions
 
 
 class Trajectory(Protocol):
@@ -183,7 +175,9 @@ DEFAULT_ACCEL_TIME_S_PER_DEG_S = 0.006
 def default_accel_time_s(velocity_deg_s: float | np.ndarray) -> float | np.ndarray:
     """The acceleration (and deceleration) time of :class:`SmoothRampAndHold` when none is given:
     ``0.06 s + 0.006 s/(deg/s) × velocity`` — 0.12 s at 10 deg/s, 0.6 s at 90 deg/s, close to the
-    real robot's recordings (see :data:`DEFAULT_ACCEL_TIME_INTERCEPT_S`)."""
+    real robot's recordings (see :data:`DEFAULT_ACCEL_TIME_INTERCEPT_S`). This is the whole blend,
+    0 to full speed; its 10–90 % rise takes 0.59 of it: 0.07 / 0.21 / 0.35 s at 10 / 50 / 90 deg/s,
+    the recordings' 0.09 / 0.18 / 0.35 s."""
     return DEFAULT_ACCEL_TIME_INTERCEPT_S + DEFAULT_ACCEL_TIME_S_PER_DEG_S * velocity_deg_s
 
 
