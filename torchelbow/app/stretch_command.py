@@ -75,14 +75,7 @@ def register(subparsers) -> None:
 
 
 def check_analysis_options(args) -> None:
-    try:
-        from torchelbow.experiment.analysis import check_analysis_settings
-    except ImportError:  # TEMPORARY until the protocol helper's check_analysis_settings is merged
-        def check_analysis_settings(**kw):
-            from torchelbow.experiment.analysis import reflex_metrics
-
-            a = np.array([0.0, 1.0, 2.0])
-            reflex_metrics(a, a, **kw)
+    from torchelbow.experiment.analysis import check_analysis_settings
 
     if not 30 <= args.dpi <= 600:
         raise CLIError(f"--dpi must lie in [30, 600], got {args.dpi}")
