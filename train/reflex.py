@@ -4,8 +4,8 @@
 
 Design
 ------
-* **One network per model type** (length, velocity, force, hybrid), each **conditioned on the reflex
-  parameters** (the six ReflexParams fields, per muscle; see :mod:`torchelbow.control.neural`). The gain is
+* **One network per model type** (length, velocity, force, hybrid) and architecture (``archs``), each
+  **conditioned on the reflex parameters** (the six ReflexParams fields, per muscle; see :mod:`torchelbow.control.neural`). The gain is
   an input, so a network trained on G ∈ ``train_gains`` is evaluated at ``eval_gains`` it never saw.
   One network per type (rather than one for all types) keeps each function simple; the four
   networks still run as one batched rollout (:class:`~torchelbow.control.neural.ConcatLaw`).
@@ -27,12 +27,11 @@ Design
 * **Evaluation**: one batched rollout of the networks on all trials vs the equation runs;
   per trial on the ramp (``StretchResult.on_ramp``): RMSE of resistance torque, peaks.
 
-Metrics (``DIR/metrics.json``), per model type and split (``train``, ``heldout_velocity``,
-``heldout_gain``): ``torque_rmse_nm`` = mean over trials of the per-trial RMSE (N·m) of the
-resistance torque on the ramp, aligned per time step; ``peak_torque_nm`` = the equation model's mean
-peak resistance torque on the ramp; ``peak_torque_rel_err`` = mean ``|peak_nn - peak_eq| / peak_eq``;
-``torque_rmse_rel`` = torque_rmse_nm / peak_torque_nm; ``n_trials``, ``n_saturated_eq`` (the
-robot hit its torque limit in the equation run), ``n_left_range_eq``.
+Metrics (``DIR/metrics.json``, issue 15): ``{"imitation": {model: {arch: {split: ...}}}, "from_torque": ...}``;
+per split the worst ``reflex_rel_err`` (RMSE of the reflex torque ``T_s`` over the equation reflex's own
+peak) and ``excitation_rel_err`` over the trials that neither saturated nor left the joint range and
+whose reflex peak is ≥ 0.5 N·m, with the counts (see :mod:`train.evaluate`; the splits:
+:func:`eval_groups`; learning from torque curves: :mod:`train.from_torque`).
 """
 
 from __future__ import annotations
