@@ -31,3 +31,14 @@ def test_package_modules_never_import_validate_or_train():
             if s.startswith(("import validate", "from validate", "import train", "from train")):
                 offenders.append(f"{path.relative_to(ROOT)}: {s}")
     assert not offenders, offenders
+
+
+def test_public_api_from_the_top_level():
+    import torchelbow
+
+    for name in ("run_stretch", "StretchProtocol", "Trial", "ReflexParams", "ReflexConfig", "RecordedTrajectory",
+                 "ElbowPlant", "rollout", "analyze", "fit_reflex", "MujocoElbow", "Simulator", "ReflexLaw",
+                 "SmoothRampAndHold", "PassiveCompensation", "protocol_profile", "reflex_torque"):
+        assert name in torchelbow.__all__, name
+        assert getattr(torchelbow, name).__module__.startswith("torchelbow."), name
+    assert all(hasattr(torchelbow, n) for n in torchelbow.__all__)

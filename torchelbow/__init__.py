@@ -10,27 +10,42 @@ figures). The names below are the stable public API.
 """
 
 from torchelbow.backends.mujoco import MujocoElbow
+from torchelbow.backends.simulator import Simulator, TorchSimulator
 from torchelbow.control.reflex import (
+    ConditionedReflexLaw,
     EquationReflex,
     ReflexConfig,
     ReflexLoop,
     ReflexNormalizers,
+    ReflexLaw,
     ReflexParams,
     derive_normalizers,
+    memoryless,
     spasticity_preset,
 )
-from torchelbow.control.robot import PositionController, RobotGains, TorqueProfile, pulse_train
-from torchelbow.control.trajectory import MinimumJerk, RampAndHold, RecordedTrajectory, Trajectory, TrajectoryError
-from torchelbow.experiment.analysis import StretchAnalysis, analyze
-from torchelbow.experiment.fitting import FitConfig, FitResult, ReferenceCurve, fit_reflex, load_reference_csv
+from torchelbow.control.robot import PassiveCompensation, PositionController, RobotGains, TorqueProfile, pulse_train
+from torchelbow.control.trajectory import (
+    MinimumJerk,
+    RampAndHold,
+    RecordedTrajectory,
+    SmoothRampAndHold,
+    Trajectory,
+    TrajectoryError,
+)
+from torchelbow.experiment.analysis import StretchAnalysis, analyze, reflex_torque, reflex_torque_terms
+from torchelbow.experiment.fitting import FitConfig, FitResult, ReferenceCurve, StretchLoss, fit_reflex, load_reference_csv
+from torchelbow.experiment.reference import read_angle_torque_csv
 from torchelbow.experiment.protocol import (
     PAPER_VELOCITIES_DEG_S,
     StretchProtocol,
     StretchResult,
     Trial,
+    calibrate_passive_compensation,
     grid_trials,
     paper_trials,
+    protocol_profile,
     run_stretch,
+    validate_stretch,
 )
 from torchelbow.model.mjcf import ElbowModel, ModelError
 from torchelbow.sim.load import load_model
@@ -39,47 +54,61 @@ from torchelbow.sim.rollout import Controller, LimitWarning, Record, rollout
 from torchelbow.sim.state import Observation, PlantState
 
 __all__ = [
+    "analyze",
+    "calibrate_passive_compensation",
+    "ConditionedReflexLaw",
     "Controller",
+    "derive_normalizers",
     "ElbowModel",
     "ElbowPlant",
     "EquationReflex",
+    "fit_reflex",
     "FitConfig",
     "FitResult",
+    "grid_trials",
     "LimitWarning",
+    "load_model",
+    "load_reference_csv",
+    "memoryless",
     "MinimumJerk",
     "ModelError",
     "MujocoElbow",
     "Observation",
+    "paper_trials",
     "PAPER_VELOCITIES_DEG_S",
+    "PassiveCompensation",
     "PlantState",
     "PositionController",
+    "protocol_profile",
+    "pulse_train",
     "RampAndHold",
+    "read_angle_torque_csv",
     "Record",
     "RecordedTrajectory",
     "ReferenceCurve",
+    "reflex_torque",
+    "reflex_torque_terms",
     "ReflexConfig",
+    "ReflexLaw",
     "ReflexLoop",
     "ReflexNormalizers",
     "ReflexParams",
     "RobotGains",
+    "rollout",
+    "run_stretch",
+    "Simulator",
+    "SmoothRampAndHold",
+    "spasticity_preset",
     "StepResult",
     "StretchAnalysis",
+    "StretchLoss",
     "StretchProtocol",
     "StretchResult",
+    "TorchSimulator",
     "TorqueProfile",
     "Trajectory",
     "TrajectoryError",
     "Trial",
-    "analyze",
-    "derive_normalizers",
-    "fit_reflex",
-    "grid_trials",
-    "load_model",
-    "load_reference_csv",
-    "paper_trials",
-    "pulse_train",
-    "rollout",
-    "run_stretch",
-    "spasticity_preset",
+    "validate_stretch",
 ]
 __version__ = "0.1.0"
