@@ -19,7 +19,18 @@ from torchelbow.sim.muscle import activation_rate, muscle_force
 from torchelbow.sim.paths import MusclePaths
 from torchelbow.sim.state import Observation, PlantState
 
-__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl"]
+__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl", "check_dtype", "PLANT_DTYPES"]
+
+#: the dtypes the plant computes in (MuJoCo's float64, and float32 for speed); half precision
+#: cannot hold the step's quantities (a 2 ms step changes q by ~1e-4 of its value)
+PLANT_DTYPES = (torch.float32, torch.float64)
+
+
+def check_dtype(dtype, name: str = "dtype") -> torch.dtype:
+    """Return ``dtype`` if it is one of :data:`PLANT_DTYPES`, else raise ``TypeError`` naming ``name``."""
+    if dtype not in PLANT_DTYPES:
+        raise TypeError(f"{name} must be torch.float32 or torch.float64, got {dtype!r}")
+    return dtype
 
 
 class StepResult(NamedTuple):
@@ -113,6 +124,7 @@ class ElbowPlant(torch.nn.Module):
     def __init__(self, model: ElbowModel | str | None = None, *, gravity: bool | None = None,
                  dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
         super().__init__()
+        check_dtype(dtype)
         if not isinstance(model, ElbowModel):
             model = load_model(model)
         self.model = model
@@ -216,6 +228,7 @@ class ElbowPlant(torch.nn.Module):
     def check_state(self, state: PlantState) -> None:
         """Raise ``ValueError``/``TypeError`` naming the field for wrong shapes, dtypes, devices,
         non-finite values or a joint angle outside the joint range (see :func:`check_state`)."""
+        check_dtype(self.dtype, "the plant's dtype")  # also after .to(dtype)
         check_state(state, n_muscles=self.n_muscles, dtype=self.dtype, device=self.device,
                     q_range=self.q_range if self.joint_limited else None)
 
