@@ -13,6 +13,7 @@ import json
 import math
 
 import pytest
+import torch
 
 from validate.__main__ import main
 
@@ -34,11 +35,51 @@ def test_json_has_the_documented_keys(quick):
     assert [r["batch"] for r in rows] == [1, 4]
     assert all({"batch", "torch_steps_per_s", "mujoco_steps_per_s"} <= set(r) for r in rows)
     assert all(r["torch_steps_per_s"] > 0 and r["mujoco_steps_per_s"] > 0 for r in rows)
-    assert quick["backward_ratio"] > 1.0  # a backward pass is never free
+    bw = quick["backward"]
+    head = bw["variants"][bw["variant"]]
+    assert quick["backward_ratio"] == pytest.approx(head["forward_backward_s"] / head["forward_s"])
     mem = quick["memory"]
     assert {"no_checkpoint_mb", "checkpoint_mb"} <= set(mem) and all(math.isfinite(mem[k]) for k in
                                                                     ("no_checkpoint_mb", "checkpoint_mb"))
     assert set(quick["targets"]) and all(isinstance(v, bool) for v in quick["targets"].values())
+    assert quick["sections"] == ["paper_sweep", "throughput", "backward_ratio", "memory"]
+    # both simulators run the same steps in the throughput rows
+    assert all(r["torch_steps"] == r["mujoco_steps"] for r in rows)
+    assert ps["mujoco_batch_setup_s"] > 0 and all(r["mujoco_setup_s"] > 0 for r in rows)
+
+
+def test_the_timed_backward_computes_the_gradient(quick):
+    """What ``backward_ratio`` times is the real gradient: the benchmark's gradient of its loss
+    (mean squared robot torque over the first steps, w.r.t. each trial's reflex length+velocity
+    gains) equals a central difference of the same loss computed on the MuJoCo backend."""
+    from torchelbow.control.reflex import ReflexParams, spasticity_preset
+    from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+
+    bw = quick["backward"]
+    grad = torch.tensor(bw["variants"][bw["variant"]]["grad"], dtype=torch.float64)  # (B, R)
+    B, R = grad.shape
+    T = bw["steps"]
+    protocol = StretchProtocol(hold_before_s=bw["hold_before_s"])
+    presets = [spasticity_preset(m, g) for m in ("length", "velocity", "force", "hybrid") for g in (1.0, 2.0, 3.0)]
+
+    def loss(gains: torch.Tensor) -> float:
+        trials = [Trial(ReflexParams(gain_length=gains[b].tolist(), gain_velocity=gains[b].tolist(),
+                                     gain_force=presets[b].gain_force, threshold_length=presets[b].threshold_length,
+                                     threshold_velocity=presets[b].threshold_velocity,
+                                     threshold_force=presets[b].threshold_force), 90.0) for b in range(B)]
+        res = run_stretch(trials, protocol, backend="mujoco", record=("motor_torque",))
+        return float((res.record.motor_torque[:, :T] ** 2).mean())
+
+    eps = 1e-5
+    fd = torch.zeros(B, R, dtype=torch.float64)
+    for b in range(B):
+        for r in range(R):
+            e = torch.zeros(B, R, dtype=torch.float64)
+            e[b, r] = eps
+            fd[b, r] = (loss(2.0 + e) - loss(2.0 - e)) / (2 * eps)
+    print(f"benchmark gradient {grad.tolist()}\nMuJoCo central difference {fd.tolist()}")
+    assert float(fd.abs().max()) > 1e-3  # the loss depends on the gains in these steps
+    torch.testing.assert_close(grad, fd, rtol=1e-5, atol=1e-7)
 
 
 def test_all_paths_run_the_same_stretch(quick):

@@ -87,23 +87,27 @@ class BenchConfig:
     variants: tuple[str, ...] = TORCH_VARIANTS
     mujoco_sequential: bool = True
     throughput_batches: tuple[int, ...] = (1, 32, 512, 4096, 16384)
-    throughput_steps: int = 2000  # torch steps at batch 1 (fewer at large batch, at least 200)
-    mujoco_throughput_sim_steps: int = 300_000  # batch x steps per MuJoCo throughput measurement
+    throughput_steps: int = 2000  # steps at small batch, both simulators (see throughput_steps())
+    throughput_sim_steps: int = 2_000_000  # batch x steps per measurement at large batch
+    throughput_min_steps: int = 200
     backward_batch: int = 12  # the 12 parameter sets of the sweep at 90 deg/s
     backward_steps: int = 1100  # 2.2 s: the 90 deg/s stretch with its holds
+    backward_hold_before_s: float = StretchProtocol.hold_before_s
     backward_variants: tuple[str, ...] = ("compiled_float64", "compiled_float32", "eager_float64")
     memory_batch: int = 108
     memory_steps: int = 1100
     checkpoint_every: int = 100
     memory_mode: str = "compiled"  # or "eager"
+    end_to_end_velocities: tuple[float, ...] = PAPER_VELOCITIES_DEG_S  # torchelbow paper --velocities
+    fit_seeds: tuple[int, ...] = (0, 1, 2)  # seeds of the 18-parameter fit vs CMA-ES
     quick: bool = False
 
 
 DEFAULT = BenchConfig()
 QUICK = BenchConfig(velocities=(90.0, 60.0), models=("hybrid",), gains=(2.0,), repeats=1,
                     variants=("eager_float64", "eager_float32", "compiled_float64"),
-                    throughput_batches=(1, 4), throughput_steps=60, mujoco_throughput_sim_steps=200,
-                    backward_batch=2, backward_steps=60, backward_variants=("eager_float64",),
+                    throughput_batches=(1, 4), throughput_steps=60, throughput_sim_steps=200, throughput_min_steps=10,
+                    backward_batch=2, backward_steps=60, backward_variants=("eager_float64",), backward_hold_before_s=0.0,
                     memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager", quick=True)
 
 
@@ -329,6 +333,11 @@ class _NumpyController:
 
 
 # ----------------------------------------------------------------------------- MuJoCo paths
+def _clock(k: int, h: float) -> float:
+    """Time of step ``k`` on the MuJoCo paths: the reference backend's clock (step index × timestep)."""
+    return k * h
+
+
 def mujoco_sequential(s: _Setup, mj_model: mujoco.MjModel, steps: np.ndarray | None = None) -> dict:
     """Path (a): each trial alone with its own MjData, controller in plain Python per step.
     Returns the per-trial robot torque and joint angle traces."""
@@ -349,7 +358,7 @@ def mujoco_sequential(s: _Setup, mj_model: mujoco.MjModel, steps: np.ndarray | N
             mujoco.mj_step1(mj_model, d)
             mujoco.mj_fwdActuation(mj_model, d)
             q = float(d.qpos[0])
-            torque, exc = ctl(k * h, q, float(d.qvel[0]), [length[i] for i in ids], [velocity[i] for i in ids],
+            torque, exc = ctl(_clock(k, h), q, float(d.qvel[0]), [length[i] for i in ids], [velocity[i] for i in ids],
                               [force[i] for i in ids])
             ctrl[s.motor_id] = torque / s.motor_scale
             for r, m in enumerate(s.reflex_ids):
@@ -400,10 +409,10 @@ class _MuscleForce:
         return -self.F0 * fl * fv * act - self.F0 * self.fpmax * fp
 
 
-def mujoco_batch(s: _Setup, mj_model: mujoco.MjModel, nthread: int, steps: int | None = None,
-                 stage: str = "acc", muscle_force: _MuscleForce | None = None) -> dict:
+class MujocoBatch:
     """Path (b): all trials in one ``mujoco.batch.Batch`` (persistent, ``nthread`` threads), the
-    controller vectorised in numpy; every simulation runs ``steps`` (default: the longest trial).
+    controller vectorised in numpy. Construction (the ``Batch``, its bindings and the first forward
+    pass) is the setup, timed apart from :meth:`run`; one instance runs once.
 
     ``stage="acc"`` (default): each ``step`` ends with the forward stages at the new state (the
     persistent batch continues the next step from them), and the forces are MuJoCo's own
@@ -411,49 +420,77 @@ def mujoco_batch(s: _Setup, mj_model: mujoco.MjModel, nthread: int, steps: int |
     forces are computed in numpy (:class:`_MuscleForce`). Both give the same trajectories (to
     5e-14 N·m) in the same time on this model.
     """
-    import mujoco.batch as mjb
 
-    T = s.T if steps is None else int(steps)
-    B = len(s.trials)
-    sim = mjb.Batch(mj_model, nsim=B, nthread=nthread, persistent=True)
-    qpos, qvel, act, ctrl = sim.bind("qpos"), sim.bind("qvel"), sim.bind("act"), sim.bind("ctrl")
-    length, velocity = sim.bind("actuator_length"), sim.bind("actuator_velocity")
-    force = sim.bind("actuator_force") if stage == "acc" else None
-    qpos[:, 0] = s.q0
-    qvel[:] = 0.0
-    act[:] = 0.0
-    mus = s.muscle_act
-    reflex_cols = mus[s.reflex_ids]
-    M = len(mus)
-    if stage == "vel":
-        sim.forward(stage=int(mujoco.mjtStage.mjSTAGE_VEL))
-        if muscle_force is None:
+    def __init__(self, s: _Setup, mj_model: mujoco.MjModel, nthread: int, stage: str = "acc",
+                 muscle_force: _MuscleForce | None = None):
+        import mujoco.batch as mjb
+
+        if stage not in ("vel", "acc"):
+            raise ValueError(f"stage must be 'vel' or 'acc', got {stage!r}")
+        if stage == "vel" and muscle_force is None:
             raise ValueError("stage='vel' needs muscle_force")
-        stage_id = int(mujoco.mjtStage.mjSTAGE_VEL)
-        ids = s.reflex_ids
-    elif stage == "acc":
-        sim.forward()
-        stage_id = int(mujoco.mjtStage.mjSTAGE_ACC)
-    else:
-        raise ValueError(f"stage must be 'vel' or 'acc', got {stage!r}")
-    ctl = _NumpyController(s)
-    torque_out = np.empty((T, B))
-    q_out = np.empty((T, B))
-    for k in range(T):
-        q = qpos[:, 0].copy()
-        L, V = length[:, mus], velocity[:, mus]
+        self.s, self.stage, self.muscle_force = s, stage, muscle_force
+        B = len(s.trials)
+        self.sim = sim = mjb.Batch(mj_model, nsim=B, nthread=nthread, persistent=True)
+        self.qpos, self.qvel, self.act, self.ctrl = sim.bind("qpos"), sim.bind("qvel"), sim.bind("act"), sim.bind("ctrl")
+        self.length, self.velocity = sim.bind("actuator_length"), sim.bind("actuator_velocity")
+        self.force = sim.bind("actuator_force") if stage == "acc" else None
+        self.qpos[:, 0] = s.q0
+        self.qvel[:] = 0.0
+        self.act[:] = 0.0
         if stage == "vel":
-            F = np.zeros((B, M))
-            F[:, ids] = muscle_force(L[:, ids], V[:, ids], act[:, ids])
+            self.stage_id = int(mujoco.mjtStage.mjSTAGE_VEL)
+            sim.forward(stage=self.stage_id)
         else:
-            F = force[:, mus]
-        torque, exc = ctl(k * s.h, q, qvel[:, 0], L, V, F)
-        ctrl[:, s.motor_id] = torque / s.motor_scale
-        ctrl[:, reflex_cols] = exc
-        torque_out[k] = torque
-        q_out[k] = q
-        sim.step(stage=stage_id)  # mj_step, then the forward stages at the new state (the next observation)
-    return {"motor_torque": torque_out.T, "q": q_out.T}
+            self.stage_id = int(mujoco.mjtStage.mjSTAGE_ACC)
+            sim.forward()
+        self.ctl = _NumpyController(s)
+        self.used = False
+
+    def run(self, steps: int | None = None) -> dict:
+        """Advance every simulation ``steps`` steps (default: the longest trial); returns the robot
+        torque and joint angle traces (B, steps)."""
+        if self.used:
+            raise RuntimeError("a MujocoBatch runs once; build another")
+        self.used = True
+        s = self.s
+        T = s.T if steps is None else int(steps)
+        B = len(s.trials)
+        mus = s.muscle_act
+        reflex_cols = mus[s.reflex_ids]
+        M = len(mus)
+        qpos, qvel, act, ctrl, length, velocity = self.qpos, self.qvel, self.act, self.ctrl, self.length, self.velocity
+        ids = s.reflex_ids
+        torque_out = np.empty((T, B))
+        q_out = np.empty((T, B))
+        for k in range(T):
+            q = qpos[:, 0].copy()
+            L, V = length[:, mus], velocity[:, mus]
+            if self.stage == "vel":
+                F = np.zeros((B, M))
+                F[:, ids] = self.muscle_force(L[:, ids], V[:, ids], act[:, ids])
+            else:
+                F = self.force[:, mus]
+            torque, exc = self.ctl(_clock(k, s.h), q, qvel[:, 0], L, V, F)
+            ctrl[:, s.motor_id] = torque / s.motor_scale
+            ctrl[:, reflex_cols] = exc
+            torque_out[k] = torque
+            q_out[k] = q
+            self.sim.step(stage=self.stage_id)  # mj_step, then the forward stages at the new state (the next observation)
+        return {"motor_torque": torque_out.T, "q": q_out.T}
+
+
+def mujoco_batch(s: _Setup, mj_model: mujoco.MjModel, nthread: int, steps: int | None = None,
+                 stage: str = "acc", muscle_force: _MuscleForce | None = None) -> dict:
+    """Path (b) set up and run in one call (see :class:`MujocoBatch`)."""
+    return MujocoBatch(s, mj_model, nthread, stage, muscle_force).run(steps)
+
+
+def _timed_batch(s: _Setup, mj_model: mujoco.MjModel, nthread: int, steps: int | None = None) -> tuple[float, float, dict]:
+    """(setup s, run s, output) of path (b): the ``Batch`` is built outside the timed run."""
+    setup_s, sim = _timed(lambda: MujocoBatch(s, mj_model, nthread))
+    run_s, out = _timed(lambda: sim.run(steps))
+    return setup_s, run_s, out
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -519,14 +556,16 @@ def bench_paper_sweep(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -
     times: dict[str, list[float]] = {k: [] for k in ("mujoco", *(f"mujoco_batch_{n}" for n in batch_threads),
                                                      *cfg.variants)}
     outputs: dict[str, object] = {}
+    batch_setup: dict[int, list[float]] = {n: [] for n in batch_threads}
     for rep in range(cfg.repeats):
         _log(f"paper sweep: repeat {rep + 1}/{cfg.repeats}")
         if cfg.mujoco_sequential:
             dt, outputs["mujoco"] = _timed(lambda: mujoco_sequential(s, mj_model))
             times["mujoco"].append(dt)
         for nth in batch_threads:
-            dt, outputs["mujoco_batch"] = _timed(lambda: mujoco_batch(s, mj_model, nth))
+            setup_s, dt, outputs["mujoco_batch"] = _timed_batch(s, mj_model, nth)
             times[f"mujoco_batch_{nth}"].append(dt)
+            batch_setup[nth].append(setup_s)
         for v in cfg.variants:
             dt, outputs[v] = _timed(lambda: torch_run(v))
             times[v].append(dt)
@@ -537,6 +576,7 @@ def bench_paper_sweep(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -
     out = {"n_trials": len(trials), "steps": s.T, "trial_steps_total": int(s.n_steps.sum()),
            "mujoco_s": med.get("mujoco"), "mujoco_batch_s": med["mujoco_batch"], "mujoco_batch_threads": best_nth,
            "mujoco_batch_s_by_threads": {n: med[f"mujoco_batch_{n}"] for n in batch_threads},
+           "mujoco_batch_setup_s": _median(batch_setup[best_nth]),
            "torch_s": med[best], "torch_variant": best,
            "speedup": med["mujoco"] / med[best] if "mujoco" in med else None,
            "speedup_vs_batch": med["mujoco_batch"] / med[best],
@@ -571,8 +611,14 @@ def _controller_checks(s: _Setup, outputs: dict, cfg: BenchConfig) -> dict:
     for v in cfg.variants:
         if v != ref_key and v in outputs:
             other = outputs[v].record.motor_torque.detach().double().numpy()
+            full = np.where(inside[:, None], np.abs(other - tq), 0.0)
             diff = np.abs(other - tq)[inside]
             checks[f"{v}_vs_{ref_key}_max_abs_nm"] = float(diff.max()) if diff.size else None
+            if diff.size:
+                b, k = np.unravel_index(int(np.argmax(full)), full.shape)
+                checks[f"{v}_vs_{ref_key}_where"] = {"trial": int(b), "velocity_deg_s": s.trials[b].velocity_deg_s,
+                                                     "model": s.trials[b].params.model, "step": int(k),
+                                                     "time_s": float(_clock(int(k), s.h))}
             checks[f"{v}_vs_{ref_key}_p99_abs_nm"] = float(np.quantile(diff, 0.99)) if diff.size else None
     return checks
 
@@ -589,9 +635,9 @@ def _stretch_controller(plant: ElbowPlant, trials: Sequence[Trial], protocol: St
     dt = plant.dtype
     stacked = {n: torch.stack([torch.as_tensor(getattr(t.params, n), dtype=dt).expand(R) for t in trials])
                for n in ReflexParams.GAINS + ReflexParams.THRESHOLDS}
-    if gains is not None:
+    if gains is not None:  # two tensors: a compiled scan refuses aliased inputs
         stacked["gain_length"] = gains
-        stacked["gain_velocity"] = gains
+        stacked["gain_velocity"] = gains.clone()
     params = ReflexParams(**stacked, model="batch")
     norms = derive_normalizers(plant, protocol.reflex.muscles, protocol.start_deg, protocol.end_deg)
     law = EquationReflex(params, norms, dtype=dt, device=plant.device)
@@ -604,6 +650,13 @@ def _batch_trials(n: int) -> list[Trial]:
     return [Trial(sets[i % len(sets)], 90.0, sets[i % len(sets)].model) for i in range(n)]
 
 
+def throughput_steps(cfg: BenchConfig, batch: int) -> int:
+    """Steps both simulators run at ``batch`` in the throughput section (the same on both sides):
+    ``cfg.throughput_steps`` at small batch, fewer at large batch (``cfg.throughput_sim_steps``
+    batch-steps), never fewer than ``cfg.throughput_min_steps``."""
+    return int(min(cfg.throughput_steps, max(cfg.throughput_min_steps, cfg.throughput_sim_steps // batch)))
+
+
 def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
     protocol = StretchProtocol()
     plant = plants[torch.float32]
@@ -611,7 +664,7 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
     mj_model = MujocoElbow(plants[torch.float64].model, gravity=protocol.gravity).mj_model
     for B in cfg.throughput_batches:
         trials = _batch_trials(B)
-        T = int(min(cfg.throughput_steps, max(200 if not cfg.quick else 10, 2_000_000 // B)))
+        T = throughput_steps(cfg, B)
         ctl = _stretch_controller(plant, trials, protocol)
         state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
 
@@ -621,30 +674,35 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
                 return rollout(plant, state0, controller=ctl, n_steps=T, compile=not cfg.quick,
                                record=("motor_torque",))
 
-        _log(f"throughput: batch {B} (torch {T} steps)")
+        _log(f"throughput: batch {B} ({T} steps on both simulators)")
         compile_s[B], _ = _timed(torch_run)
         s = _setup(trials, plants[torch.float64], protocol)
-        Tm = int(max(5, min(2000, cfg.mujoco_throughput_sim_steps // B)))
         batch_threads = sorted({cfg.threads, 1}, reverse=True)
-        tt, tm = [], {n: [] for n in batch_threads}
+        tt, tm, setup = [], {n: [] for n in batch_threads}, {n: [] for n in batch_threads}
         for _ in range(cfg.repeats):
             dt, _ = _timed(torch_run)
             tt.append(dt)
             for nth in batch_threads:
-                dt, _ = _timed(lambda: mujoco_batch(s, mj_model, nth, steps=Tm))
-                tm[nth].append(dt)
+                setup_s, run_s, _ = _timed_batch(s, mj_model, nth, steps=T)
+                tm[nth].append(run_s)
+                setup[nth].append(setup_s)
         best_nth = min(batch_threads, key=lambda n: _median(tm[n]))
-        torch_rate, mj_rate = B * T / _median(tt), B * Tm / _median(tm[best_nth])
-        rows.append({"batch": B, "torch_steps": T, "mujoco_steps": Tm, "torch_steps_per_s": torch_rate,
+        torch_rate, mj_rate = B * T / _median(tt), B * T / _median(tm[best_nth])
+        rows.append({"batch": B, "torch_steps": T, "mujoco_steps": T, "torch_steps_per_s": torch_rate,
                      "mujoco_steps_per_s": mj_rate, "mujoco_threads": best_nth, "ratio": torch_rate / mj_rate,
-                     "mujoco_steps_per_s_by_threads": {n: B * Tm / _median(tm[n]) for n in batch_threads}})
+                     "mujoco_setup_s": _median(setup[best_nth]),
+                     "mujoco_steps_per_s_by_threads": {n: B * T / _median(tm[n]) for n in batch_threads}})
     return {"rows": rows, "torch_variant": "compiled_float32" if not cfg.quick else "eager_float32",
-            "record": ["motor_torque"], "compile_s": compile_s}
+            "record": ["motor_torque"], "compile_s": compile_s,
+            "mujoco_setup": "mujoco.batch.Batch construction, bindings and first forward: timed apart (mujoco_setup_s)"}
 
 
 # ----------------------------------------------------------------------------- gradients
-def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoint_every: int | None):
-    protocol = StretchProtocol()
+def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoint_every: int | None,
+                      hold_before_s: float = StretchProtocol.hold_before_s):
+    """``forward(grad)``: the loss (mean squared robot torque over ``T`` steps of ``B`` 90 deg/s
+    stretches, reflex gains 2) or, with ``grad``, its gradient w.r.t. the (B, R) length+velocity gains."""
+    protocol = StretchProtocol(hold_before_s=hold_before_s)
     trials = _batch_trials(B)
     state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
     init = torch.full((B, len(protocol.reflex.muscles)), 2.0, dtype=plant.dtype)
@@ -669,7 +727,8 @@ def bench_backward(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> d
     out: dict[str, dict] = {}
     for v in cfg.backward_variants:
         compiled = v.startswith("compiled") and not cfg.quick
-        fn = _backward_problem(plants[_dtype(v)], cfg.backward_batch, cfg.backward_steps, compiled, None)
+        fn = _backward_problem(plants[_dtype(v)], cfg.backward_batch, cfg.backward_steps, compiled, None,
+                               cfg.backward_hold_before_s)
         _log(f"backward: first calls {v}")
         c_fwd, _ = _timed(lambda: fn(False))
         c_bwd, _ = _timed(lambda: fn(True))
@@ -681,9 +740,10 @@ def bench_backward(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> d
             tb.append(dt)
         out[v] = {"forward_s": _median(tf), "forward_backward_s": _median(tb), "ratio": _median(tb) / _median(tf),
                   "first_call_forward_s": c_fwd, "first_call_backward_s": c_bwd,
-                  "grad_norm": float(grad.norm())}
+                  "grad_norm": float(grad.norm()), "grad": grad.tolist()}
     head = next((v for v in ("compiled_float64", "compiled_float32", "eager_float64") if v in out), next(iter(out)))
     return {"ratio": out[head]["ratio"], "variant": head, "batch": cfg.backward_batch, "steps": cfg.backward_steps,
+            "hold_before_s": cfg.backward_hold_before_s,
             "loss": "mean squared robot torque", "wrt": "reflex length and velocity gains (B, R)", "variants": out}
 
 
@@ -724,17 +784,108 @@ def bench_memory(cfg: BenchConfig) -> dict:
             "ratio": res["no_checkpoint"]["delta_mb"] / max(res["checkpoint"]["delta_mb"], 1e-9)}
 
 
+# ----------------------------------------------------------------------------- end to end (the CLI)
+def _cli_run(argv: Sequence[str], cache_dir: Path, threads: int) -> dict:
+    """``torchelbow ARGV`` in a fresh subprocess with the compile cache in ``cache_dir``; returns
+    its wall time (process start to exit) and the tail of its output."""
+    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(cache_dir), OMP_NUM_THREADS=str(threads),
+               PYTHONWARNINGS="ignore")
+    code = "import sys; from torchelbow.app.cli import main; sys.exit(main(sys.argv[1:]))"
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"torchelbow {' '.join(argv)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return {"wall_s": wall, "argv": list(argv), "output_tail": (proc.stdout + proc.stderr)[-600:]}
+
+
+def bench_end_to_end(cfg: BenchConfig, work: Path) -> dict:
+    """``torchelbow paper`` as a user runs it, each run a fresh process: first with an empty
+    compile cache (cold), then again with the cache the first run left (warm); and the same job
+    on the MuJoCo backend (``--backend mujoco``, trials stepped by MuJoCo, controllers in torch)."""
+    cache = work / "compile_cache"
+    velocities = ",".join(f"{v:g}" for v in cfg.end_to_end_velocities)
+    base = ["paper", "--velocities", velocities]
+    _log("end to end: torchelbow paper, empty cache")
+    cold = _cli_run([*base, "--out", str(work / "paper_cold")], cache, cfg.threads)
+    _log("end to end: torchelbow paper, warm cache")
+    warm = _cli_run([*base, "--out", str(work / "paper_warm")], cache, cfg.threads)
+    _log("end to end: torchelbow paper --backend mujoco")
+    mj = _cli_run([*base, "--backend", "mujoco", "--out", str(work / "paper_mujoco")], work / "cache_mujoco",
+                  cfg.threads)
+    return {"paper_cold_s": cold["wall_s"], "paper_warm_s": warm["wall_s"], "mujoco_sequential_s": mj["wall_s"],
+            "velocities": list(cfg.end_to_end_velocities),
+            "runs": {"cold": cold, "warm": warm, "mujoco": mj},
+            "note": "wall time of the CLI in a fresh subprocess (imports, simulation, analysis, outputs); cold = "
+                    "an empty TORCHINDUCTOR_CACHE_DIR, warm = the cache the cold run left"}
+
+
+def bench_fit(cfg: BenchConfig, work: Path) -> dict:
+    """The fits users run: the McPherson fit through the CLI (cold and warm cache, fresh
+    processes), and the 18-parameter, 9-velocity fit of ``validate.fit_bench --cases many`` against
+    CMA-ES, over ``cfg.fit_seeds`` seeds (median and spread)."""
+    cache = work / "fit_cache"
+    ref = Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv"
+    argv = ["fit", "--reference", str(ref), "--velocity", "90", "--model", "hybrid", "--no-progress"]
+    _log("fit: McPherson, empty cache")
+    cold = _cli_run([*argv, "--out", str(work / "fit_cold")], cache, cfg.threads)
+    _log("fit: McPherson, warm cache")
+    warm = _cli_run([*argv, "--out", str(work / "fit_warm")], cache, cfg.threads)
+    out: dict[str, object] = {"mcpherson_cold_s": cold["wall_s"], "mcpherson_warm_s": warm["wall_s"],
+                              "mcpherson_runs": {"cold": cold, "warm": warm}}
+    runs = []
+    for seed in cfg.fit_seeds:
+        _log(f"fit: 18 parameters, seed {seed}")
+        path = work / f"many_{seed}.json"
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(cache), PYTHONWARNINGS="ignore")
+        cmd = [sys.executable, "-m", "validate.fit_bench", "--cases", "many", "--seed", str(seed),
+               "--budget", "time", "--json", str(path)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(Path(__file__).resolve().parents[1]))
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        row = json.loads(path.read_text())[0]
+        g, c = row["gradient"], row["cma"]
+        to_same = None
+        if "history_wall_s" in c:  # the time CMA-ES first reached the gradient fit's RMSE
+            to_same = next((t for f, t in zip(c["history"], c["history_wall_s"]) if f <= g["rmse_nm"]), None)
+        runs.append({"seed": seed, "process_wall_s": time.perf_counter() - t0, "gradient_wall_s": g["wall_s"],
+                     "gradient_rmse_nm": g["rmse_nm"], "cma_wall_s": c["wall_s"], "cma_rmse_nm": c["rmse_nm"],
+                     "cma_s_to_same_rmse": to_same})
+    if runs:
+        def stat(key):
+            xs = [r[key] for r in runs if r[key] is not None]
+            return {"median": _median(xs), "min": min(xs), "max": max(xs)} if xs else None
+        out.update({"many_s": stat("gradient_wall_s")["median"], "many_rmse_nm": stat("gradient_rmse_nm")["median"],
+                    "cma_many_s_to_same_rmse": (stat("cma_s_to_same_rmse") or {}).get("median"),
+                    "many_spread": {k: stat(k) for k in ("gradient_wall_s", "gradient_rmse_nm", "cma_rmse_nm",
+                                                         "cma_s_to_same_rmse")},
+                    "many_runs": runs,
+                    "cma_budget": "CMA-ES gets the gradient fit's wall time; cma_s_to_same_rmse is None when it "
+                                  "does not reach the gradient fit's RMSE within it"})
+    return out
+
+
 # ----------------------------------------------------------------------------- driver
-TARGETS = {"speedup": 20.0, "speedup_vs_batch": 5.0, "steps_per_s": 1e7, "throughput_vs_batch": 50.0,
-           "backward_ratio": 3.0}
+TARGETS = {"speedup": 20.0, "speedup_vs_batch": 10.0, "steps_per_s": 1e7, "throughput_vs_batch": 50.0,
+           "backward_ratio": 3.0, "paper_cold_s": 10.0, "paper_warm_s": 5.0, "mcpherson_cold_s": 20.0,
+           "mcpherson_warm_s": 10.0, "many_s": 60.0}
 
 
-def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = ("paper_sweep", "throughput", "backward_ratio",
-                                                                     "memory")) -> dict:
-    """Run the benchmark; returns the JSON-ready result."""
+#: the parts of the benchmark, in the order they run (``--only`` picks some)
+SECTIONS = ("paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end", "fit")
+
+
+def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, work_dir: Path | None = None) -> dict:
+    """Run the benchmark (``sections``: a subset of :data:`SECTIONS`); returns the JSON-ready result.
+    ``work_dir``: where the CLI runs of ``end_to_end``/``fit`` write (default a temporary folder)."""
+    unknown = [x for x in sections if x not in SECTIONS]
+    if unknown:
+        raise ValueError(f"unknown benchmark section(s) {unknown}; choose from {list(SECTIONS)}")
     torch.set_num_threads(cfg.threads)
     t_start = time.perf_counter()
-    result: dict[str, object] = {"config": asdict(cfg), "environment": _environment(cfg), "load_start": _load()}
+    result: dict[str, object] = {"config": asdict(cfg), "environment": _environment(cfg), "load_start": _load(),
+                                 "sections": list(sections)}
     plants = {dt: ElbowPlant(gravity=False, dtype=dt) for dt in (torch.float64, torch.float32)}
     if "paper_sweep" in sections:
         result["paper_sweep"] = bench_paper_sweep(cfg, plants)
@@ -748,6 +899,15 @@ def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = ("paper_swee
         result["backward"] = bw
     if "memory" in sections:
         result["memory"] = bench_memory(cfg)
+    if "end_to_end" in sections or "fit" in sections:
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="torchelbow_bench_") as tmp:
+            work = Path(work_dir) if work_dir is not None else Path(tmp)
+            if "end_to_end" in sections:
+                result["end_to_end"] = bench_end_to_end(cfg, work / "end_to_end")
+            if "fit" in sections:
+                result["fit"] = bench_fit(cfg, work / "fit")
     result["load_end"] = _load()
     result["wall_s"] = time.perf_counter() - t_start
     result["targets"] = _targets(result)
@@ -760,7 +920,7 @@ def _targets(r: dict) -> dict:
     if ps:
         if ps.get("speedup") is not None:
             out["paper_sweep_vs_mujoco >= 20x"] = ps["speedup"] >= TARGETS["speedup"]
-        out["paper_sweep_vs_mujoco_batch >= 5x"] = ps["speedup_vs_batch"] >= TARGETS["speedup_vs_batch"]
+        out["paper_sweep_vs_mujoco_batch >= 10x"] = ps["speedup_vs_batch"] >= TARGETS["speedup_vs_batch"]
     tp = r.get("throughput")
     if tp:
         big = max(tp, key=lambda x: x["batch"])
@@ -769,6 +929,18 @@ def _targets(r: dict) -> dict:
         out[">= 50x MuJoCo batch at large batch"] = big["ratio"] >= TARGETS["throughput_vs_batch"]
     if "backward_ratio" in r:
         out["forward+backward <= 3x forward"] = r["backward_ratio"] <= TARGETS["backward_ratio"]
+    e2e = r.get("end_to_end")
+    if e2e:
+        out["paper cold <= 10 s"] = e2e["paper_cold_s"] <= TARGETS["paper_cold_s"]
+        out["paper warm <= 5 s"] = e2e["paper_warm_s"] <= TARGETS["paper_warm_s"]
+    fit = r.get("fit")
+    if fit:
+        out["McPherson fit cold <= 20 s"] = fit["mcpherson_cold_s"] <= TARGETS["mcpherson_cold_s"]
+        out["McPherson fit warm <= 10 s"] = fit["mcpherson_warm_s"] <= TARGETS["mcpherson_warm_s"]
+        if fit.get("many_s") is not None:
+            out["18-parameter fit <= 60 s"] = fit["many_s"] <= TARGETS["many_s"]
+            cma = fit.get("cma_many_s_to_same_rmse")
+            out["18-parameter fit >= 5x less wall than CMA-ES"] = cma is not None and cma >= 5 * fit["many_s"]
     return out
 
 
@@ -801,7 +973,9 @@ def format_table(r: dict) -> str:
             lines.append(f"  {name:34s} {_fmt(t, '', 4):>9s} {_fmt(a / t if a else None, 'x'):>8s} {_fmt(b / t, 'x'):>8s}")
         lines.append(f"  best torch: {ps['torch_variant']} -> speedup {_fmt(ps['speedup'], 'x')} vs (a), "
                      f"{_fmt(ps['speedup_vs_batch'], 'x')} vs (b); compile (first call): "
-                     + ", ".join(f"{k} {v:.0f} s" for k, v in ps["compile_s"].items()))
+                     + (", ".join(f"{k} {v:.0f} s" for k, v in ps["compile_s"].items()) or "-")
+                     + f"; (b) setup (Batch construction + first forward, not in its time) "
+                     f"{_fmt(ps.get('mujoco_batch_setup_s'), ' s')}")
         c = ps["checks"]
         lines.append(f"  controller check (robot torque, trial {c['trial']['model']} G={c['trial']['gain']:g} "
                      f"{c['trial']['velocity_deg_s']:g} deg/s, peak {c['torque_peak_nm']:.3g} N·m): "
@@ -809,6 +983,14 @@ def format_table(r: dict) -> str:
                      f"{c['trials_in_joint_range']} trials in the joint range: (a)-torch "
                      f"{_fmt(c.get('mujoco_vs_torch_all_in_range_max_abs_nm'), ' N·m')}, (b)-torch "
                      f"{_fmt(c.get('mujoco_batch_vs_torch_all_in_range_max_abs_nm'), ' N·m')}")
+        for v in ps["torch_variants_s"]:
+            key = f"{v}_vs_{c['reference']}_max_abs_nm"
+            if key in c:
+                where = c.get(f"{v}_vs_{c['reference']}_where", {})
+                lines.append(f"  trace check {v} vs {c['reference']}: robot torque max |diff| {_fmt(c[key], ' N·m')}"
+                             f" (p99 {_fmt(c.get(key.replace('max', 'p99')), ' N·m')}"
+                             + (f"; max at {where['velocity_deg_s']:g} deg/s, t = {where['time_s']:.3f} s"
+                                if where else "") + ")")
     tp = r.get("throughput")
     if tp:
         lines.append("")
@@ -827,6 +1009,24 @@ def format_table(r: dict) -> str:
             lines.append(f"  {v:18s} forward {x['forward_s']:.3g} s, forward+backward {x['forward_backward_s']:.3g} s,"
                          f" ratio {x['ratio']:.2f} (first calls {x['first_call_forward_s']:.0f} s / "
                          f"{x['first_call_backward_s']:.0f} s)")
+    e2e = r.get("end_to_end")
+    if e2e:
+        lines.append("")
+        lines.append(f"end to end (torchelbow paper, {len(e2e['velocities'])} velocities, fresh processes): "
+                     f"cold (empty cache) {e2e['paper_cold_s']:.1f} s, warm {e2e['paper_warm_s']:.1f} s, "
+                     f"--backend mujoco {e2e['mujoco_sequential_s']:.1f} s")
+    fit = r.get("fit")
+    if fit:
+        lines.append("")
+        lines.append(f"fits: McPherson (torchelbow fit, 90 deg/s hybrid, CLI defaults) cold {fit['mcpherson_cold_s']:.1f} s,"
+                     f" warm {fit['mcpherson_warm_s']:.1f} s")
+        if fit.get("many_s") is not None:
+            sp = fit["many_spread"]
+            rng = lambda k, u: (f"{sp[k]['median']:.3g}{u} [{sp[k]['min']:.3g}, {sp[k]['max']:.3g}]"  # noqa: E731
+                                if sp.get(k) else "-")
+            lines.append(f"  18 parameters, 9 velocities, seeds {[x['seed'] for x in fit['many_runs']]} (median [min, max]):"
+                         f" L-BFGS {rng('gradient_wall_s', ' s')}, RMSE {rng('gradient_rmse_nm', ' N·m')}; CMA-ES in the "
+                         f"same time RMSE {rng('cma_rmse_nm', ' N·m')}, time to the same RMSE {rng('cma_s_to_same_rmse', ' s')}")
     mem = r.get("memory")
     if mem:
         lines.append("")
@@ -856,12 +1056,19 @@ def _config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["mujoco_sequential"] = False
     if args.memory_mode:
         changes["memory_mode"] = args.memory_mode
+    if args.fit_seeds:
+        changes["fit_seeds"] = tuple(int(x) for x in args.fit_seeds.split(","))
     return replace(cfg, **changes)
 
 
 def _cli(args: argparse.Namespace) -> int:
     cfg = _config_from_args(args)
-    sections = args.only.split(",") if args.only else ("paper_sweep", "throughput", "backward_ratio", "memory")
+    sections = tuple(x.strip() for x in args.only.split(",") if x.strip()) if args.only else SECTIONS
+    unknown = [x for x in sections if x not in SECTIONS]
+    if unknown or not sections:
+        print(f"validate bench: error: --only: unknown section(s) {unknown}; choose from {','.join(SECTIONS)}",
+              file=sys.stderr)
+        return 2
     result = run_bench(cfg, sections)
     print(format_table(result))
     if args.json:
@@ -882,7 +1089,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--variants", help=f"torch variants of the paper sweep (default {','.join(TORCH_VARIANTS)})")
     p.add_argument("--no-mujoco-sequential", action="store_true", help="skip MuJoCo path (a) (the slowest)")
     p.add_argument("--memory-mode", choices=("compiled", "eager"), help="rollout mode of the memory measurement")
-    p.add_argument("--only", help="comma-separated sections: paper_sweep,throughput,backward_ratio,memory")
+    p.add_argument("--only", help=f"comma-separated sections to run (default all): {','.join(SECTIONS)}")
+    p.add_argument("--fit-seeds", help="seeds of the 18-parameter fit comparison, comma-separated (default 0,1,2)")
     p.set_defaults(func=_cli)
 
 

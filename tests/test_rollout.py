@@ -1,0 +1,153 @@
+"""The rollout's API and machinery: progress callback, input checks (steps, dtypes), scoped compile
+switches, and a compiled batch of one with gradients (issue 11 item 2: it used to fall off the
+compiled path with ``Expected init and carry to have same metadata ... stride (1, 6) vs (1, 1)``).
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import warnings
+
+import pytest
+import torch
+
+import torchelbow
+from torchelbow.control.reflex import ReflexParams
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.sim import compiled as sim_compiled
+from torchelbow.sim.rollout import MAX_STEPS, rollout
+
+F64 = torch.float64
+
+
+def _open_loop(plant, B: int, T: int):
+    state = plant.initial_state(torch.full((B,), 1.2, dtype=plant.dtype), 0.0, 0.1)
+    ctrl = plant.make_ctrl(torch.full((B, plant.n_muscles), 0.2, dtype=plant.dtype),
+                           torch.full((B,), 0.05, dtype=plant.dtype))
+    return state, ctrl[:, None].expand(B, T, -1).contiguous()
+
+
+# ----------------------------------------------------------------------------- progress
+def test_progress_is_called_after_each_chunk_and_at_the_end(plant):
+    state, controls = _open_loop(plant, 2, 250)
+    calls: list[tuple[int, int]] = []
+    ref = rollout(plant, state, controls, record=("q",))
+    rec = rollout(plant, state, controls, record=("q",), progress=lambda done, n: calls.append((done, n)))
+    assert calls == [(100, 250), (200, 250), (250, 250)]
+    assert torch.equal(rec.q, ref.q)  # reporting progress does not change the rollout
+    calls.clear()
+    rec = rollout(plant, state, controls, record=("q",), checkpoint_every=60,
+                  progress=lambda done, n: calls.append((done, n)))
+    assert calls == [(60, 250), (120, 250), (180, 250), (240, 250), (250, 250)]
+    assert torch.equal(rec.q, ref.q)
+
+
+def test_an_exception_in_progress_ends_the_rollout(plant):
+    state, controls = _open_loop(plant, 1, 250)
+    seen = []
+
+    def stop(done, n):
+        seen.append(done)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        rollout(plant, state, controls, progress=stop)
+    assert seen == [100]
+    with pytest.raises(TypeError, match="progress must be a callable"):
+        rollout(plant, state, controls, progress=3)
+
+
+# ----------------------------------------------------------------------------- input checks
+@pytest.mark.parametrize("n_steps", [0, -3, MAX_STEPS + 1])
+def test_n_steps_outside_its_range_is_refused_by_name(plant, n_steps):
+    state, _ = _open_loop(plant, 1, 1)
+    with pytest.raises(ValueError, match=rf"n_steps must be an integer in \[1, {MAX_STEPS}\].*got {n_steps}"):
+        rollout(plant, state, controller=lambda obs: plant.make_ctrl(batch_size=1), n_steps=n_steps)
+
+
+def test_non_integer_n_steps_and_empty_controls_are_refused(plant):
+    state, controls = _open_loop(plant, 1, 3)
+    with pytest.raises(TypeError, match="n_steps must be an integer"):
+        rollout(plant, state, controller=lambda obs: plant.make_ctrl(batch_size=1), n_steps=2.5)
+    with pytest.raises(ValueError, match="n_steps .* is required"):
+        rollout(plant, state, controller=lambda obs: plant.make_ctrl(batch_size=1))
+    with pytest.raises(ValueError, match=r"at least one step.*\(1, 0, 7\)"):
+        rollout(plant, state, controls[:, :0])
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int32, torch.int64, torch.complex64])
+def test_only_float32_and_float64_plants(model, dtype):
+    with pytest.raises(TypeError, match=r"dtype must be torch.float32 or torch.float64, got torch\."):
+        torchelbow.ElbowPlant(model, dtype=dtype)
+    if dtype.is_floating_point:  # a plant converted afterwards (nn.Module.to) is refused by the rollout
+        plant = torchelbow.ElbowPlant(model, dtype=torch.float32).to(dtype)
+        state = torchelbow.PlantState(*(torch.zeros(s, dtype=dtype) + 1.0 for s in ((1,), (1,), (1, 6))))
+        with pytest.raises(TypeError, match=r"the plant's dtype must be torch.float32 or torch.float64"):
+            rollout(plant, state, controller=lambda obs: torch.zeros(1, 7, dtype=dtype), n_steps=2)
+    with pytest.raises(TypeError, match="dtype must be torch.float32 or torch.float64"):
+        run_stretch([Trial(ReflexParams(model="none"), 90.0)], dtype=dtype)
+
+
+# ----------------------------------------------------------------------------- scoped switches
+def _switches():
+    return (torch.get_num_threads(), gc.isenabled(), torch._dynamo.config.capture_scalar_outputs,
+            torch._dynamo.config.recompile_limit)
+
+
+def test_compiled_run_context_sets_and_restores_every_switch():
+    before = _switches()
+    threads = 1 if before[0] > 1 else 2
+    with sim_compiled.compiled_run_context(threads):
+        inside = _switches()
+    assert inside == (threads, False, True, max(before[3], sim_compiled.MIN_RECOMPILE_LIMIT))
+    assert _switches() == before
+
+
+def test_compiled_run_context_restores_after_an_exception():
+    before = _switches()
+    with pytest.raises(RuntimeError, match="boom"):
+        with sim_compiled.compiled_run_context(1 if before[0] > 1 else 2):
+            raise RuntimeError("boom")
+    assert _switches() == before
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        with sim_compiled.compiled_run_context(0):
+            pass
+    assert _switches() == before
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    assert sim_compiled.cache_dir() == str(tmp_path)
+
+
+# ----------------------------------------------------------------------------- compiled batch of one
+def test_compiled_batch_of_one_with_gradients_stays_compiled_and_matches_eager():
+    """run_stretch([one trial], compile=True) + backward: no fallback warning, the eager
+    gradient, no process-wide switch left changed, Inductor's global decomposition table untouched."""
+    from torch._inductor import decomposition as inductor_decomposition
+
+    protocol = StretchProtocol(hold_before_s=0.02, hold_after_s=0.02)
+    table_before = dict(inductor_decomposition.decompositions)
+    switches_before = _switches()
+
+    def grad(compile: bool):
+        gain = torch.tensor([2.0, 2.0, 2.0], dtype=F64, requires_grad=True)
+        params = ReflexParams(gain_length=gain, gain_velocity=gain * 1.5, threshold_length=0.1,
+                              threshold_velocity=0.1, model="hybrid")
+        res = run_stretch([Trial(params, 90.0)], protocol, compile=compile, record=("q", "motor_torque"))
+        loss = (res.record.motor_torque ** 2).mean()
+        return loss.detach(), torch.autograd.grad(loss, gain)[0]
+
+    loss_eager, grad_eager = grad(False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the fallback ("could not be compiled as one scan") is a warning
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", message=".*torch.jit.script_method.*")
+        loss_c, grad_c = grad(True)
+    assert float(grad_eager.abs().min()) > 0
+    torch.testing.assert_close(loss_c, loss_eager, rtol=1e-12, atol=0)
+    torch.testing.assert_close(grad_c, grad_eager, rtol=1e-9, atol=0)
+    assert _switches() == switches_before
+    assert dict(inductor_decomposition.decompositions) == table_before
+    assert math.isfinite(float(loss_c))
