@@ -132,19 +132,19 @@ def test_compiled_batch_of_one_with_gradients_stays_compiled_and_matches_eager()
     switches_before = _switches()
 
     def grad(compile: bool):
-        gain = torch.tensor([2.0, 2.0, 2.0], dtype=F64, requires_grad=True)
-        params = ReflexParams(gain_length=gain, gain_velocity=gain * 1.5, threshold_length=0.1,
+        gains = [torch.tensor([2.0, 2.0, 2.0], dtype=F64, requires_grad=True) for _ in range(2)]
+        params = ReflexParams(gain_length=gains[0], gain_velocity=gains[1], threshold_length=0.1,
                               threshold_velocity=0.1, model="hybrid")
         res = run_stretch([Trial(params, 90.0)], protocol, compile=compile, record=("q", "motor_torque"))
         loss = (res.record.motor_torque ** 2).mean()
-        return loss.detach(), torch.autograd.grad(loss, gain)[0]
+        return loss.detach(), torch.cat(torch.autograd.grad(loss, gains))
 
     loss_eager, grad_eager = grad(False)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # the fallback ("could not be compiled as one scan") is a warning
-        warnings.filterwarnings("ignore", category=DeprecationWarning)
-        warnings.filterwarnings("ignore", message=".*torch.jit.script_method.*")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         loss_c, grad_c = grad(True)
+    fallback = [str(w.message) for w in caught if "could not be compiled" in str(w.message)]
+    assert not fallback, fallback
     assert float(grad_eager.abs().min()) > 0
     torch.testing.assert_close(loss_c, loss_eager, rtol=1e-12, atol=0)
     torch.testing.assert_close(grad_c, grad_eager, rtol=1e-9, atol=0)

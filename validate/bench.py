@@ -1039,6 +1039,84 @@ def format_table(r: dict) -> str:
     return "\n".join(lines)
 
 
+def markdown_tables(r: dict) -> str:
+    """The README's benchmark tables (markdown) from one result of :func:`run_bench`."""
+    env = r["environment"]
+    out = [f"Measured by `python -m validate bench --json validate/bench_baseline.json --markdown -` on {env['cpu']} "
+           f"({env['cpu_count']} cores, {env['threads']} threads), torch {env['torch']}, mujoco {env['mujoco']}; "
+           f"load {r['load_start'].get('load_1m', float('nan')):.1f} → {r['load_end'].get('load_1m', float('nan')):.1f}.", ""]
+    ps = r.get("paper_sweep")
+    if ps:
+        a, b = ps.get("mujoco_s"), ps["mujoco_batch_s"]
+        out += [f"| paper sweep ({ps['n_trials']} stretches, {ps['steps']} steps) | wall s | vs (a) | vs (b) | first call s |",
+                "|---|---|---|---|---|"]
+        if a:
+            out.append(f"| (a) MuJoCo sequential, Python controllers | {a:.3g} | 1× | {b / a:.2g}× | – |")
+        out.append(f"| (b) `mujoco.batch.Batch`, {ps['mujoco_batch_threads']} thread(s), numpy controllers | {b:.3g} | "
+                   f"{_fmt(a / b if a else None, '×')} | 1× | setup {ps.get('mujoco_batch_setup_s', float('nan')):.2g} (not timed) |")
+        for v, t in ps["torch_variants_s"].items():
+            name = f"torch {v.replace('_', ' ')}"
+            if v == ps["torch_variant"]:
+                name = f"**{name}**"
+            first = ps["compile_s"].get(v)
+            out.append(f"| {name} | {t:.3g} | {_fmt(a / t if a else None, '×')} | {b / t:.3g}× | "
+                       f"{_fmt(first, '', 3) if first is not None else '–'} |")
+        c = ps["checks"]
+        out += ["", f"Robot-torque traces over the {c['trials_in_joint_range']} trials in the joint range: (a) vs torch "
+                f"float64 {_fmt(c.get('mujoco_vs_torch_all_in_range_max_abs_nm'), ' N·m')}, (b) vs torch float64 "
+                f"{_fmt(c.get('mujoco_batch_vs_torch_all_in_range_max_abs_nm'), ' N·m')}."]
+        for v in ps["torch_variants_s"]:
+            key = f"{v}_vs_{c['reference']}_max_abs_nm"
+            if key in c and v.endswith("float32"):
+                w = c.get(f"{v}_vs_{c['reference']}_where") or {}
+                out.append(f"{v} vs {c['reference']}: max {_fmt(c[key], ' N·m')} (at {w.get('velocity_deg_s', float('nan')):g} "
+                           f"°/s, t = {w.get('time_s', float('nan')):.3f} s), p99 {_fmt(c.get(key.replace('max', 'p99')), ' N·m')}.")
+    tp = r.get("throughput")
+    if tp:
+        out += ["", "| batch | steps (both) | torch steps/s | MuJoCo (b) steps/s | ratio | (b) setup s |", "|---|---|---|---|---|---|"]
+        for row in tp:
+            out.append(f"| {row['batch']} | {row['torch_steps']} | {row['torch_steps_per_s']:.3g} | "
+                       f"{row['mujoco_steps_per_s']:.3g} | {row['ratio']:.3g} | {row.get('mujoco_setup_s', float('nan')):.2g} |")
+        info = r.get("throughput_info", {})
+        if info.get("compile_s"):
+            out.append("")
+            out.append("Throughput first calls (compilation), s: " +
+                       ", ".join(f"batch {k}: {v:.0f}" for k, v in info["compile_s"].items()) + ".")
+    bw = r.get("backward")
+    if bw:
+        out += ["", f"| forward+backward / forward (batch {bw['batch']}, {bw['steps']} steps) | forward s | fwd+bwd s | "
+                "ratio | first calls s (fwd / fwd+bwd) |", "|---|---|---|---|---|"]
+        for v, x in bw["variants"].items():
+            out.append(f"| {v.replace('_', ' ')} | {x['forward_s']:.3g} | {x['forward_backward_s']:.3g} | {x['ratio']:.2f} | "
+                       f"{x['first_call_forward_s']:.0f} / {x['first_call_backward_s']:.0f} |")
+    mem = r.get("memory")
+    if mem:
+        out += ["", f"Backward memory ({mem['mode']}, batch {mem['batch']}, {mem['steps']} steps): "
+                f"{mem['no_checkpoint_mb']:.0f} MB without, {mem['checkpoint_mb']:.0f} MB with checkpoint_every="
+                f"{mem['checkpoint_every']}."]
+    e2e, fit = r.get("end_to_end"), r.get("fit")
+    if e2e or fit:
+        out += ["", "| job (fresh process) | first run (empty cache) s | again s | goal |", "|---|---|---|---|"]
+        if e2e:
+            out.append(f"| `torchelbow paper` | {e2e['paper_cold_s']:.1f} | {e2e['paper_warm_s']:.1f} | ≤ 10 / ≤ 5 |")
+            out.append(f"| `torchelbow paper --backend mujoco` | {e2e['mujoco_sequential_s']:.1f} | – | – |")
+        if fit:
+            out.append(f"| `torchelbow fit` McPherson 90 °/s, 4 restarts | {fit['mcpherson_cold_s']:.1f} | "
+                       f"{fit['mcpherson_warm_s']:.1f} | ≤ 20 / ≤ 10 |")
+            if fit.get("many_s") is not None:
+                sp = fit["many_spread"]
+                cma = sp.get("cma_s_to_same_rmse")
+                cma_text = f"{cma['median']:.0f} s" if cma else "not reached"
+                out.append(f"| 18-parameter fit (`fit_bench --cases many`), seeds {[x['seed'] for x in fit['many_runs']]} | "
+                           f"{sp['gradient_wall_s']['median']:.0f} [{sp['gradient_wall_s']['min']:.0f}, "
+                           f"{sp['gradient_wall_s']['max']:.0f}], RMSE {sp['gradient_rmse_nm']['median']:.3g} N·m; CMA-ES "
+                           f"same time: {sp['cma_rmse_nm']['median']:.3g} N·m, to same RMSE: "
+                           f"{cma_text} | – | ≤ 60, ≥ 5× less than CMA-ES |")
+    if r.get("targets"):
+        out += ["", "Targets: " + "; ".join(f"{k}: {'met' if v else '**not met**'}" for k, v in r["targets"].items()) + "."]
+    return "\n".join(out)
+
+
 def _config_from_args(args: argparse.Namespace) -> BenchConfig:
     cfg = QUICK if args.quick else DEFAULT
     changes = {}
@@ -1073,6 +1151,11 @@ def _cli(args: argparse.Namespace) -> int:
     print(format_table(result))
     if args.json:
         print(f"wrote {write_json(args.json, result)}")
+    if args.markdown == "-":
+        print(markdown_tables(result))
+    elif args.markdown:
+        Path(args.markdown).write_text(markdown_tables(result) + "\n", encoding="utf-8")
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -1081,6 +1164,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("bench", help="benchmark: torch vs MuJoCo (paper sweep, throughput, gradients, memory)",
                               description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", metavar="PATH", help="write the result as JSON to PATH")
+    p.add_argument("--markdown", metavar="PATH", help="write the README tables (markdown) to PATH ('-': print them)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (the smoke test): 2 trials, one compiled variant, the rest eager")
     p.add_argument("--repeats", type=int, help="runs per figure, median reported (default 3; quick 1)")
     p.add_argument("--threads", type=int, help="torch threads and MuJoCo batch threads (default: all cores)")
