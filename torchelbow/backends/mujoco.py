@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import torch
 
+from torchelbow.conventions import step_time_s
 from torchelbow.model.mjcf import ElbowModel
 from torchelbow.sim.load import load_model
 from torchelbow.sim.plant import check_state
@@ -25,12 +26,17 @@ __all__ = ["MujocoElbow"]
 
 
 class MujocoElbow:
-    """MuJoCo counterpart of :class:`torchelbow.sim.plant.ElbowPlant` (float64, CPU).
+    """MuJoCo counterpart of :class:`torchelbow.sim.plant.ElbowPlant` (float64, CPU); a
+    :class:`~torchelbow.backends.simulator.Simulator`.
 
     Args:
         model: parsed model, MJCF path, or ``None`` for the project's model.
         gravity: as for the torch plant (``None`` keeps the file's setting).
     """
+
+    name = "mujoco"
+    #: steps between two ``progress`` calls
+    progress_every = 100
 
     def __init__(self, model: ElbowModel | str | None = None, *, gravity: bool | None = None):
         if not isinstance(model, ElbowModel):
@@ -84,8 +90,10 @@ class MujocoElbow:
 
     def rollout(self, initial_state: PlantState, controls: torch.Tensor | None = None, *,
                 controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
-                n_steps: int | None = None, start_time: float = 0.0, record: Sequence[str] | None = None) -> Record:
-        """Same contract as :func:`torchelbow.sim.rollout.rollout` (``record``: the fields to keep)."""
+                n_steps: int | None = None, start_time: float = 0.0, record: Sequence[str] | None = None,
+                progress: Callable[[int, int], None] | None = None) -> Record:
+        """Same contract as :func:`torchelbow.sim.rollout.rollout` (``record``: the fields to keep;
+        ``progress(steps_done, n_steps)`` after every :attr:`progress_every` steps and at the end)."""
         if (controls is None) == (controller is None):
             raise ValueError("give exactly one of controls (B, T, U) or controller")
         record = check_record_fields(record)
@@ -109,11 +117,15 @@ class MujocoElbow:
         ctl = as_controller(controller) if controller is not None else None
         ctl_state = ctl.initial_state(B, self.dtype, self.device) if ctl is not None else None
         datas = self._datas(initial_state)
-        for d in datas:
-            d.time = start_time
         m = self.mj_model
         obs_list, steps = [], []
         for k in range(int(n_steps)):
+            # the clock is step index × timestep (torchelbow.conventions), never MuJoCo's accumulated
+            # ``d.time += h``: that drifts (2.7999999999999132 after 1400 steps of 2 ms) and moves
+            # a ramp's end, on the 2 ms grid, one step away from the torch plant's
+            t_k = start_time + step_time_s(k, self.timestep)
+            for d in datas:
+                d.time = t_k
             obs, _ = self._observe(datas)
             if ctl is not None:
                 ctrl_t, ctl_state = ctl(obs, ctl_state)
@@ -124,7 +136,7 @@ class MujocoElbow:
                 if not np.isfinite(ctrl_k).all():
                     b = int(np.flatnonzero(~np.isfinite(ctrl_k).all(axis=1))[0])
                     raise ValueError(f"the controller returned NaN/inf at step {k} "
-                                     f"(t = {start_time + k * self.timestep:.4f} s), batch {b}")
+                                     f"(t = {t_k:.4f} s), batch {b}")
             else:
                 ctrl_k = ctrl_np[:, k]
             out = np.empty((B, 2 * self.n_actuators + 3))
@@ -144,6 +156,8 @@ class MujocoElbow:
             steps.append({"ctrl": t[:, :U], "actuator_force": t[:, U:2 * U], "motor_torque": t[:, 2 * U],
                           "joint_torque": t[:, 2 * U + 1], "qacc": t[:, 2 * U + 2]})
             obs_list.append(obs)
+            if progress is not None and ((k + 1) % self.progress_every == 0 or k + 1 == int(n_steps)):
+                progress(k + 1, int(n_steps))
         final = PlantState(torch.tensor([d.qpos[0] for d in datas]), torch.tensor([d.qvel[0] for d in datas]),
                            torch.tensor(np.array([d.act.copy() for d in datas])))
         return stack_record(obs_list, steps, final, self.q_range, record)
