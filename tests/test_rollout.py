@@ -78,14 +78,14 @@ def test_non_integer_n_steps_and_empty_controls_are_refused(plant):
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int32, torch.int64, torch.complex64])
 def test_only_float32_and_float64_plants(model, dtype):
-    with pytest.raises(TypeError, match=r"dtype must be torch.float32 or torch.float64, got torch\."):
+    with pytest.raises(TypeError, match=r"dtype=torch\.\w+ is not supported; choose torch.float32 or torch.float64"):
         torchelbow.ElbowPlant(model, dtype=dtype)
     if dtype.is_floating_point:  # a plant converted afterwards (nn.Module.to) is refused by the rollout
         plant = torchelbow.ElbowPlant(model, dtype=torch.float32).to(dtype)
         state = torchelbow.PlantState(*(torch.zeros(s, dtype=dtype) + 1.0 for s in ((1,), (1,), (1, 6))))
-        with pytest.raises(TypeError, match=r"the plant's dtype must be torch.float32 or torch.float64"):
+        with pytest.raises(TypeError, match=r"the plant's dtype=torch\.\w+ is not supported; choose torch.float32 or"):
             rollout(plant, state, controller=lambda obs: torch.zeros(1, 7, dtype=dtype), n_steps=2)
-    with pytest.raises(TypeError, match="dtype must be torch.float32 or torch.float64"):
+    with pytest.raises(TypeError, match="dtype=torch\\.\\w+ is not supported; choose torch.float32 or torch.float64"):
         run_stretch([Trial(ReflexParams(model="none"), 90.0)], dtype=dtype)
 
 

@@ -13,25 +13,14 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from torchelbow.conventions import MJ_MINVAL
+from torchelbow.conventions import MJ_MINVAL, check_dtype
 from torchelbow.model.mjcf import ElbowModel
 from torchelbow.sim.load import load_model
 from torchelbow.sim.muscle import activation_rate, muscle_force
 from torchelbow.sim.paths import MusclePaths
 from torchelbow.sim.state import Observation, PlantState
 
-__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl", "check_dtype", "PLANT_DTYPES"]
-
-#: the dtypes the plant computes in (MuJoCo's float64, and float32 for speed); half precision
-#: cannot hold the step's quantities (a 2 ms step changes q by ~1e-4 of its value)
-PLANT_DTYPES = (torch.float32, torch.float64)
-
-
-def check_dtype(dtype, name: str = "dtype") -> torch.dtype:
-    """Return ``dtype`` if it is one of :data:`PLANT_DTYPES`, else raise ``TypeError`` naming ``name``."""
-    if dtype not in PLANT_DTYPES:
-        raise TypeError(f"{name} must be torch.float32 or torch.float64, got {dtype!r}")
-    return dtype
+__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl"]
 
 
 class StepResult(NamedTuple):
