@@ -18,14 +18,23 @@ their ratios see the same machine load):
 
   every path records the joint angle and the robot torque per step, nothing else;
 * ``throughput``: rollout-steps per second (batch x steps / s) of the 90 deg/s stretch versus batch
-  size, torch (compiled float32, recording the motor torque only) and MuJoCo path (b);
+  size, torch (compiled float32, recording the motor torque only) and MuJoCo path (b), both running
+  the same number of steps, the ``mujoco.batch.Batch`` built outside the timed run (its setup is
+  reported as ``mujoco_setup_s``, as ``mujoco_batch_setup_s`` in the sweep);
 * ``backward_ratio``: forward+backward time over forward time of a 90 deg/s stretch batch (loss on
   the robot torque, gradient to the reflex gains);
 * ``memory``: peak resident memory of that backward pass with and without gradient
   checkpointing (``checkpoint_every``), each measured in its own subprocess (Linux ``VmHWM``,
-  reset after the warm-up).
+  reset after the warm-up);
+* ``end_to_end``: ``torchelbow paper`` in fresh subprocesses: with an empty compile cache
+  (``paper_cold_s``), again (``paper_warm_s``), and on the MuJoCo backend (``mujoco_sequential_s``);
+* ``fit``: ``torchelbow fit`` on the McPherson curve, cold and warm cache (``mcpherson_cold_s``,
+  ``mcpherson_warm_s``), and ``validate.fit_bench --cases many`` (18 parameters, 9 velocities)
+  against CMA-ES over several seeds (``many_s``, ``many_rmse_nm``, ``cma_many_s_to_same_rmse``,
+  median and spread).
 
-Compile times (first calls) are reported separately and excluded from the timings.
+Compile times (first calls) are reported separately and excluded from the timings. ``--only``
+runs some sections; ``--markdown`` writes the README's tables from the same result.
 """
 
 from __future__ import annotations
