@@ -42,10 +42,22 @@ def test_json_has_the_documented_keys(quick):
     assert {"no_checkpoint_mb", "checkpoint_mb"} <= set(mem) and all(math.isfinite(mem[k]) for k in
                                                                     ("no_checkpoint_mb", "checkpoint_mb"))
     assert set(quick["targets"]) and all(isinstance(v, bool) for v in quick["targets"].values())
-    assert quick["sections"] == ["paper_sweep", "throughput", "backward_ratio", "memory"]
+    assert quick["sections"] == ["paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end"]
+    e2e = quick["end_to_end"]
+    assert e2e["velocities"] == [90.0]
+    assert all(e2e[k] > 0 for k in ("paper_cold_s", "paper_warm_s", "mujoco_sequential_s"))
+    assert e2e["runs"]["mujoco"]["argv"][-3:-1] == ["mujoco", "--out"]
     # both simulators run the same steps in the throughput rows
     assert all(r["torch_steps"] == r["mujoco_steps"] for r in rows)
     assert ps["mujoco_batch_setup_s"] > 0 and all(r["mujoco_setup_s"] > 0 for r in rows)
+
+
+def test_markdown_tables_render_from_the_json(quick):
+    from validate.bench import markdown_tables
+
+    md = markdown_tables(quick)
+    assert "| paper sweep (2 stretches" in md and "| batch | steps (both) |" in md
+    assert "forward+backward / forward" in md and "Targets:" in md
 
 
 def test_the_timed_backward_computes_the_gradient(quick):

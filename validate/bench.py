@@ -121,7 +121,8 @@ QUICK = BenchConfig(velocities=(90.0, 60.0), models=("hybrid",), gains=(2.0,), r
                     variants=("eager_float64", "eager_float32", "compiled_float64"),
                     throughput_batches=(1, 4), throughput_steps=60, throughput_sim_steps=200, throughput_min_steps=10,
                     backward_batch=2, backward_steps=60, backward_variants=("eager_float64",), backward_hold_before_s=0.0,
-                    memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager", quick=True)
+                    memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager",
+                    end_to_end_velocities=(90.0,), fit_seeds=(0,), quick=True)
 
 
 def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
@@ -678,6 +679,8 @@ TARGETS = {"speedup": 20.0, "speedup_vs_batch": 10.0, "steps_per_s": 1e7, "throu
 
 #: the parts of the benchmark, in the order they run (``--only`` picks some)
 SECTIONS = ("paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end", "fit")
+#: ``--quick`` runs these unless ``--only`` says otherwise (``fit`` runs full CLI fits: not a smoke test)
+QUICK_SECTIONS = ("paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end")
 
 
 def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, work_dir: Path | None = None) -> dict:
@@ -945,7 +948,8 @@ def _config_from_args(args: argparse.Namespace) -> BenchConfig:
 
 def _cli(args: argparse.Namespace) -> int:
     cfg = _config_from_args(args)
-    sections = tuple(x.strip() for x in args.only.split(",") if x.strip()) if args.only else SECTIONS
+    default = QUICK_SECTIONS if args.quick else SECTIONS
+    sections = tuple(x.strip() for x in args.only.split(",") if x.strip()) if args.only else default
     unknown = [x for x in sections if x not in SECTIONS]
     if unknown or not sections:
         print(f"validate bench: error: --only: unknown section(s) {unknown}; choose from {','.join(SECTIONS)}",
