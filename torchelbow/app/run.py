@@ -36,16 +36,6 @@ def run_info(args: argparse.Namespace) -> dict:
             "torchelbow": version(), "torch": torch.__version__, "python": platform.python_version()}
 
 
-def _rollout_reports_progress() -> bool:
-    """Compatibility until the sim helper's ``rollout(progress=...)`` is on main (INTERFACES.md): without
-    it the step bar shows the elapsed time only."""
-    import inspect
-
-    from torchelbow.sim.rollout import rollout
-
-    return "progress" in inspect.signature(rollout).parameters
-
-
 def simulate(trials, protocol, args: argparse.Namespace, plant, dtype, device, trajectory=None, law=None):
     """Run the batch (``run_stretch``) with a step bar; returns ``(result, wall seconds, warnings)``."""
     from torchelbow.experiment.protocol import run_stretch
@@ -55,7 +45,7 @@ def simulate(trials, protocol, args: argparse.Namespace, plant, dtype, device, t
             StepBar(f"simulating {len(trials)} trials ({args.backend})", enabled=not args.no_progress) as bar:
         warnings.simplefilter("always")
         result = run_stretch(trials, protocol, simulator=args.backend, plant=plant, trajectory=trajectory, law=law,
-                             dtype=dtype, device=device, progress=bar if _rollout_reports_progress() else None)
+                             dtype=dtype, device=device, progress=bar)
     return result, time.perf_counter() - t0, [str(w.message) for w in caught]
 
 
