@@ -8,8 +8,10 @@ Analysis
 Conventions: angles are clinical elbow angles ``theta`` (``StretchResult.angle_deg``, 180° = full
 extension, a stretch increases ``theta``); torques are the robot's *resistance* torque
 ``T_total = StretchResult.resistance_torque_nm``, positive when it opposes the extension. The
-*ramp* of a trial is the constant-velocity part of its reference (``StretchResult.on_ramp``; for a
-recorded trajectory the whole recording). Velocities are in °/s (rad/s inside ``T_v``).
+*ramp* of a trial is the constant-velocity part of a step ramp (``StretchResult.on_ramp``); for the
+smooth ramp and the shipped recordings the movement from 1 % of the way to within 1 % of the peak
+angle; for a user's trajectory the whole of it. ``StretchResult.stretch_mask`` is the stretch up to
+its first maximum angle (what torque–angle figures plot). Velocities are in °/s (rad/s inside ``T_v``).
 
 The paper decomposes ``T_total = T_p + T_s`` with ``T_p = T_e + T_v + T_i`` (elastic, viscous,
 inertial) and takes ``T_i = 0`` on the constant-velocity part. The simulated robot does not reach
@@ -88,6 +90,7 @@ from torchelbow.control.reflex import ReflexParams, spasticity_preset
 
 __all__ = [
     "METRICS",
+    "check_analysis_settings",
     "ReflexTorqueTerms",
     "reflex_torque",
     "reflex_torque_terms",
@@ -178,6 +181,18 @@ class PassiveBaseline:
 
 
 # ---------------------------------------------------------------------------------------------- metrics
+def check_analysis_settings(*, onset_fraction: float = 0.1, min_reflex_torque_nm: float = 0.1,
+                            rising_window_deg: float = 2.0, plateau_fraction: float = 0.9) -> None:
+    """Raise ``ValueError`` naming the setting and its range (call before any simulation)."""
+    checks = (("onset_fraction", onset_fraction, lambda x: 0 < x <= 1, "(0, 1]"),
+              ("min_reflex_torque_nm", min_reflex_torque_nm, lambda x: x >= 0, "[0, inf) N·m"),
+              ("rising_window_deg", rising_window_deg, lambda x: x >= 0, "[0, inf) deg"),
+              ("plateau_fraction", plateau_fraction, lambda x: 0 < x <= 1, "(0, 1]"))
+    for name, value, ok, allowed in checks:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+            raise ValueError(f"{name} must lie in {allowed}, got {value!r}")
+
+
 def reflex_metrics(angle_deg, reflex_torque_nm, time_s=None, *, onset_fraction: float = 0.1,
                    min_reflex_torque_nm: float = 0.1, rising_window_deg: float = 2.0,
                    plateau_fraction: float = 0.9) -> dict[str, float | str]:
@@ -187,10 +202,8 @@ def reflex_metrics(angle_deg, reflex_torque_nm, time_s=None, *, onset_fraction: 
     ``angle_at_peak_deg``, ``time_at_peak_s``, ``onset_angle_deg``, ``onset_time_s``,
     ``reflex_stiffness_nm_per_deg``, ``end_reflex_torque_nm``, ``shape_after_peak``, ``n_ramp_samples``.
     """
-    if not 0 < onset_fraction <= 1:
-        raise ValueError(f"onset_fraction must lie in (0, 1], got {onset_fraction}")
-    if not min_reflex_torque_nm >= 0:
-        raise ValueError(f"min_reflex_torque_nm must be ≥ 0 N·m, got {min_reflex_torque_nm}")
+    check_analysis_settings(onset_fraction=onset_fraction, min_reflex_torque_nm=min_reflex_torque_nm,
+                            rising_window_deg=rising_window_deg, plateau_fraction=plateau_fraction)
     a = np.asarray(angle_deg, dtype=np.float64).ravel()
     ts = np.asarray(reflex_torque_nm, dtype=np.float64).ravel()
     t = np.full_like(a, np.nan) if time_s is None else np.asarray(time_s, dtype=np.float64).ravel()
@@ -617,6 +630,8 @@ def analyze(result, *, baseline: PassiveBaseline | None = None, subtract_inertia
     ``T_e``; at every velocity with ``subtract_viscous``; per velocity and trajectory for the
     reflex-off difference) are run in one extra batch.
     """
+    check_analysis_settings(onset_fraction=onset_fraction, min_reflex_torque_nm=min_reflex_torque_nm,
+                            rising_window_deg=rising_window_deg, plateau_fraction=plateau_fraction)
     trials = result.trials
     B = len(trials)
     terms, viscous, settings = reflex_torque_terms(result, definition=definition, baseline=baseline,
@@ -711,15 +726,10 @@ def load_mcpherson_reference() -> tuple[np.ndarray, np.ndarray]:
     """The shipped McPherson et al. 2019 reflex torque curve: ``(angle_deg, torque_nm)`` sorted by
     angle (clinical degrees; N·m, positive opposes extension)."""
     from torchelbow.assets import MCPHERSON_REFLEX_TORQUE_FILE, asset_path
+    from torchelbow.experiment.reference import read_angle_torque_csv
 
-    import csv
-
-    with open(asset_path(MCPHERSON_REFLEX_TORQUE_FILE), newline="") as fh:
-        rows = list(csv.DictReader(line for line in fh if line.strip() and not line.lstrip().startswith("#")))
-    angle = np.array([float(r["angle_deg"]) for r in rows])
-    torque = np.array([float(r["torque_nm"]) for r in rows])
-    order = np.argsort(angle, kind="stable")
-    return angle[order], torque[order]
+    table = read_angle_torque_csv(asset_path(MCPHERSON_REFLEX_TORQUE_FILE))
+    return table.angle_deg, table.torque_nm
 
 
 def reference_rmse(sim_angle_deg, sim_torque_nm, ref_angle_deg, ref_torque_nm) -> tuple[float, int]:
