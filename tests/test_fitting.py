@@ -44,12 +44,18 @@ from torchelbow.experiment.fitting import (
     load_reference_csv,
 )
 from torchelbow.experiment.protocol import StretchProtocol
+from torchelbow.experiment.reference import read_angle_torque_csv
 from torchelbow.control.reflex import spasticity_preset
 
+<<<<<<< HEAD
 # the step ramp: the step counts and the measured tolerances below were taken on it
 SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1, ramp="step")
+=======
+SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
+#: the CLI's fit runs the physiological profile by default; with the step ramp it is SHORT's settings
+>>>>>>> main
 SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
-              "--no-progress"]
+              "--ramp", "step", "--no-progress"]
 VELOCITIES = (60.0, 90.0)
 ANGLES = np.arange(84.0, 129.0, 2.0)  # 23 reference angles inside the stretch
 MCPHERSON = Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv"
@@ -142,7 +148,8 @@ def test_fit_recovers_known_parameters(generator, gain, threshold, start_gain, s
                        compile=True, passive=generator.passive)
     truth = torch.tensor([[gain, threshold]], dtype=torch.float64, requires_grad=True)  # (grad: same graph)
     assert float(loss(truth).detach()) < 1e-9  # the generated curves are extracted exactly as the loss does
-    result = fit_reflex(loss, FitConfig(optimizer="lbfgs", iterations=20, restarts=1, tolerance=0.0, progress=False),
+    result = fit_reflex(loss, FitConfig(optimizer="lbfgs", iterations=20, restarts=1, tolerance=0.0, progress=False,
+                                              report_grid=False),
                         initial={"gain": start_gain, "threshold": start_threshold})
     msg = f"true G={gain:.4f} λ={threshold:.4f}, start {start_gain:.3f}/{start_threshold:.3f}: {result.params}"
     assert result.rmse_nm <= RMSE_TOL, msg
@@ -256,7 +263,7 @@ def test_tolerance_and_zero_iterations():
     flat = _FakeLoss(params, [1.0, 0.2])
     res = fit_reflex(flat, FitConfig(optimizer="adam", iterations=100, patience=3, tolerance=0.5, progress=False))
     assert res.iterations == 3  # no 50 % improvement over 3 iterations: stop
-    res0 = fit_reflex(_FakeLoss(params, [1.0, 0.2]), FitConfig(iterations=0, progress=False),
+    res0 = fit_reflex(_FakeLoss(params, [1.0, 0.2]), FitConfig(iterations=0, restarts=1, progress=False),
                       {"gain": 2.0, "threshold": 0.35})
     assert res0.iterations == 0 and res0.params == pytest.approx({"gain": 2.0, "threshold": 0.35})
     assert res0.rmse_nm == res0.initial_rmse_nm
@@ -268,17 +275,41 @@ def test_tolerance_and_zero_iterations():
         FitConfig(optimizer="sgd")
 
 
-def test_delay_is_a_differentiable_parameter(generator):
-    """The reflex delay as a fitted parameter: finite, non-zero gradient through the rollout (eager,
-    one curve at 90 °/s)."""
-    params = [*default_fit_parameters("length"), FitParameter("delay_s", ("delay_s",), 0.0, 0.1, 0.03)]
-    ref = _generate(generator, [2.0, 0.2])[1]
-    loss = StretchLoss([ReferenceCurve(90.0, ANGLES, ref)], params, generator.base, SHORT, plant=generator.plant,
-                       passive=generator.passive)
-    x = torch.tensor([[2.0, 0.2, 0.045]], dtype=torch.float64, requires_grad=True)
-    value = loss(x)
-    (grad,) = torch.autograd.grad(value.sum(), x)
-    assert float(value.detach()) > 0.05 and bool(torch.isfinite(grad).all()) and abs(float(grad[0, 2])) > 1.0
+# (the delay's closed-loop gradient, like every other parameter type's, is checked against central
+# finite differences in tests/test_closed_loop_gradients.py)
+
+
+def _no_simulation(*args, **kwargs):
+    raise AssertionError("simulated before the options were checked")
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: fit_reflex(StretchLoss(_curves(np.ones((2, len(ANGLES)))), default_fit_parameters("hybrid"),
+                                    spasticity_preset("hybrid", 0.0), SHORT), FitConfig(progress=False),
+                        {"gain": 50.0}), "initial value of gain = 50.0 must lie in [0, 10]"),
+    (lambda: fit_reflex(StretchLoss(_curves(np.ones((2, len(ANGLES)))), default_fit_parameters("hybrid"),
+                                    spasticity_preset("hybrid", 0.0), SHORT), FitConfig(progress=False),
+                        {"lambda": 0.3}), "unknown parameter(s) ['lambda']"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
+                         checkpoint_every=0), "checkpoint_every must be a whole number of plant steps ≥ 1"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
+                         StretchProtocol(start_deg=160.0, end_deg=80.0)), "start_deg (160.0) must be smaller than end_deg"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
+                         StretchProtocol(end_deg=200.0)), "end_deg=200.0 must lie in the joint range"),
+    (lambda: FitConfig(restarts=0), "restarts must be a whole number ≥ 1, got 0"),
+    (lambda: FitConfig(iterations=-1), "iterations must be a whole number ≥ 0, got -1"),
+    (lambda: FitConfig(iterations=2.5), "iterations must be a whole number ≥ 0, got 2.5"),
+    (lambda: FitConfig(tolerance=-1.0), "tolerance must be ≥ 0"),
+    (lambda: FitConfig(learning_rate=0.0), "learning_rate must be > 0"),
+])
+def test_options_are_checked_before_any_simulation(monkeypatch, make, message):
+    """Each bad option is refused with its own name and range, before anything is simulated
+    (the rollouts are replaced by a function that fails the test)."""
+    monkeypatch.setattr(fitting, "run_stretch", _no_simulation)
+    with pytest.raises(ValueError) as info:
+        make()
+    assert message in str(info.value), str(info.value)
+    assert "patience" not in str(info.value) or "patience" in message
 
 
 def test_compiled_and_checkpointed_losses_match_eager(generator):
@@ -305,6 +336,29 @@ def test_compiled_and_checkpointed_losses_match_eager(generator):
         assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
 
 
+def test_grid_rmse_against_numpy(generator):
+    """``grid_rmse`` (fit.json's ``rmse_grid_nm``): the simulated T_s on the ramp (``reflex_curves``)
+    and the reference, both interpolated with numpy at the grid angles inside the reference's and
+    the stretch's range; ``hand_picked_values`` gives G = 2, λ = 0.35."""
+    ref = [ReferenceCurve(90.0, np.array([120.0, 85.0, 100.0, 110.0]), np.array([2.0, 0.1, 0.6, 1.2]))]
+    ref = [ReferenceCurve(90.0, np.sort(ref[0].angle_deg), ref[0].torque_nm[np.argsort(ref[0].angle_deg)])]
+    loss = StretchLoss(ref, generator.parameters, generator.base, SHORT, plant=generator.plant,
+                       passive=generator.passive)
+    hand = fitting.hand_picked_values(loss.parameters, SHORT)
+    assert hand.tolist() == [[2.0, 0.35]]
+    values = torch.cat([torch.tensor([[1.5, 0.2]], dtype=torch.float64), hand])
+    grid = loss.grid_rmse(values).numpy()
+    g = fitting.RMSE_GRID_DEG
+    assert g.size == 100 and g[0] == 81.0 and g[-1] == 148.0
+    inside = g[(g >= 85.0) & (g <= 120.0)]  # the reference's range (inside the stretch 80–130)
+    expected = []
+    for a, ts in loss.reflex_curves(values):
+        assert bool(np.all(np.diff(a) > 0))  # a monotonic ramp: np.interp applies
+        err = np.interp(inside, a, ts) - np.interp(inside, ref[0].angle_deg, ref[0].torque_nm)
+        expected.append(np.sqrt(np.mean(err**2)))
+    assert grid == pytest.approx(expected, rel=1e-9)
+
+
 # ---------------------------------------------------------------------------------------------- divergence
 @pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
 def test_fit_diverged_names_last_good_parameters(optimizer):
@@ -315,10 +369,11 @@ def test_fit_diverged_names_last_good_parameters(optimizer):
     good = info.value.last_good_params
     assert set(good) == {"gain", "threshold"} and all(math.isfinite(v) for v in good.values())
     assert "last good parameters" in str(info.value)
-    # the best of the two finite evaluations
-    finite = loss.batches[:2]
-    losses = [float(_FakeLoss(params, [3.0, 0.3])(b)) for b in finite]
-    assert [good["gain"], good["threshold"]] == pytest.approx(finite[int(np.argmin(losses))][0].tolist())
+    # the best point of any restart (4, the default) in the two finite evaluations
+    finite = torch.cat(loss.batches[:2])
+    losses = _FakeLoss(params, [3.0, 0.3])(finite)
+    assert finite.shape == (8, 2)
+    assert [good["gain"], good["threshold"]] == pytest.approx(finite[int(torch.argmin(losses))].tolist())
     # a simulation that fails on non-finite values mid-fit is a divergence too
     with pytest.raises(FitDivergedError, match="simulation failed"):
         fit_reflex(_FakeLoss(params, [3.0, 0.3], error_at=2), FitConfig(optimizer=optimizer, progress=False))
@@ -351,7 +406,8 @@ def test_cli_diverged_exits_1_without_fit_json(tmp_path, capsys, monkeypatch, ge
         return out * float("nan") if len(calls) >= 2 else out
 
     monkeypatch.setattr(StretchLoss, "__call__", nan_from_second)
-    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: generator.passive)  # skip the reflex-off runs
+    passive = generator.passive  # (computed before the patch: the generator's own terms are lazy)
+    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: passive)  # skip the reflex-off runs
     out = tmp_path / "fit"
     rc = main(["fit", "--reference", str(MCPHERSON), "--velocity", "90", "--iterations", "5", "--no-compile",
                *SHORT_ARGS, "--out", str(out)])
@@ -378,6 +434,23 @@ def test_cli_fit_end_to_end(tmp_path, capsys):
     angles = load_reference_csv(MCPHERSON, 90).angle_deg
     assert doc["rmse_nm"] <= doc["initial_rmse_nm"] and doc["n_points_used"] == 2 * int(((angles >= 80) & (angles <= 130)).sum())
     assert (out / "fit.png").stat().st_size > 10_000
+    # the reported RMSEs are the loss at the reported parameters and at the start, recomputed here
+    # independently (eager rollouts, a fresh loss with its own reflexes-off runs)
+    protocol = StretchProtocol.physiological(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1,
+                                             ramp="step")  # what the CLI ran
+    assert doc["profile"] == "physiological"
+    check = StretchLoss([load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)],
+                        default_fit_parameters("length"), spasticity_preset("length", 0.0), protocol)
+    with torch.no_grad():
+        rmse = check(torch.tensor([[doc["params"]["gain"], doc["params"]["threshold"]], [2.0, 0.2]],
+                                  dtype=torch.float64))
+    assert float(rmse[0]) == pytest.approx(doc["rmse_nm"], rel=1e-9)
+    assert float(rmse[1]) == pytest.approx(doc["initial_rmse_nm"], rel=1e-9)
+    # the grid scores (issue 12): the fitted and the hand-picked G = 2, λ = 0.35, recomputed the same way
+    grid = check.grid_rmse(torch.tensor([[doc["params"]["gain"], doc["params"]["threshold"]], [2.0, 0.35]],
+                                        dtype=torch.float64))
+    assert float(grid[0]) == pytest.approx(doc["rmse_grid_nm"], rel=1e-9)
+    assert float(grid[1]) == pytest.approx(doc["hand_picked_rmse_grid_nm"], rel=1e-9)
 
 
 def _write(path, text):
@@ -388,7 +461,7 @@ def _write(path, text):
 @pytest.mark.parametrize("content, velocity, message", [
     ("", "90", "empty"),
     ("# only a comment\n", "90", "empty"),
-    ("angle_deg,torque_nm\n100,1\n110,abc\n120,3\n", "90", "row 3 is not numeric"),
+    ("angle_deg,torque_nm\n100,1\n110,abc\n120,3\n", "90", "line 3 is not numeric"),
     ("angle_deg,torque_nm\n100,1\n110,nan\n120,3\n", "90", "NaN or inf"),
     ("angle_deg,torque_nm\n100,1\n110,2\n", "90", "at least 3 points, got 2"),
     ("angle,torque\n100,1\n110,2\n120,3\n", "90", "expected header"),
@@ -419,6 +492,67 @@ def test_cli_bad_options(tmp_path, capsys):
         assert rc == 2 and message in err, (extra, err)
     rc = main(["fit", "--reference", str(tmp_path / "missing.csv"), "--velocity", "90"])
     assert rc == 2 and "not found" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- reference files
+POINTS = "100,1\n110,2.5\n120,3\n"
+
+
+def test_reader_accepts_a_byte_order_mark_and_extra_columns(tmp_path):
+    """A spreadsheet's "CSV UTF-8" export starts with a BOM; it reads like the plain file."""
+    plain = tmp_path / "plain.csv"
+    plain.write_text("angle_deg,torque_nm\n" + POINTS)
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes().replace(b"\n", b"\r\n"))  # BOM and Windows line ends
+    for path in (plain, bom):
+        t = read_angle_torque_csv(path)
+        assert t.angle_deg.tolist() == [100.0, 110.0, 120.0] and t.torque_nm.tolist() == [1.0, 2.5, 3.0]
+        assert t.source == str(path)
+    extra = tmp_path / "extra.csv"
+    extra.write_text("# note\ntorque_nm,subject,angle_deg\n3,a,120\n1,a,100\n")
+    t = read_angle_torque_csv(extra)
+    assert t.angle_deg.tolist() == [100.0, 120.0] and t.torque_nm.tolist() == [1.0, 3.0]
+    assert load_reference_csv(bom, 90).torque_nm.tolist() == [1.0, 2.5, 3.0]
+
+
+@pytest.mark.parametrize("data, message", [
+    (b"angle_deg;torque_nm\n100;1\n110;2,5\n120;3\n", "separated by semicolons"),
+    (b"angle_deg\ttorque_nm\n100\t1\n110\t2\n120\t3\n", "separated by tabs"),
+    (b"angle_deg,torque_nm\n100,1\n110,2,5\n120,3\n", "line 3 has 3 fields for the 2 columns"),
+    (b'angle_deg,torque_nm\n100,1\n110,"2,5"\n120,3\n', "line 3 is not numeric (decimal commas?"),
+    (b"PK\x03\x04\x14\x00\x06\x00\x08\x00\x00\x00!\x00", "not a text file"),  # an .xlsx (zip) header
+    (b"angle_deg,torque_nm\n100,1\n110,\xb02\n", "not UTF-8 text"),
+])
+def test_reader_refuses_spreadsheet_formats_with_the_file_and_a_fix(tmp_path, data, message):
+    path = tmp_path / "patient.csv"
+    path.write_bytes(data)
+    with pytest.raises(ReferenceCurveError) as info:
+        read_angle_torque_csv(path)
+    text = str(info.value)
+    assert message in text and str(path) in text, text
+    if "line 3" not in message:  # whole-file problems: say how to re-export
+        assert "'.' as the decimal point" in text, text
+
+
+def test_cli_reads_bom_reference(tmp_path, capsys, monkeypatch, generator):
+    """``torchelbow fit`` on a BOM file (zero iterations, passive terms reused): exit 0 and fit.json."""
+    passive = generator.passive  # (computed before the patch: the generator's own terms are lazy)
+    monkeypatch.setattr(StretchLoss, "_passive_terms", lambda self, v: passive)
+    ref = tmp_path / "bom.csv"
+    ref.write_bytes(b"\xef\xbb\xbfangle_deg,torque_nm\r\n" + b"".join(f"{a:g},0.5\r\n".encode() for a in ANGLES))
+    rc = main(["fit", "--reference", str(ref), "--velocity", "90", "--model", "length", "--iterations", "0",
+               "--restarts", "1", "--no-compile", *SHORT_ARGS, "--out", str(tmp_path / "o")])
+    assert rc == 0, capsys.readouterr().err
+    assert json.loads((tmp_path / "o" / "fit.json").read_text())["n_points_used"] == len(ANGLES)
+
+
+def test_mcpherson_loader_is_the_reference_reader():
+    from torchelbow.experiment.analysis import load_mcpherson_reference
+
+    a, t = load_mcpherson_reference()
+    table = read_angle_torque_csv(MCPHERSON)
+    assert a.tolist() == table.angle_deg.tolist() and t.tolist() == table.torque_nm.tolist()
+    assert bool(np.all(np.diff(a) >= 0)) and len(a) == 27
 
 
 def test_load_reference_csv_sorts_and_keeps_source():

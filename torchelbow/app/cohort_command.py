@@ -12,7 +12,7 @@ import argparse
 import re
 import sys
 
-__all__ = ["register", "run", "parse_shard", "main"]
+__all__ = ["register", "run", "parse_shard"]
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -39,6 +39,8 @@ def register(subparsers) -> None:
                    help="write only shard i (0-based) of K, e.g. one task of an array job ($SLURM_ARRAY_TASK_ID/K)")
     p.add_argument("--timeseries", action="store_true",
                    help="also write downsampled angle / torque / excitation series (timeseries/)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="simulate on the CPU or a CUDA GPU (with --backend ray: one GPU per task); default cpu")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: shards one after another in this process; ray: a Ray task per shard "
                         "(pip install 'torchelbow[ray]')")
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     done_before = []
     try:
         report = generate(config, args.n, args.out, shards=shards, shard=shard, timeseries=args.timeseries,
-                          backend=args.backend, address=args.address,
+                          backend=args.backend, address=args.address, device=args.device,
                           log=lambda line: print(f"torchelbow cohort: {line}", file=sys.stderr, flush=True))
     except KeyboardInterrupt:
         from torchelbow.cohort.reader import read_manifest
@@ -77,19 +79,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"{report.root}: {len(report.written)} shard(s) written, {len(report.skipped)} already complete "
           f"(of {total}) in {report.seconds:.1f} s; config {config.hash[:12]}", flush=True)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m torchelbow.app.cohort_command ...`` (the same as ``torchelbow cohort ...``)."""
-    parser = argparse.ArgumentParser(prog="torchelbow")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["cohort", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return run(args)
-    except (ValueError, TypeError, KeyError) as exc:
-        print(f"torchelbow: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from torchelbow.conventions import MJ_MINVAL
+from torchelbow.conventions import MJ_MINVAL, check_dtype
 from torchelbow.model.mjcf import ElbowModel
 from torchelbow.sim.load import load_model
 from torchelbow.sim.muscle import activation_rate, muscle_force
@@ -114,6 +114,7 @@ class ElbowPlant(torch.nn.Module):
     def __init__(self, model: ElbowModel | str | None = None, *, gravity: bool | None = None,
                  dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
         super().__init__()
+        check_dtype(dtype)
         if not isinstance(model, ElbowModel):
             model = load_model(model)
         self.model = model
@@ -274,8 +275,10 @@ class ElbowPlant(torch.nn.Module):
 
     def check_state(self, state: PlantState) -> None:
         """Raise ``ValueError``/``TypeError`` naming the field for wrong shapes, dtypes, devices,
-        non-finite values or a joint angle outside the joint range (see :func:`check_state`), or a
-        batch other than the per-trial muscle scales' (:meth:`with_muscle_scales`)."""
+        non-finite values or a joint angle outside the joint range (see :func:`check_state`), a
+        batch other than the per-trial muscle scales' (:meth:`with_muscle_scales`), or a plant dtype
+        other than float32/float64 (e.g. after ``.to(torch.float16)``)."""
+        check_dtype(self.dtype, "the plant's dtype")
         check_state(state, n_muscles=self.n_muscles, dtype=self.dtype, device=self.device,
                     q_range=self.q_range if self.joint_limited else None)
         if self.trial_batch is not None and state.q.shape[0] != self.trial_batch:
