@@ -47,13 +47,9 @@ from torchelbow.experiment.protocol import StretchProtocol
 from torchelbow.experiment.reference import read_angle_torque_csv
 from torchelbow.control.reflex import spasticity_preset
 
-<<<<<<< HEAD
 # the step ramp: the step counts and the measured tolerances below were taken on it
 SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1, ramp="step")
-=======
-SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1)
 #: the CLI's fit runs the physiological profile by default; with the step ramp it is SHORT's settings
->>>>>>> main
 SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
               "--ramp", "step", "--no-progress"]
 VELOCITIES = (60.0, 90.0)
