@@ -65,13 +65,17 @@ def test_the_timed_backward_computes_the_gradient(quick):
     (mean squared robot torque over the first steps, w.r.t. each trial's reflex length+velocity
     gains) equals a central difference of the same loss computed on the MuJoCo backend."""
     from torchelbow.control.reflex import ReflexParams, spasticity_preset
-    from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+    from torchelbow.experiment.protocol import Trial, run_stretch
 
     bw = quick["backward"]
     grad = torch.tensor(bw["variants"][bw["variant"]]["grad"], dtype=torch.float64)  # (B, R)
     B, R = grad.shape
     T = bw["steps"]
-    protocol = StretchProtocol(hold_before_s=bw["hold_before_s"])
+    from dataclasses import replace
+
+    from validate.bench import BENCH_PROTOCOL
+
+    protocol = replace(BENCH_PROTOCOL, hold_before_s=bw["hold_before_s"])  # the benchmark's (step) ramp
     presets = [spasticity_preset(m, g) for m in ("length", "velocity", "force", "hybrid") for g in (1.0, 2.0, 3.0)]
 
     def loss(gains: torch.Tensor) -> float:
