@@ -40,7 +40,7 @@ import torch
 
 from torchelbow.control.neural import ConcatLaw, NeuralReflex, NeuralReflexConfig
 from torchelbow.control.reflex import ReflexConfig, ReflexNormalizers, ReflexParams, derive_normalizers, spasticity_preset
-from torchelbow.experiment.analysis import load_mcpherson_reference
+from torchelbow.experiment.analysis import load_mcpherson_reference, reflex_torque
 from torchelbow.experiment.fitting import (
     FitConfig,
     PassiveTerms,
@@ -80,20 +80,11 @@ def angle_grid(protocol: StretchProtocol) -> np.ndarray:
     return np.linspace(protocol.start_deg + 1.0, protocol.end_deg - 1.0, N_ANGLES)
 
 
-def reflex_series(passive: PassiveTerms, result: StretchResult) -> torch.Tensor:
-    """(B, T) ``T_total - T_i - T_v`` (``T_s`` is this minus ``T_e(θ)``), the fitting loss' formula."""
-    rec = result.record
-    inertial = -passive.effective_inertia * rec.qacc
-    viscous = passive.viscous_damping * (-rec.qdot - math.radians(passive.baseline_velocity_deg_s))
-    return result.resistance_torque_nm - inertial - viscous
-
-
 def ts_at(passive: PassiveTerms, result: StretchResult, angles: np.ndarray) -> torch.Tensor:
     """(B, J) ``T_s`` of every trial at ``angles`` (J,), differentiable in the rollout."""
     dt, dev = result.record.q.dtype, result.record.q.device
     a = torch.as_tensor(angles, dtype=dt, device=dev).expand(len(result.trials), -1).contiguous()
-    te = torch.as_tensor(passive.baseline(angles), dtype=dt, device=dev)
-    return interpolate_on_ramp(result, a, reflex_series(passive, result)) - te
+    return interpolate_on_ramp(result, a, reflex_torque(result, passive.terms))
 
 
 def _flags(result: StretchResult) -> list[bool]:
@@ -191,7 +182,7 @@ class JointStretchLoss:
                 a, b = spans[k]
                 k += 1
                 sub = _rows(res, a, b)
-                pred = interpolate_on_ramp(sub, loss.ref_angle, loss._series(sub)) - loss.baseline
+                pred = interpolate_on_ramp(sub, loss.ref_angle, loss.reflex_torque(sub))
                 err = (pred - loss.ref_reflex) * loss.weights
                 row.append(torch.sqrt(err.pow(2).sum() / loss.n_used))
             series.append(torch.stack(row))
@@ -250,8 +241,7 @@ class NeuralTorqueLoss:
         res = self.simulate(nets)
         dt, dev = res.record.q.dtype, res.record.q.device
         a = torch.as_tensor(self.angles, dtype=dt, device=dev)
-        te = torch.as_tensor(self.passive.baseline(self.angles), dtype=dt, device=dev)
-        pred = interpolate_on_ramp(res, a, reflex_series(self.passive, res)) - te
+        pred = interpolate_on_ramp(res, a, reflex_torque(res, self.passive.terms))
         w = self.weights.to(dev)
         err2 = (pred - self.ref.to(dev)) ** 2 * w
         total, per = 0.0, {}
