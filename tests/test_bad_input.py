@@ -278,7 +278,7 @@ def test_rollout_arguments(plant, mujocos):
             run(plant, _state())
         with pytest.raises(ValueError, match="exactly one of controls"):
             run(plant, _state(), _controls(), controller=lambda obs: None, n_steps=3)
-        with pytest.raises(ValueError, match="n_steps must be a positive integer"):
+        with pytest.raises(ValueError, match=r"n_steps \(an integer in \[1, [0-9]+\]\) is required with a controller"):
             run(plant, _state(), controller=lambda obs: None)
     with pytest.raises(ValueError, match="n_steps=5 disagrees with controls.shape"):
         torchelbow.rollout(plant, _state(), _controls(T=3), n_steps=5)

@@ -389,7 +389,7 @@ def test_real_loss_nan_at_iteration_2_raises(generator):
     loss = NaNLoss(_curves(_generate(generator, [2.0, 0.2])), generator.parameters, generator.base, SHORT,
                    plant=generator.plant, compile=True, passive=generator.passive)
     with pytest.raises(FitDivergedError) as info:
-        fit_reflex(loss, FitConfig(optimizer="adam", iterations=5, progress=False), {"gain": 1.5, "threshold": 0.3})
+        fit_reflex(loss, FitConfig(optimizer="adam", iterations=5, restarts=1, progress=False), {"gain": 1.5, "threshold": 0.3})
     assert info.value.last_good_params == pytest.approx({"gain": 1.5, "threshold": 0.3}, abs=1e-6)
 
 

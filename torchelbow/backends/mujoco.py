@@ -19,7 +19,15 @@ from torchelbow.conventions import step_time_s
 from torchelbow.model.mjcf import ElbowModel
 from torchelbow.sim.load import load_model
 from torchelbow.sim.plant import check_state
-from torchelbow.sim.rollout import Controller, Record, as_controller, check_record_fields, stack_record
+from torchelbow.sim.rollout import (
+    MAX_STEPS,
+    Controller,
+    Record,
+    as_controller,
+    check_n_steps,
+    check_record_fields,
+    stack_record,
+)
 from torchelbow.sim.state import Observation, PlantState
 
 __all__ = ["MujocoElbow"]
@@ -112,8 +120,9 @@ class MujocoElbow:
                 raise ValueError("controls contains NaN or inf")
             n_steps = controls.shape[1]
             ctrl_np = controls.detach().cpu().numpy().astype(np.float64)
-        elif n_steps is None or int(n_steps) < 1:
-            raise ValueError(f"n_steps must be a positive integer with a controller, got {n_steps}")
+        elif n_steps is None:
+            raise ValueError(f"n_steps (an integer in [1, {MAX_STEPS}]) is required with a controller")
+        n_steps = check_n_steps(n_steps)  # the torch rollout's check: same errors on both simulators
         ctl = as_controller(controller) if controller is not None else None
         ctl_state = ctl.initial_state(B, self.dtype, self.device) if ctl is not None else None
         datas = self._datas(initial_state)

@@ -30,8 +30,12 @@ model. So, by default, :func:`analyze` removes the *measured* inertial and visco
 * **Viscous estimate** ``T_v(v)`` (reported per velocity, ``viscous.csv``): for the reflexes-off
   trial at velocity ``v``, the median over its ramp of ``T_total - T_i - T_e(theta)`` (0 at
   ``v_0`` by construction, i.e. relative to the baseline's velocity). The viscous damping
-  ``b_v`` (N·m·s/rad) is the least-squares slope of ``T_v`` against ``v - v_0`` (rad/s) through
-  the origin; the instantaneous viscous torque is ``b_v * (dtheta/dt - v_0)``. With
+  ``b_v`` (N·m·s/rad) is the least-squares slope through the origin of ``T_total - T_i - T_e(theta)``
+  against ``dtheta/dt - w_0(theta)`` over every ramp sample of every reflexes-off trial, ``w_0(theta)``
+  being the baseline run's own velocity at that angle: exact for ramps whose velocity is not
+  constant (the smooth ramp's blends, recorded trajectories), where a slope of the medians against
+  the nominal velocities reads low (0.447 vs the model's 0.5 N·m·s/rad on the default smooth 80→160°
+  protocol at 10/30/60/90 °/s; now 0.503). The instantaneous viscous torque is ``b_v * (dtheta/dt - v_0)``. With
   ``subtract_viscous`` the baseline is also freed of its own velocity fluctuations.
 * **Reflex torque** — ONE definition, :func:`reflex_torque` (used by :func:`analyze`, the figures,
   ``StretchAnalysis.reflex_torque_series`` and the fit loss), with the terms it subtracts computed
@@ -543,17 +547,31 @@ def reflex_torque_terms(result, *, definition: str | None = None, baseline: Pass
         te0 = PassiveBaseline.from_samples(d0["a"], d0["T"] - d0["Ti"], v_base, b0)
     else:
         te0, d0 = baseline, None
-    # viscous estimate per velocity (median over the ramp) and the damping fitted through (v_base, 0)
+    # viscous estimate: T_total - T_i - T_e0(θ) = b_v (ω - ω_0(θ)) on every ramp sample, with ω_0(θ) the
+    # baseline run's own velocity at the same angle (T_e0 holds its viscous part): a least-squares
+    # slope through 0 that stays exact when the velocity is not constant (smooth or recorded ramps'
+    # blends). Per velocity: the median residual torque T_v and that trial's own slope.
+    w_base = math.radians(v_base)
+    if d0 is not None:
+        order = np.argsort(d0["a"], kind="stable")
+
+        def w_0(a: np.ndarray) -> np.ndarray:
+            return np.interp(a, d0["a"][order], d0["w"][order])
+    else:  # a given baseline: its velocity is the nominal one
+        def w_0(a: np.ndarray) -> np.ndarray:
+            return np.full_like(a, w_base)
     viscous: list[ViscousEstimate] = []
+    sxy = sxx = 0.0
     for v in sorted(off_data):
         d, b = off_data[v]
-        tv = float(np.median(d["T"] - d["Ti"] - te0(d["a"])))
-        dv = math.radians(v - v_base)
-        viscous.append(ViscousEstimate(v, tv, tv / dv if abs(dv) > 1e-12 else float("nan"), b))
-    pts = [(math.radians(e.velocity_deg_s - v_base), e.viscous_torque_nm) for e in viscous
-           if abs(e.velocity_deg_s - v_base) > 1e-9]
-    b_v = (sum(x * y for x, y in pts) / sum(x * x for x, _ in pts)) if pts else float("nan")
-    w_base = math.radians(v_base)
+        y = d["T"] - d["Ti"] - te0(d["a"])
+        x = d["w"] - w_0(d["a"])
+        tv = float(np.median(y))
+        fitted = abs(v - v_base) > 1e-9 and float(x @ x) > 0.0
+        viscous.append(ViscousEstimate(v, tv, float(x @ y) / float(x @ x) if fitted else float("nan"), b))
+        if fitted:
+            sxy, sxx = sxy + float(x @ y), sxx + float(x @ x)
+    b_v = sxy / sxx if sxx > 0.0 else float("nan")
     use_tv = subtract_viscous and math.isfinite(b_v)
     if use_tv and d0 is not None:  # remove the baseline's own velocity fluctuations (ramp-start transient)
         te = PassiveBaseline.from_samples(d0["a"], d0["T"] - d0["Ti"] - b_v * (d0["w"] - w_base), v_base, te0.trial)

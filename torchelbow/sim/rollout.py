@@ -25,7 +25,7 @@ from torchelbow.sim.record import RECORD_FIELDS, Record, check_record_fields, st
 from torchelbow.sim.state import Observation, PlantState
 
 __all__ = ["Controller", "Record", "RECORD_FIELDS", "ProgressFn", "rollout", "as_controller",
-           "check_record_fields", "stack_record", "LimitWarning", "MAX_STEPS"]
+           "check_record_fields", "stack_record", "LimitWarning", "MAX_STEPS", "check_n_steps"]
 
 #: ``progress(steps_done, n_steps)``, called by :func:`rollout` after each chunk of steps
 ProgressFn = Callable[[int, int], None]
@@ -70,7 +70,8 @@ def as_controller(controller: Controller | Callable[[Observation], torch.Tensor]
     raise TypeError(f"controller must be callable, got {type(controller).__name__}")
 
 
-def _check_n_steps(n_steps) -> int:
+def check_n_steps(n_steps) -> int:
+    """``n_steps`` as an int in [1, MAX_STEPS] (TypeError / ValueError naming the range otherwise)."""
     try:
         if isinstance(n_steps, bool):
             raise TypeError
@@ -137,7 +138,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         n_steps = controls.shape[1]
     elif n_steps is None:
         raise ValueError(f"n_steps (an integer in [1, {MAX_STEPS}]) is required with a controller")
-    n_steps = _check_n_steps(n_steps)
+    n_steps = check_n_steps(n_steps)
     if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or int(checkpoint_every) < 1):
         raise ValueError(f"checkpoint_every must be a positive number of steps or None, got {checkpoint_every}")
     if progress is not None and not callable(progress):
