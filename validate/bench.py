@@ -683,9 +683,13 @@ SECTIONS = ("paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end
 QUICK_SECTIONS = ("paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end")
 
 
-def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, work_dir: Path | None = None) -> dict:
+def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, work_dir: Path | None = None,
+              on_section: Callable[[dict], None] | None = None) -> dict:
     """Run the benchmark (``sections``: a subset of :data:`SECTIONS`); returns the JSON-ready result.
-    ``work_dir``: where the CLI runs of ``end_to_end``/``fit`` write (default a temporary folder)."""
+    ``work_dir``: where the CLI runs of ``end_to_end``/``fit`` write (default a temporary folder);
+    ``on_section(result so far)`` after each section (the CLI writes the JSON there, so that a
+    long run keeps what it measured if a later section fails)."""
+    report = on_section or (lambda r: None)
     unknown = [x for x in sections if x not in SECTIONS]
     if unknown:
         raise ValueError(f"unknown benchmark section(s) {unknown}; choose from {list(SECTIONS)}")
@@ -696,16 +700,20 @@ def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, wo
     plants = {dt: ElbowPlant(gravity=False, dtype=dt) for dt in (torch.float64, torch.float32)}
     if "paper_sweep" in sections:
         result["paper_sweep"] = bench_paper_sweep(cfg, plants)
+        report(result)
     if "throughput" in sections:
         tp = bench_throughput(cfg, plants)
         result["throughput"] = tp["rows"]
         result["throughput_info"] = {k: v for k, v in tp.items() if k != "rows"}
+        report(result)
     if "backward_ratio" in sections:
         bw = bench_backward(cfg, plants)
         result["backward_ratio"] = bw["ratio"]
         result["backward"] = bw
+        report(result)
     if "memory" in sections:
         result["memory"] = bench_memory(cfg)
+        report(result)
     if "end_to_end" in sections or "fit" in sections:
         import tempfile
 
@@ -713,8 +721,10 @@ def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, wo
             work = Path(work_dir) if work_dir is not None else Path(tmp)
             if "end_to_end" in sections:
                 result["end_to_end"] = bench_end_to_end(cfg, work / "end_to_end")
+                report(result)
             if "fit" in sections:
                 result["fit"] = bench_fit(cfg, work / "fit")
+                report(result)
     result["load_end"] = _load()
     result["wall_s"] = time.perf_counter() - t_start
     result["targets"] = _targets(result)
@@ -955,7 +965,8 @@ def _cli(args: argparse.Namespace) -> int:
         print(f"validate bench: error: --only: unknown section(s) {unknown}; choose from {','.join(SECTIONS)}",
               file=sys.stderr)
         return 2
-    result = run_bench(cfg, sections)
+    partial = (lambda r: write_json(args.json, {**r, "partial": True})) if args.json else None
+    result = run_bench(cfg, sections, on_section=partial)
     print(format_table(result))
     if args.json:
         print(f"wrote {write_json(args.json, result)}")
