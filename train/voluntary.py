@@ -49,6 +49,7 @@ from torchelbow.control.reflex import spasticity_preset
 from torchelbow.sim.rollout import LimitWarning, Record, rollout
 
 from .common import ConfigError, Timer, add_config_args, config_to_json, load_config, seed_everything, write_json
+from torchelbow.conventions import clinical_deg_to_joint_rad, joint_rad_to_clinical_deg
 
 __all__ = ["VoluntaryTrainConfig", "build_policy", "policy_rollout", "episode_loss", "train_policy",
            "evaluate_tracking", "run", "main"]
@@ -116,7 +117,7 @@ class VoluntaryTrainConfig:
 
 
 def _deg_to_q(theta_deg: torch.Tensor) -> torch.Tensor:
-    return torch.deg2rad(180.0 - theta_deg)
+    return clinical_deg_to_joint_rad(theta_deg)
 
 
 def build_policy(cfg: VoluntaryTrainConfig, plant: ElbowPlant) -> VoluntaryPolicy:
@@ -256,7 +257,7 @@ def _plot_tracking(path: Path, rec: Record, targets: torch.Tensor) -> None:
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
     t = rec.time[0]
     for b in range(rec.q.shape[0]):
-        line, = axs[0].plot(t, 180 - torch.rad2deg(rec.q[b]), lw=0.8)
+        line, = axs[0].plot(t, joint_rad_to_clinical_deg(rec.q[b]), lw=0.8)
         axs[0].axhline(float(targets[b]), color=line.get_color(), lw=0.4, ls=":")
     axs[0].set_xlabel("time (s)")
     axs[0].set_ylabel("elbow angle (deg)")

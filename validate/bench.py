@@ -76,7 +76,7 @@ from torchelbow.control.robot import PositionController
 from torchelbow.sim.rollout import LimitWarning, rollout
 from .memory import reset_peak_rss, status_kb
 from torchelbow.backends.mujoco import MujocoElbow
-from torchelbow.conventions import step_time_s
+from torchelbow.conventions import clinical_deg_to_joint_rad, step_time_s
 from .report import write_json
 
 #: The benchmark's workload: the step ramp, on which validate/bench_baseline.json and the README's
@@ -474,7 +474,7 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
         trials = _batch_trials(B)
         T = throughput_steps(cfg, B)
         ctl = _stretch_controller(plant, trials, protocol)
-        state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
+        state0 = plant.initial_state(clinical_deg_to_joint_rad(protocol.start_deg), 0.0, 0.0, batch_size=B)
 
         def torch_run():
             with torch.no_grad(), warnings.catch_warnings():
@@ -512,7 +512,7 @@ def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoi
     stretches, reflex gains 2) or, with ``grad``, its gradient w.r.t. the (B, R) length+velocity gains."""
     protocol = replace(BENCH_PROTOCOL, hold_before_s=hold_before_s)
     trials = _batch_trials(B)
-    state0 = plant.initial_state(math.radians(180.0 - protocol.start_deg), 0.0, 0.0, batch_size=B)
+    state0 = plant.initial_state(clinical_deg_to_joint_rad(protocol.start_deg), 0.0, 0.0, batch_size=B)
     init = torch.full((B, len(protocol.reflex.muscles)), 2.0, dtype=plant.dtype)
 
     def forward(grad: bool):

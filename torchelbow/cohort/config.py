@@ -26,6 +26,7 @@ from torchelbow.cohort.distributions import (
     parse_distribution,
 )
 from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, SPASTICITY_MODELS, ReflexConfig
+from torchelbow.conventions import joint_rad_to_clinical_deg
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -235,7 +236,7 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
     model = load_model(None)
     muscle_names = tuple(model.muscles.names)
     q_lo, q_hi = model.joint.range_rad
-    angle_lo, angle_hi = 180.0 - math.degrees(q_hi), 180.0 - math.degrees(q_lo)
+    angle_lo, angle_hi = joint_rad_to_clinical_deg(q_hi), joint_rad_to_clinical_deg(q_lo)
 
     # --- protocol
     p = _table(data, "protocol", ("profile", "start_deg", "end_deg", "velocities_deg_s", "hold_before_s",

@@ -73,6 +73,7 @@ from torch import nn
 
 from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, ReflexLaw, ReflexNormalizers, ReflexParams
 from torchelbow.sim.state import Observation
+from torchelbow.conventions import clinical_deg_to_joint_rad
 
 __all__ = [
     "PARAM_FIELDS",
@@ -572,7 +573,7 @@ class VoluntaryPolicy(nn.Module):
             theta = torch.as_tensor(theta, dtype=obs.q.dtype, device=obs.q.device)
             g = torch.as_tensor(gain, dtype=obs.q.dtype, device=obs.q.device)
             g = g.unsqueeze(-1) if g.ndim == 1 else g
-            return g * self(torch.deg2rad(180.0 - theta), obs)
+            return g * self(clinical_deg_to_joint_rad(theta), obs)
 
         return drive
 

@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from torchelbow.conventions import clinical_deg_to_joint_rad, joint_rad_to_clinical_deg
+from torchelbow.conventions import clinical_deg_to_joint_rad, joint_rad_to_clinical_deg, n_steps
 
 from torchelbow.control.csvtable import read_numeric_columns
 
@@ -60,7 +60,7 @@ def _sampled_peak_speed(trajectory: Trajectory, timestep: float) -> np.ndarray:
     """(B,) the largest reference speed on the step grid: |theta_dot| at the steps and the angle change
     between consecutive steps over the step."""
     duration = trajectory.duration_s(torch.float64, None)
-    n = int(math.ceil(float(duration.max()) / timestep - 1e-9)) + 1
+    n = n_steps(float(duration.max()), timestep)
     t = (timestep * torch.arange(n, dtype=torch.float64)).unsqueeze(1).expand(n, trajectory.batch_size)
     theta, theta_dot = trajectory.reference(t.contiguous())
     steps = (torch.diff(theta, dim=0).abs() / timestep).amax(0) if n > 1 else torch.zeros(trajectory.batch_size)
