@@ -75,12 +75,12 @@ def test_compensation_csv(tmp_path):
 
 @pytest.mark.parametrize("text, match", [
     ("angle,torque\n80,0\n160,1\n", r"missing column\(s\) \['angle_deg', 'torque_nm'\]"),
-    ("angle_deg;torque_nm\n80;0\n160;1\n", r"semicolon-separated: save it comma-separated"),
-    ("angle_deg,torque_nm\n80,0,5\n160,1\n", r"row 2 is not numeric.*decimal commas\?"),
-    ("# c\nangle_deg,torque_nm\n80,0\n160,x\n", r"row 4 is not numeric"),
+    ("angle_deg;torque_nm\n80;0\n160;1\n", r"separated by semicolons.*save it as CSV"),
+    ("angle_deg,torque_nm\n80,0,5\n160,1\n", r"line 2 has 3 fields.*decimal commas\?"),
+    ("# c\nangle_deg,torque_nm\n80,0\n160,x\n", r"line 4 is not numeric"),
     ("angle_deg,torque_nm\n80,0\n", r"at least 2 \(angle_deg, torque_nm\) points, got 1"),
     ("angle_deg,torque_nm\n80,0\n80,1\n", r"holds 80 deg more than once"),
-    ("angle_deg,torque_nm\n80,0\n160,nan\n", r"must be finite"),
+    ("angle_deg,torque_nm\n80,0\n160,nan\n", r"line 3 contains NaN or inf"),
 ])
 def test_bad_compensation_csv(tmp_path, text, match):
     path = tmp_path / "t.csv"
@@ -95,7 +95,7 @@ def test_compensation_csv_missing_or_binary(tmp_path):
         PassiveCompensation.from_csv(tmp_path / "nope.csv")
     path = tmp_path / "b.csv"
     path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
-    with pytest.raises(ValueError, match=r"b.csv: not a text CSV file"):
+    with pytest.raises(ValueError, match=r"b.csv: not a text file"):
         PassiveCompensation.from_csv(path)
 
 

@@ -70,7 +70,7 @@ def test_bad_ramp(kwargs, match):
     ("time,angle\n0,80\n1,90\n", r"missing column\(s\) \['angle_deg', 'time_s'\]"),
     ("time_s,angle_deg\n0,80\n1,90\n0.5,100\n", "strictly increasing"),
     ("time_s,angle_deg\n0,80\n1,nan\n", "NaN"),
-    ("time_s,angle_deg\n0,80\n1,abc\n", "row 3 is not numeric"),
+    ("time_s,angle_deg\n0,80\n1,abc\n", "line 3 is not numeric"),
     ("time_s,angle_deg\n0,80\n", "at least 2 samples"),
 ])
 def test_bad_trajectory_csv(tmp_path, text, match):
