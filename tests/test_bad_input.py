@@ -282,3 +282,12 @@ def test_rollout_arguments(plant, mujocos):
             run(plant, _state(), controller=lambda obs: None)
     with pytest.raises(ValueError, match="n_steps=5 disagrees with controls.shape"):
         torchelbow.rollout(plant, _state(), _controls(T=3), n_steps=5)
+
+
+def test_joint_range_warning_speaks_elbow_degrees_and_names_the_column(plant):
+    """Issue 11 item 10: the warning gives the clinical angle range and the per-trial flag's name."""
+    state = plant.initial_state(q=torch.full((2,), 0.01, dtype=F64), qdot=torch.full((2,), -5.0, dtype=F64))
+    with pytest.warns(torchelbow.LimitWarning, match=r"2 of 2 rollouts left the joint range \(elbow angle "
+                      r"50\.0–180\.0°, q 0–2\.26893 rad\).*left_joint_range\)$"):
+        record = torchelbow.rollout(plant, state, torch.zeros(2, 20, plant.n_actuators, dtype=F64))
+    assert record.left_joint_range.tolist() == [True, True]

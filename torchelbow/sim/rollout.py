@@ -23,6 +23,7 @@ from torchelbow.sim import compiled as _compiled
 from torchelbow.sim import engine
 from torchelbow.sim.record import RECORD_FIELDS, Record, check_record_fields, stack_record
 from torchelbow.sim.state import Observation, PlantState
+from torchelbow.conventions import joint_rad_to_clinical_deg
 
 __all__ = ["Controller", "Record", "RECORD_FIELDS", "ProgressFn", "rollout", "as_controller",
            "check_record_fields", "stack_record", "LimitWarning", "MAX_STEPS", "check_n_steps"]
@@ -185,8 +186,10 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
                      left_joint_range=left > 0.5)
     if bool(record_.left_joint_range.any()):
         n = int(record_.left_joint_range.sum())
-        warnings.warn(f"{n} of {B} rollouts left the joint range {plant.q_range} rad; MuJoCo's soft joint "
-                      "limit is not modelled, so those rollouts are not MuJoCo-exact (see Record.left_joint_range)",
+        lo, hi = plant.q_range
+        warnings.warn(f"{n} of {B} rollouts left the joint range (elbow angle {joint_rad_to_clinical_deg(hi):.1f}–"
+                      f"{joint_rad_to_clinical_deg(lo):.1f}°, q {lo:g}–{hi:g} rad); MuJoCo's soft joint limit is not "
+                      "modelled, so those rollouts are not MuJoCo-exact (flagged per trial as left_joint_range)",
                       LimitWarning, stacklevel=2)
     return record_
 
