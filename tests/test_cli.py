@@ -443,3 +443,15 @@ def test_run_dir_is_all_or_nothing(tmp_path):
         (run.path / "c.csv").write_text("22")
     assert sorted(p.name for p in out.iterdir()) == ["c.csv", MANIFEST]
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
+
+
+def test_stretch_with_reflexes_off_runs_on_its_defaults(tmp_path, capsys):
+    """`--model none` without --gain/--threshold is the reflexes-off stretch (the default gain is not passed)."""
+    out = tmp_path / "off"
+    rc = main(["stretch", "--model", "none", "--velocities", "60", *SHORT, "--no-figures", "--no-timeseries",
+               "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    rows = read_csv_rows(out / "summary.csv")
+    assert [(r["model"], float(r["velocity_deg_s"])) for r in rows] == [("none", 60.0)]
+    assert all(float(r[g]) == 0.0 for r in rows for g in ("gain_length", "gain_velocity", "gain_force"))

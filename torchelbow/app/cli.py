@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 
@@ -59,8 +60,22 @@ def _one_line(exc: BaseException) -> str:
     return msg or type(exc).__name__
 
 
+def _show_library_notes() -> tuple[logging.Handler, int]:
+    """The library's INFO notes (e.g. "building the compiled rollout ...", so a first compiled run
+    or a fit sitting at 0 % says why) as ``torchelbow: ...`` lines on stderr, for this command only."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("torchelbow: %(message)s"))
+    log = logging.getLogger("torchelbow")
+    log.addHandler(handler)
+    level = log.level
+    if level == logging.NOTSET or level > logging.INFO:
+        log.setLevel(logging.INFO)
+    return handler, level
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``torchelbow`` console script; returns the exit status."""
+    handler, level = _show_library_notes()
     try:
         parser = build_parser()
         try:
@@ -79,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         # CLIError, TrajectoryError, ReferenceCurveError, OutDirError and the library's checks
         print(f"torchelbow: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    finally:  # leave the process' logging as it was (the CLI runs in-process in tests and notebooks)
+        logging.getLogger("torchelbow").removeHandler(handler)
+        logging.getLogger("torchelbow").setLevel(level)
 
 
 if __name__ == "__main__":

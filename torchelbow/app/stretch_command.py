@@ -94,10 +94,14 @@ def reflex_params(args):
         given = "--gain" if args.gain is not None else "--threshold"
         raise CLIError(f"{given} does not apply to --model none (reflexes off); drop it or choose a model, or set "
                        "one feedback with --gain-length/--gain-velocity/--gain-force")
-    gain = DEFAULT_GAIN if args.gain is None else args.gain
-    threshold = args.threshold if args.threshold is not None else (HYBRID_THRESHOLD if args.model == "hybrid" else None)
-    with blame("--gain" if args.threshold is None else "--gain/--threshold"):
-        preset = spasticity_preset(args.model, gain, threshold)
+    if args.model == "none":  # reflexes off: no gain or threshold to pass (the preset refuses them)
+        preset = spasticity_preset("none")
+    else:
+        gain = DEFAULT_GAIN if args.gain is None else args.gain
+        threshold = args.threshold if args.threshold is not None else (HYBRID_THRESHOLD if args.model == "hybrid"
+                                                                       else None)
+        with blame("--gain" if args.threshold is None else "--gain/--threshold"):
+            preset = spasticity_preset(args.model, gain, threshold)
     values = {k: getattr(preset, k) for k in ReflexParams.GAINS + ReflexParams.THRESHOLDS}
     overridden = False
     for kind in ("length", "velocity", "force"):
