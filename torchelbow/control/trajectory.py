@@ -99,6 +99,21 @@ def _as_batch(x, name: str) -> np.ndarray:
         raise TrajectoryError(f"{name} must be finite, got {arr.tolist()}")
     return arr
 
+def _check_holds(traj) -> None:
+    """``hold_before_s`` / ``hold_after_s`` of a ramp-like trajectory: finite and ≥ 0."""
+    for name in ("hold_before_s", "hold_after_s"):
+        val = getattr(traj, name)
+        if not (np.isfinite(val) and val >= 0):
+            raise TrajectoryError(f"{name} must be a finite number ≥ 0 s, got {val}")
+
+
+def _freeze_batch(traj, arrays) -> None:
+    """Store a frozen trajectory's per-trial parameters once: ``_values`` (tuples of floats) and
+    ``_tensors`` (float64, converted per call by ``_arrays``)."""
+    object.__setattr__(traj, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
+    object.__setattr__(traj, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in traj._values))
+
+
 
 @dataclass(frozen=True)
 class RampAndHold:
@@ -121,16 +136,12 @@ class RampAndHold:
         s, e = _as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg")
         if np.any(s == e):
             raise TrajectoryError("start_deg and end_deg must differ")
-        for name in ("hold_before_s", "hold_after_s"):
-            val = getattr(self, name)
-            if not (np.isfinite(val) and val >= 0):
-                raise TrajectoryError(f"{name} must be a finite number ≥ 0 s, got {val}")
+        _check_holds(self)
         try:
             arrays = np.broadcast_arrays(s, e, v)
         except ValueError:
             raise TrajectoryError("start_deg, end_deg and velocity_deg_s must have equal lengths or be scalars") from None
-        object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
-        object.__setattr__(self, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in self._values))
+        _freeze_batch(self, arrays)
 
     def _arrays(self, dtype, device):
         # float64 tensors made once and converted: no tensor built from Python floats in every step
@@ -212,10 +223,7 @@ class SmoothRampAndHold:
         if np.any(v <= 0):
             raise TrajectoryError(f"velocity_deg_s must be > 0 deg/s, got {v[v <= 0].tolist()}")
         s, e = _as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg")
-        for name in ("hold_before_s", "hold_after_s"):
-            val = getattr(self, name)
-            if not (np.isfinite(val) and val >= 0):
-                raise TrajectoryError(f"{name} must be a finite number ≥ 0 s, got {val}")
+        _check_holds(self)
         try:
             s, e, v = np.broadcast_arrays(s, e, v)
         except ValueError:
@@ -242,8 +250,7 @@ class SmoothRampAndHold:
                                       f"{ramp[b]:.6g}] s (distance / velocity), or be None for the default")
             accel = np.minimum(accel, ramp)
         s, e, v, accel = np.broadcast_arrays(s, e, v, accel)
-        object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in (s, e, v, accel)))
-        object.__setattr__(self, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in self._values))
+        _freeze_batch(self, (s, e, v, accel))
 
     def _arrays(self, dtype, device):
         return tuple(x.to(dtype=dtype, device=device) for x in self._tensors)  # see RampAndHold._arrays
@@ -318,8 +325,7 @@ class MinimumJerk:
             arrays = np.broadcast_arrays(_as_batch(self.start_deg, "start_deg"), _as_batch(self.end_deg, "end_deg"), d)
         except ValueError:
             raise TrajectoryError("start_deg, end_deg and move_duration_s must have equal lengths or be scalars") from None
-        object.__setattr__(self, "_values", tuple(tuple(float(x) for x in a) for a in arrays))
-        object.__setattr__(self, "_tensors", tuple(torch.tensor(a, dtype=torch.float64) for a in self._values))
+        _freeze_batch(self, arrays)
 
     def _arrays(self, dtype, device):
         return tuple(x.to(dtype=dtype, device=device) for x in self._tensors)  # see RampAndHold._arrays
