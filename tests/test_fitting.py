@@ -557,3 +557,22 @@ def test_load_reference_csv_sorts_and_keeps_source():
     assert c.source.endswith("mcpherson2019_reflex_torque.csv")
     with pytest.raises(ReferenceCurveError):
         StretchLoss([], default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT)
+
+
+@pytest.mark.parametrize("compile_", [True, False])
+def test_fit_bar_says_what_the_first_evaluation_does(capsys, monkeypatch, plant, compile_):
+    """Issue 11.10: the bar does not sit silently at 0 % during the first (compiling) evaluation:
+    its text says so, and the RMSE replaces it once that evaluation is done."""
+    loss = StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
+                       plant=plant, compile=compile_, baseline_velocity_deg_s=60.0)
+    seen = []
+
+    def fake_rmse(self, values):  # records what the bar shows while the first evaluation runs
+        seen.append(capsys.readouterr().err)
+        return (values - 1.0).pow(2).sum(1).add(1.0).sqrt()
+
+    monkeypatch.setattr(StretchLoss, "__call__", fake_rmse)
+    fit_reflex(loss, FitConfig(iterations=1, restarts=1, progress=True, report_grid=False))
+    assert "first loss + gradient evaluation" in seen[0]
+    assert ("building the compiled rollouts" in seen[0]) == compile_
+    assert "rmse_nm=" in seen[-1] + capsys.readouterr().err

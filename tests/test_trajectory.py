@@ -11,7 +11,9 @@ import torch
 from torchelbow.assets import RECORDED_VELOCITIES_DEG_S, robot_trajectory_path
 from torchelbow.control.trajectory import (
     MinimumJerk,
+    PerTrialTrajectory,
     RampAndHold,
+    RecordedTrajectories,
     RecordedTrajectory,
     SmoothRampAndHold,
     TrajectoryError,
@@ -285,3 +287,48 @@ def test_run_stretch_refuses_a_too_fast_trajectory_before_simulating():
     check_speed_limit(_Wrapped(SmoothRampAndHold(80.0, 90.0, 90.0)), 90.0, 0.002)
     with pytest.raises(TypeError, match="needs the timestep"):
         check_speed_limit(_Wrapped(fast), 180.0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_recorded_trajectories_replay_each_recording_bit_for_bit(dtype):
+    """The batched lookup over several recordings gives, for every trial, exactly what its own
+    RecordedTrajectory gives (before, inside and after the recording), for (T, B) and (B,) times."""
+    recs = [RecordedTrajectory.from_csv(robot_trajectory_path(v)) for v in RECORDED_VELOCITIES_DEG_S]
+    recs.append(RecordedTrajectory((0.3, 0.5, 2.0), (100.0, 90.0, 150.0), source="short"))  # other length, start
+    assignment = np.random.default_rng(0).integers(0, len(recs), 40)
+    assignment[:len(recs)] = np.arange(len(recs))
+    batched = RecordedTrajectories(recs, assignment)
+    t = torch.linspace(-0.5, 11.0, 3001, dtype=dtype).unsqueeze(1).expand(3001, 40).contiguous()
+    theta, dot = batched.reference(t)
+    for b, g in enumerate(assignment):
+        own_theta, own_dot = recs[g].reference(t[:, b])
+        assert torch.equal(theta[:, b], own_theta) and torch.equal(dot[:, b], own_dot), b
+    step_theta, step_dot = batched.reference(t[1234])
+    assert torch.equal(step_theta, theta[1234]) and torch.equal(step_dot, dot[1234])
+    assert batched.duration_s().tolist() == [recs[g].time_s[-1] for g in assignment]
+    assert batched.peak_speed_deg_s().tolist() == [float(recs[g].peak_speed_deg_s()[0]) for g in assignment]
+    assert batched.sources()[len(recs) - 1] == "short"
+    with pytest.raises(ValueError, match=r"t must have shape \(\.\.\., 40\)"):
+        batched.reference(t[:, :3])
+    with pytest.raises(TrajectoryError, match=r"assignment must name a recording in \[0, 9\]"):
+        RecordedTrajectories(recs, [0, 10])
+
+
+def test_per_trial_trajectory_puts_each_group_back_in_trial_order():
+    """Recorded groups and a ramp mixed over the batch: every trial gets its own trajectory's
+    reference; the groups must cover the batch once."""
+    rec = [RecordedTrajectory.from_csv(robot_trajectory_path(v)) for v in (30.0, 90.0)]
+    ramp = SmoothRampAndHold(80.0, 160.0, (45.0, 75.0), hold_before_s=0.5)
+    mixed = PerTrialTrajectory([(rec[0], [3, 0]), (ramp, [1, 4]), (rec[1], [2])], 5)
+    t = torch.linspace(0.0, 4.0, 501, dtype=torch.float64).unsqueeze(1).expand(501, 5).contiguous()
+    theta, dot = mixed.reference(t)
+    expect = {0: rec[0].reference(t[:, 0]), 3: rec[0].reference(t[:, 3]), 2: rec[1].reference(t[:, 2])}
+    ramp_theta, ramp_dot = ramp.reference(t[:, [1, 4]])
+    expect[1], expect[4] = (ramp_theta[:, 0], ramp_dot[:, 0]), (ramp_theta[:, 1], ramp_dot[:, 1])
+    for b in range(5):
+        assert torch.equal(theta[:, b], expect[b][0]) and torch.equal(dot[:, b], expect[b][1]), b
+    durations = mixed.duration_s().tolist()
+    assert durations[0] == rec[0].time_s[-1] and durations[2] == rec[1].time_s[-1]
+    assert durations[1] == pytest.approx(float(ramp.duration_s()[0]))
+    with pytest.raises(TrajectoryError, match="must cover 0..4 once each"):
+        PerTrialTrajectory([(rec[0], [0, 1]), (ramp, [1, 4])], 5)

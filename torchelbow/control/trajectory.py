@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
@@ -28,6 +29,8 @@ __all__ = [
     "check_speed_limit",
     "MinimumJerk",
     "RecordedTrajectory",
+    "RecordedTrajectories",
+    "PerTrialTrajectory",
     "theta_to_q",
     "q_to_theta",
     "TrajectoryError",
@@ -76,7 +79,7 @@ def check_speed_limit(trajectory: Trajectory, max_velocity_deg_s: float, timeste
     ``timestep`` s (required then)."""
     if not (math.isfinite(max_velocity_deg_s) and max_velocity_deg_s > 0):
         raise TrajectoryError(f"{option} must be a finite speed > 0 deg/s, got {max_velocity_deg_s}")
-    if isinstance(trajectory, (RampAndHold, SmoothRampAndHold, MinimumJerk, RecordedTrajectory)):
+    if isinstance(trajectory, (RampAndHold, SmoothRampAndHold, MinimumJerk, RecordedTrajectory, RecordedTrajectories)):
         peak = trajectory.peak_speed_deg_s()
     elif timestep is None:
         raise TypeError(f"check_speed_limit needs the timestep to sample a {type(trajectory).__name__}")
@@ -411,3 +414,128 @@ class RecordedTrajectory:
         inside = (t >= ts[0]) & (t <= ts[-1])
         theta = torch.where(t < ts[0], ang[0], torch.where(t > ts[-1], ang[-1], a0 + slope * (t - t0)))
         return theta, torch.where(inside, slope, torch.zeros_like(slope))
+
+
+class RecordedTrajectories:
+    """Several recordings, trial ``b`` replaying ``recordings[assignment[b]]`` (each as
+    :class:`RecordedTrajectory` would, bit for bit): ``reference(t)`` with ``t`` (..., B).
+
+    All recordings are evaluated in one batched lookup (a padded (G, N) table, one
+    ``searchsorted`` for every (recording, trial) pair, then each trial's own row), so a sweep over
+    many recorded velocities costs the same per step as one recording.
+    """
+
+    def __init__(self, recordings: Sequence[RecordedTrajectory], assignment: Sequence[int]):
+        recordings = list(recordings)
+        if not recordings or not all(isinstance(r, RecordedTrajectory) for r in recordings):
+            raise TypeError("RecordedTrajectories needs a non-empty sequence of RecordedTrajectory")
+        g = np.asarray(assignment, dtype=np.int64).reshape(-1)
+        if g.size == 0 or g.min() < 0 or g.max() >= len(recordings):
+            raise TrajectoryError(f"assignment must name a recording in [0, {len(recordings) - 1}] for each trial, "
+                                  f"got {g.tolist()}")
+        self.recordings = recordings
+        self.assignment = tuple(int(x) for x in g)
+        width = max(len(r.time_s) for r in recordings)
+        times = np.full((len(recordings), width), np.inf)  # +inf pads: searchsorted never passes a row's end
+        angles = np.zeros((len(recordings), width))
+        for i, r in enumerate(recordings):
+            n = len(r.time_s)
+            times[i, :n], angles[i, :n] = r.time_s, r.angle_deg
+            angles[i, n:] = r.angle_deg[-1]
+        n_samples = np.array([len(r.time_s) for r in recordings])[g]
+        first = np.array([r.time_s[0] for r in recordings])[g]
+        last = np.array([r.time_s[-1] for r in recordings])[g]
+        self._width = width
+        self._tensors = tuple(torch.tensor(x, dtype=torch.float64) for x in (times, angles))
+        self._trial = tuple(torch.tensor(x, dtype=torch.float64) for x in
+                            (first, last, np.array([r.angle_deg[0] for r in recordings])[g],
+                             np.array([r.angle_deg[-1] for r in recordings])[g]))
+        self._group = torch.tensor(g, dtype=torch.long)
+        self._last_index = torch.tensor(n_samples - 1, dtype=torch.long)
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.assignment)
+
+    @property
+    def source(self) -> str:
+        return ", ".join(str(r.source) for r in self.recordings)
+
+    def sources(self) -> list[str | None]:
+        """Each trial's recording's ``source``."""
+        return [self.recordings[g].source for g in self.assignment]
+
+    def peak_speed_deg_s(self) -> np.ndarray:
+        return np.array([float(self.recordings[g].peak_speed_deg_s()[0]) for g in self.assignment])
+
+    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        return self._trial[1].to(dtype=dtype, device=device)
+
+    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B = self.batch_size
+        if t.shape[-1:] != (B,):
+            raise ValueError(f"t must have shape (..., {B}) (one column per trial), got {tuple(t.shape)}")
+        ts, ang = (x.to(dtype=t.dtype, device=t.device) for x in self._tensors)  # (G, N)
+        first, last, angle_first, angle_last = (x.to(dtype=t.dtype, device=t.device) for x in self._trial)
+        group, last_index = self._group.to(t.device), self._last_index.to(t.device)
+        flat = t.reshape(-1, B)  # (L, B)
+        L = flat.shape[0]
+        pairs = torch.searchsorted(ts, flat.reshape(1, L * B).expand(ts.shape[0], L * B).contiguous(), right=True)
+        rows = group.repeat(L)
+        idx = pairs.gather(0, rows.unsqueeze(0)).squeeze(0)
+        idx = torch.minimum(idx.clamp(min=1), last_index.repeat(L)) + rows * self._width  # into the flat table
+        ts, ang = ts.reshape(-1), ang.reshape(-1)
+        t0, t1, a0, a1 = ts[idx - 1], ts[idx], ang[idx - 1], ang[idx]
+        shape = flat.shape
+        t0, t1, a0, a1 = (x.reshape(shape) for x in (t0, t1, a0, a1))
+        slope = (a1 - a0) / (t1 - t0)  # as RecordedTrajectory.reference, element for element
+        inside = (flat >= first) & (flat <= last)
+        theta = torch.where(flat < first, angle_first, torch.where(flat > last, angle_last, a0 + slope * (flat - t0)))
+        return theta.reshape(t.shape), torch.where(inside, slope, torch.zeros_like(slope)).reshape(t.shape)
+
+
+class PerTrialTrajectory:
+    """Several trajectories, each driving some of the batch's trials: ``groups`` of (trajectory,
+    trial indices) covering ``range(batch)`` once. ``reference(t)`` with ``t`` (..., B) evaluates each
+    on its trials' columns and puts them back in trial order. The :class:`RecordedTrajectory` groups
+    are merged into one :class:`RecordedTrajectories` (one lookup per step for all recordings)."""
+
+    def __init__(self, groups: Sequence[tuple[Trajectory, Sequence[int]]], batch: int):
+        covered = sorted(int(b) for _, idx in groups for b in idx)
+        if covered != list(range(batch)):
+            raise TrajectoryError(f"the groups' trial indices must cover 0..{batch - 1} once each, got {covered}")
+        recorded = [(tr, list(idx)) for tr, idx in groups if isinstance(tr, RecordedTrajectory)]
+        merged: list[tuple[Trajectory, list[int]]] = [(tr, list(idx)) for tr, idx in groups
+                                                       if not isinstance(tr, RecordedTrajectory)]
+        if recorded:
+            trials = [b for _, idx in recorded for b in idx]
+            assignment = [g for g, (_, idx) in enumerate(recorded) for _ in idx]
+            merged.insert(0, (RecordedTrajectories([tr for tr, _ in recorded], assignment), trials))
+        self.groups = merged
+        self.batch = batch
+        order = [b for _, idx in merged for b in idx]
+        self._index = [torch.tensor(idx, dtype=torch.long) for _, idx in merged]
+        self._inverse = torch.argsort(torch.tensor(order, dtype=torch.long))
+        self._in_order = len(merged) == 1 and order == list(range(batch))  # one group in trial order
+
+    @property
+    def batch_size(self) -> int:
+        return self.batch
+
+    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        if self._in_order:
+            return self.groups[0][0].duration_s(dtype, device).expand(self.batch)
+        parts = [traj.duration_s(dtype, device).expand(len(idx)) for traj, idx in self.groups]
+        return torch.cat(parts).index_select(0, self._inverse.to(device=parts[0].device))
+
+    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._in_order:  # e.g. every trial recorded, in trial order: no gather
+            theta, dot = self.groups[0][0].reference(t)
+            return theta.expand(t.shape), dot.expand(t.shape)
+        thetas, dots = [], []
+        for (traj, _), idx in zip(self.groups, self._index):
+            theta, dot = traj.reference(t.index_select(-1, idx.to(t.device)))
+            thetas.append(theta.expand(*t.shape[:-1], len(idx)))
+            dots.append(dot.expand(*t.shape[:-1], len(idx)))
+        inv = self._inverse.to(t.device)
+        return torch.cat(thetas, -1).index_select(-1, inv), torch.cat(dots, -1).index_select(-1, inv)

@@ -75,7 +75,7 @@ from torchelbow.experiment.protocol import (
     validate_stretch,
 )
 from torchelbow.control.reflex import ReflexParams, spasticity_preset
-from torchelbow.control.trajectory import Trajectory
+from torchelbow.control.trajectory import PerTrialTrajectory, Trajectory
 from torchelbow.experiment.lbfgs import batched_lbfgs
 from torchelbow.experiment.reference import ReferenceCurveError, read_angle_torque_csv
 
@@ -423,7 +423,8 @@ class StretchLoss:
             return None
         if len(self.trajectories) == 1:
             return self.trajectories[0]
-        return _CurveTrajectories(self.trajectories, S)
+        C = len(self.trajectories)  # trial s * C + c follows trajectories[c]
+        return PerTrialTrajectory([(tr, [s * C + c for s in range(S)]) for c, tr in enumerate(self.trajectories)], S * C)
 
     def reflex_params(self, values: torch.Tensor) -> tuple[ReflexParams, torch.Tensor | None]:
         """(S, P) values → batched ReflexParams with (S, R) tensors, and delay (S,) or None."""
@@ -535,31 +536,6 @@ class StretchLoss:
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves."""
         return self.rmse_from(self.simulate(values))
-
-
-class _CurveTrajectories:
-    """The robot references of S × C trials, trial ``s * C + c`` following ``trajectories[c]``
-    (each of batch 1): ``reference(t)`` with ``t`` (..., S * C)."""
-
-    def __init__(self, trajectories: Sequence[Trajectory], S: int):
-        self.parts = list(trajectories)
-        self.S = S
-
-    @property
-    def batch_size(self) -> int:
-        return self.S * len(self.parts)
-
-    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
-        d = torch.stack([tr.duration_s(dtype, device).expand(self.S) for tr in self.parts], dim=1)  # (S, C)
-        return d.reshape(-1)
-
-    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        C = len(self.parts)
-        tt = t.reshape(*t.shape[:-1], self.S, C)
-        out = [tr.reference(tt[..., c]) for c, tr in enumerate(self.parts)]  # each (..., S)
-        theta = torch.stack([o[0].expand(tt.shape[:-1]) for o in out], dim=-1).reshape(t.shape)
-        dot = torch.stack([o[1].expand(tt.shape[:-1]) for o in out], dim=-1).reshape(t.shape)
-        return theta, dot
 
 
 def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor | None = None) -> torch.Tensor:
@@ -739,8 +715,14 @@ def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict
             return (len(history) > cfg.patience
                     and history[-cfg.patience - 1] - cur <= cfg.tolerance * max(cur, 1e-12))
 
+        # the bar says what its first (longest) evaluation is doing instead of sitting silently at 0 %
+        first = "first loss + gradient evaluation"
+        if getattr(loss, "compile", False):
+            first += ": building the compiled rollouts (tens of seconds, minutes on a busy CPU)"
+        bar.set_postfix_str(first, refresh=True)
         f, g = objective(raw0)
         history.append(float(objective.best_rmse.min()))
+        bar.set_postfix(rmse_nm=f"{history[-1]:.4f}", evals=objective.evaluations)
         if cfg.optimizer == "adam":
             _adam(objective, raw0, g, cfg, after_iteration)
         else:

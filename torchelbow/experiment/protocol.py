@@ -75,7 +75,7 @@ from torchelbow.control.reflex import (
 from torchelbow.control.robot import PositionController, RobotGains, TorqueProfile
 from torchelbow.sim.rollout import RECORD_FIELDS, Record, check_record_fields
 from torchelbow.sim.state import Observation
-from torchelbow.control.trajectory import RampAndHold, Trajectory, TrajectoryError, check_speed_limit
+from torchelbow.control.trajectory import PerTrialTrajectory, RampAndHold, Trajectory, TrajectoryError, check_speed_limit
 
 __all__ = [
     "ProfileName",
@@ -498,35 +498,6 @@ def _build_controller(plant, ref_plant: ElbowPlant, trials: Sequence[Trial], pro
 
 
 # ---------------------------------------------------------------------------------------------- trajectories
-class _PerTrialTrajectory:
-    """Several trajectories, each driving some of the batch's trials: ``reference(t)`` with ``t``
-    (..., B) evaluates each on its trials' columns and puts the columns back in trial order."""
-
-    def __init__(self, groups: list[tuple[Trajectory, list[int]]], batch: int):
-        self.groups = groups
-        self.batch = batch
-        order = [b for _, idx in groups for b in idx]
-        self._index = [torch.tensor(idx, dtype=torch.long) for _, idx in groups]
-        self._inverse = torch.argsort(torch.tensor(order, dtype=torch.long))
-
-    @property
-    def batch_size(self) -> int:
-        return self.batch
-
-    def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
-        parts = [traj.duration_s(dtype, device).expand(len(idx)) for traj, idx in self.groups]
-        return torch.cat(parts).index_select(0, self._inverse.to(device=parts[0].device))
-
-    def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        thetas, dots = [], []
-        for (traj, _), idx in zip(self.groups, self._index):
-            theta, dot = traj.reference(t.index_select(-1, idx.to(t.device)))
-            thetas.append(theta.expand(*t.shape[:-1], len(idx)))
-            dots.append(dot.expand(*t.shape[:-1], len(idx)))
-        inv = self._inverse.to(t.device)
-        return torch.cat(thetas, -1).index_select(-1, inv), torch.cat(dots, -1).index_select(-1, inv)
-
-
 def protocol_trajectory(protocol: StretchProtocol, velocities_deg_s: Sequence[float]) -> Trajectory:
     """The robot's reference that :func:`run_stretch` uses under ``protocol.ramp`` for trials at
     ``velocities_deg_s`` (batch = len(velocities_deg_s), trial order kept); for code that builds its
@@ -574,7 +545,7 @@ def _protocol_trajectory(trials: Sequence[Trial], protocol: StretchProtocol) -> 
             sources[b] = "smooth ramp"
     if len(groups) == 1 and groups[0][1] == list(range(len(trials))) and not recorded:
         return groups[0][0], sources
-    return _PerTrialTrajectory(groups, len(trials)), sources
+    return PerTrialTrajectory(groups, len(trials)), sources
 
 
 def _ramp_bounds(reference: torch.Tensor, times: torch.Tensor, n_steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
