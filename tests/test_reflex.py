@@ -192,6 +192,110 @@ def test_delay_line_is_a_true_delay(plant, delay_s, expected_lag):
         assert seen[k] == pytest.approx(max(100.0, 100.0 + k - expected_lag), abs=1e-9)
 
 
+def _random_obs_sequence(plant, n_steps: int, batch: int, seed: int = 0) -> list[Observation]:
+    """Observations with random lengths, velocities and forces of every muscle, trial and step."""
+    g = torch.Generator().manual_seed(seed)
+    M = plant.n_muscles
+    z = torch.zeros(batch, dtype=torch.float64)
+    zm = torch.zeros(batch, M, dtype=torch.float64)
+
+    def rand(lo, hi):
+        return lo + (hi - lo) * torch.rand(batch, M, generator=g, dtype=torch.float64)
+
+    return [Observation(z + k * plant.timestep, z, z, zm, rand(0.1, 0.4), rand(-0.3, 0.3), zm,
+                        rand(-900.0, 0.0), zm, z) for k in range(n_steps)]
+
+
+# per (trial, reflex muscle) delays: whole steps, fractional ones (2.5, 6.5, 3.55, 11.9 steps), zero
+PER_MUSCLE_DELAYS = ((0.0, 0.005, 0.030), (0.013, 0.0, 0.0071), (0.0238, 0.0238, 0.002))
+
+
+@pytest.mark.parametrize("period_s", [None, 0.006])
+def test_per_muscle_delay_equals_a_shared_delay_per_muscle(plant, period_s):
+    """A (B, R) delay: muscle r of trial b sees, step by step, what it sees in a loop whose one
+    delay is d[b, r] (an independent run of the scalar path), and that is the prescribed signal
+    d[b, r] seconds ago, linearly interpolated, the samples before t0 the plant at t0."""
+    steps = 40
+    obs = _random_obs_sequence(plant, steps, batch=3)
+    # excitation = a mix of length, velocity and tension of each muscle, inside (0, 1): no clip
+    law = memoryless(lambda l, v, f: 0.5 + 0.5 * l + 0.2 * v + 1e-4 * f)
+    delays = torch.tensor(PER_MUSCLE_DELAYS, dtype=torch.float64)
+
+    def run(delay_s):
+        loop = ReflexLoop(plant, law, ReflexConfig(delay_s=delay_s, period_s=period_s))
+        state = loop.initial_state(3, torch.float64, "cpu")
+        out = []
+        for o in obs:
+            exc, state = loop(o, state)
+            out.append(exc)
+        return torch.stack(out, dim=1)  # (B, T, M)
+
+    per_muscle = run(delays)
+    ids = [plant.model.muscles.index(m) for m in ReflexConfig().muscles]
+    length = torch.stack([o.muscle_length for o in obs], dim=1)  # (B, T, M)
+    velocity = torch.stack([o.muscle_velocity for o in obs], dim=1)
+    tension = -torch.stack([o.muscle_force for o in obs], dim=1)
+    period = 1 if period_s is None else round(period_s / plant.timestep)
+    for b in range(3):
+        for r, m in enumerate(ids):
+            d = float(delays[b, r])
+            shared = run(d)  # the scalar path (index_select) with this one delay
+            torch.testing.assert_close(per_muscle[b, :, m], shared[b, :, m], rtol=0, atol=1e-15)
+            # the signal itself: x(t_k - d), linear between samples, x(t < 0) = x(0)
+            lag = d / plant.timestep
+            k = torch.arange(steps, dtype=torch.float64)
+            t = (k - lag).clamp(min=0.0)
+            lo = t.floor().long()
+            hi = (lo + 1).clamp(max=steps - 1)
+            w = t - lo
+
+            def at(x):
+                return x[b, lo, m] * (1 - w) + x[b, hi, m] * w
+
+            expected = 0.5 + 0.5 * at(length) + 0.2 * at(velocity) + 1e-4 * at(tension)
+            held = torch.arange(steps) // period * period  # ZOH: the value of the last update step
+            torch.testing.assert_close(per_muscle[b, :, m], expected[held], rtol=0, atol=1e-12)
+    # the muscles without a reflex get nothing (no drive)
+    others = [m for m in range(plant.n_muscles) if m not in ids]
+    assert bool((per_muscle[:, :, others] == 0).all())
+
+
+def test_per_muscle_delay_with_equal_columns_is_the_per_trial_delay(plant):
+    """(B, R) with every column equal gives exactly the (B,) delay's excitation (one gather path)."""
+    obs = _random_obs_sequence(plant, 30, batch=3, seed=1)
+    law = memoryless(lambda l, v, f: 0.5 + 0.5 * l + 0.2 * v + 1e-4 * f)
+    per_trial = torch.tensor([0.0071, 0.0, 0.030], dtype=torch.float64)
+    outs = []
+    for delay in (per_trial, per_trial.unsqueeze(1).expand(3, 3)):
+        loop = ReflexLoop(plant, law, ReflexConfig(delay_s=delay))
+        state = loop.initial_state(3, torch.float64, "cpu")
+        seen = []
+        for o in obs:
+            exc, state = loop(o, state)
+            seen.append(exc)
+        outs.append(torch.stack(seen))
+    assert torch.equal(outs[0], outs[1])
+
+
+@pytest.mark.parametrize("delay, match", [
+    (torch.zeros(2, 2), r"delay_s must be a float, a \(B,\) tensor .* a \(B, R\) tensor .* R = len\(muscles\) = 3"
+                        r".*got shape \(2, 2\)"),
+    (torch.zeros(2, 3, 1), r"delay_s must be a float.*\(B, R\).*got shape \(2, 3, 1\)"),
+    (torch.tensor([[0.01, 0.03, 0.25]]), r"delay_s must lie in \[0, 0.2\] s"),
+    (torch.tensor([[0.01, -0.001, 0.02]]), r"delay_s must lie in \[0, 0.2\] s"),
+    (torch.tensor([[0.01, float("nan"), 0.02]]), r"delay_s must lie in \[0, 0.2\] s"),
+])
+def test_bad_per_muscle_delays_are_refused(delay, match):
+    with pytest.raises(ValueError, match=match):
+        ReflexConfig(delay_s=delay)
+
+
+def test_per_trial_delay_must_match_the_batch(plant):
+    loop = ReflexLoop(plant, memoryless(lambda l, v, f: l), ReflexConfig(delay_s=torch.full((2, 3), 0.01)))
+    with pytest.raises(ValueError, match=r"delay_s is given for 2 trials .* the batch has 3"):
+        loop.initial_state(3, torch.float64, "cpu")
+
+
 def test_update_period_holds_between_updates(plant):
     law = memoryless(lambda l, v, f: l * 1e-3)
     loop = ReflexLoop(plant, law, ReflexConfig(delay_s=0.0, period_s=0.020))

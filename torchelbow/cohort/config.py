@@ -79,7 +79,8 @@ class ProtocolSpec:
 class ReflexSpec:
     """The spasticity model and its gain G, threshold λ (the paper's presets: the hybrid model ties
     length and velocity) and feedback delay (``"profile"``: the profile's own, else ms). With
-    ``per_muscle`` every reflex muscle draws its own G and λ; ``per_muscle_delay`` the same for the delay."""
+    ``per_muscle`` every reflex muscle draws its own G and λ; with ``per_muscle_delay`` its own
+    delay from ``delay_ms`` (which must then be a distribution, not ``"profile"``)."""
 
     model: Distribution = Fixed("hybrid")
     gain: Distribution = Fixed(1.0)
@@ -281,13 +282,18 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
             raise CohortConfigError(f"reflex.muscles: {m!r} is not a muscle of the model {list(muscle_names)}")
     if len(set(rmuscles)) != len(rmuscles):
         raise CohortConfigError(f"reflex.muscles has repeated names: {rmuscles}")
+    profiles = {profile.value} if isinstance(profile, Fixed) else set(profile.values)
+    if "published" in profiles and tuple(rmuscles) != DEFAULT_REFLEX_MUSCLES:
+        raise CohortConfigError(f"reflex.muscles = {list(rmuscles)}: the published profile (protocol.profile) uses "
+                                f"the paper's normalisers, which exist for {list(DEFAULT_REFLEX_MUSCLES)} only; "
+                                "use those muscles or the physiological profile")
     delay = r.get("delay_ms", "profile")
     delay = delay if delay == "profile" else parse_distribution(delay, "reflex.delay_ms", bounds=DELAY_BOUNDS)
     per_muscle_delay = _bool(r.get("per_muscle_delay", False), "reflex.per_muscle_delay")
-    if per_muscle_delay:
-        # the delay line (ReflexConfig.delay_s) takes one delay per trial, float or (B,), not per muscle
-        raise CohortConfigError("reflex.per_muscle_delay = true is not supported yet: the reflex loop "
-                                "(ReflexConfig.delay_s) takes one delay per trial; use false")
+    if per_muscle_delay and delay == "profile":
+        raise CohortConfigError('reflex.per_muscle_delay = true needs a reflex.delay_ms distribution to draw each '
+                                'reflex muscle\'s delay from; reflex.delay_ms = "profile" (the profile\'s one '
+                                'delay) leaves nothing to draw: give reflex.delay_ms or set per_muscle_delay = false')
     reflex = ReflexSpec(
         model=parse_distribution(r.get("model", "hybrid"), "reflex.model", choices=SPASTICITY_MODELS),
         gain=parse_distribution(r.get("gain", 1.0), "reflex.gain", bounds=GAIN_BOUNDS),

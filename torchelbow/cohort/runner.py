@@ -99,7 +99,11 @@ def patients_schema(reflex_muscles: tuple[str, ...], muscle_names: tuple[str, ..
     for kind in ("gain", "threshold"):
         for fb in PATIENT_FEEDBACK:
             cols += [(f"{kind}_{fb}_{m}", pa.float64()) for m in reflex_muscles]
-    cols += [("reflex_delay_ms", pa.float64()), ("reflex_period_ms", pa.float64())]
+    # reflex_delay_ms: the patient's one delay (NaN when each reflex muscle has its own, the cohort's
+    # reflex.per_muscle_delay); reflex_delay_ms_<muscle>: each reflex muscle's delay, always filled
+    cols += [("reflex_delay_ms", pa.float64())]
+    cols += [(f"reflex_delay_ms_{m}", pa.float64()) for m in reflex_muscles]
+    cols += [("reflex_period_ms", pa.float64())]
     cols += [(f"force_scale_{m}", pa.float64()) for m in muscle_names]
     cols += [(f"passive_scale_{m}", pa.float64()) for m in muscle_names]
     return pa.schema(cols)
@@ -149,7 +153,8 @@ def _patients_columns(config: CohortConfig, pts: Patients, shard: np.ndarray) ->
         reflex = profile_protocol(name, config.protocol.end_deg - 1.0, config.protocol.end_deg).reflex
         timing[name] = (1000.0 * float(reflex.delay_s),
                         float("nan") if reflex.period_s is None else 1000.0 * reflex.period_s)
-    delay = [timing[str(p)][0] if math.isnan(d) else float(d) for p, d in zip(pts.profile, pts.delay_ms)]
+    profile_delay = np.array([timing[str(p)][0] for p in pts.profile])
+    delay = np.where(np.isnan(pts.delay_ms), profile_delay[:, None], pts.delay_ms)  # (n, R) ms
     period = [timing[str(p)][1] for p in pts.profile]
     cols = {"patient_id": pts.patient_id, "shard": shard, "profile": pts.profile.astype(str).tolist(),
             "start_deg": pts.start_deg, "end_deg": np.full(len(pts), config.protocol.end_deg),
@@ -158,7 +163,9 @@ def _patients_columns(config: CohortConfig, pts: Patients, shard: np.ndarray) ->
         for fb in PATIENT_FEEDBACK:
             for r, m in enumerate(pts.reflex_muscles):
                 cols[f"{kind}_{fb}_{m}"] = pts.reflex[f"{kind}_{fb}"][:, r]
-    cols["reflex_delay_ms"] = np.array(delay)
+    cols["reflex_delay_ms"] = np.full(len(pts), np.nan) if config.reflex.per_muscle_delay else delay[:, 0]
+    for r, m in enumerate(pts.reflex_muscles):
+        cols[f"reflex_delay_ms_{m}"] = delay[:, r]
     cols["reflex_period_ms"] = np.array(period)
     for k, m in enumerate(pts.muscle_names):
         cols[f"force_scale_{m}"] = pts.force_scale[:, k]
@@ -221,13 +228,15 @@ def simulate_shard(config: CohortConfig, n: int, shards: int, index: int, *, tim
         members = [j for j in range(len(pts)) if str(pts.profile[j]) == profile and float(pts.start_deg[j]) == start_deg]
         protocol = profile_protocol(profile, start_deg, config.protocol.end_deg, config.protocol.hold_before_s,
                                     config.protocol.hold_after_s)
+        # the cohort's reflex muscles (R columns of every G, λ and delay), not the profile's default ones
+        protocol = replace(protocol, reflex=replace(protocol.reflex, muscles=tuple(config.reflex.muscles)))
         trials, delays, fscale, pscale = [], [], [], []
         for j in members:
             params = pts.reflex_params(j)
             label = f"patient {int(pts.patient_id[j])}"
             trials += [Trial(params, v, label) for v in velocities]
             trials += [Trial(spasticity_preset("none"), v, label + " reflex-off") for v in velocities]
-            delays += [float(pts.delay_ms[j])] * (2 * V)
+            delays += [pts.delay_ms[j]] * (2 * V)  # (R,) ms each, NaN = the profile's
             fscale += [pts.force_scale[j]] * (2 * V)
             pscale += [pts.passive_scale[j]] * (2 * V)
         if isinstance(protocol.passive_compensation, str) and protocol.passive_compensation == "model":
@@ -235,8 +244,11 @@ def simulate_shard(config: CohortConfig, n: int, shards: int, index: int, *, tim
             # (PassiveCompensation is 1-D), not on each patient's; the published profile's paired reflex
             # torque (docs/physics.md §5.2) cancels it except where the PID part saturates
             protocol = replace(protocol, passive_compensation=calibrate_passive_compensation(plant, protocol))
-        if not all(math.isnan(d) for d in delays):
-            delay_s = torch.tensor(delays, dtype=dtype, device=plant.device) / 1000.0
+        delays_ms = np.stack(delays)  # (B, R); NaN only where reflex.delay_ms = "profile" (then all are)
+        if not np.isnan(delays_ms).all():
+            # per trial (B,) for a shared delay; per trial and reflex muscle (B, R) with reflex.per_muscle_delay
+            chosen = delays_ms if config.reflex.per_muscle_delay else delays_ms[:, 0]
+            delay_s = torch.as_tensor(chosen, dtype=dtype, device=plant.device) / 1000.0
             protocol = replace(protocol, reflex=replace(protocol.reflex, delay_s=delay_s))
         scaled = plant.with_muscle_scales(torch.as_tensor(np.stack(fscale), dtype=dtype, device=plant.device),
                                           torch.as_tensor(np.stack(pscale), dtype=dtype, device=plant.device))

@@ -30,8 +30,9 @@ class Patients:
 
     ``profile``, ``model``: (n,) str. ``start_deg``: (n,) clinical deg. ``gain``/``threshold``:
     dict ``"gain_length"`` … ``"threshold_force"`` → (n, R) over ``reflex_muscles``. ``delay_ms``:
-    (n,) ms, NaN = the profile's delay. ``force_scale``, ``passive_scale``: (n, M) over
-    ``muscle_names``.
+    (n, R) ms, the feedback delay of each reflex muscle (equal columns unless the cohort's
+    ``reflex.per_muscle_delay``), NaN = the profile's delay. ``force_scale``, ``passive_scale``:
+    (n, M) over ``muscle_names``.
     """
 
     patient_id: np.ndarray
@@ -97,9 +98,9 @@ def sample_patients(config: CohortConfig, n: int, muscle_names: tuple[str, ...])
         reflex[f"gain_{fb}"] = np.where(on, gain, 0.0)
         reflex[f"threshold_{fb}"] = np.where(on, lam, 0.0)
     if r.delay_ms == "profile":
-        delay = np.full(n, np.nan)
-    else:
-        delay = _draw(config, "reflex.delay_ms", r.delay_ms, n).astype(np.float64)
+        delay = np.full((n, R), np.nan)
+    else:  # shared: the stream "reflex.delay_ms"; per muscle: "reflex.delay_ms.<muscle>" each (as G and λ)
+        delay = per_muscle("reflex.delay_ms", r.delay_ms, not r.per_muscle_delay).astype(np.float64)
 
     force = np.ones((n, len(muscle_names)))
     passive = np.ones((n, len(muscle_names)))

@@ -301,9 +301,12 @@ class EquationReflex(torch.nn.Module):
 class ReflexConfig:
     """Timing and muscles of the reflex loop.
 
-    ``delay_s``: feedback delay τ_r (default 0.030 s; a float or a (B,) tensor, may require grad);
-    ``period_s``: reflex update period with zero-order hold (``None`` = every plant step; the
-    published MyoSuite code used 0.020 s and no delay); ``muscles``: the reflex muscles by name.
+    ``delay_s``: feedback delay τ_r (default 0.030 s; may require grad): a float (or 0-d tensor),
+    one delay shared by every trial and reflex muscle; a (B,) tensor, one per trial; or a (B, R)
+    tensor, one per trial and reflex muscle (column r delays the feedback of ``muscles[r]``, R =
+    ``len(muscles)``); each in [0, ``max_delay_s``] s. ``period_s``: reflex update period with
+    zero-order hold (``None`` = every plant step; the published MyoSuite code used 0.020 s and no
+    delay); ``muscles``: the reflex muscles by name.
     """
 
     delay_s: float | torch.Tensor = 0.030
@@ -312,13 +315,23 @@ class ReflexConfig:
     max_delay_s: float = 0.2
 
     def __post_init__(self) -> None:
+        if not self.muscles:
+            raise ValueError("ReflexConfig.muscles must name at least one muscle")
         d = torch.as_tensor(self.delay_s).detach()
+        R = len(self.muscles)
+        if not (d.ndim <= 1 or (d.ndim == 2 and d.shape[1] == R)):
+            raise ValueError(f"reflex delay_s must be a float, a (B,) tensor (one delay per trial) or a (B, R) "
+                             f"tensor (one per trial and reflex muscle, R = len(muscles) = {R}), got shape "
+                             f"{tuple(d.shape)}")
         if not bool(torch.isfinite(d).all()) or bool((d < 0).any()) or bool((d > self.max_delay_s).any()):
             raise ValueError(f"reflex delay_s must lie in [0, {self.max_delay_s}] s, got {d.tolist()}")
         if self.period_s is not None and not (math.isfinite(self.period_s) and self.period_s > 0):
             raise ValueError(f"reflex period_s must be > 0 s or None (every step), got {self.period_s}")
-        if not self.muscles:
-            raise ValueError("ReflexConfig.muscles must name at least one muscle")
+
+    def delay_batch_size(self) -> int | None:
+        """The batch ``delay_s`` is given for (B of a (B,) or (B, R) delay), ``None`` for a shared delay."""
+        d = torch.as_tensor(self.delay_s)
+        return None if d.ndim == 0 else int(d.shape[0])
 
 
 class ReflexLoopState(NamedTuple):
@@ -379,7 +392,11 @@ class ReflexLoop:
                                   device=plant.device)
         h = plant.timestep
         self.timestep = h
-        self.delay_steps = torch.as_tensor(self.config.delay_s, dtype=plant.dtype, device=plant.device) / h
+        # delay in plant steps: () shared, (B,) per trial, or per (muscle, trial) (R, B), the layout of
+        # one feedback sample's (3, R, B) (a (B, R) delay_s transposed, differentiably)
+        delay_steps = torch.as_tensor(self.config.delay_s, dtype=plant.dtype, device=plant.device) / h
+        self.delay_steps = delay_steps.T.contiguous() if delay_steps.ndim == 2 else delay_steps
+        self._delay_batch = self.config.delay_batch_size()
         max_steps = float(self.delay_steps.detach().max())
         self.history_len = int(math.floor(max_steps + 1e-9)) + 2
         if self.config.period_s is None:
@@ -401,6 +418,9 @@ class ReflexLoop:
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> ReflexLoopState:
         R = len(self.index)
+        if self._delay_batch is not None and self._delay_batch != batch_size:
+            raise ValueError(f"reflex delay_s is given for {self._delay_batch} trials ((B,) or (B, R)), the batch has "
+                             f"{batch_size}: give one delay per trial (B = {batch_size}) or a float")
         drive = self.drive.initial_state(batch_size, dtype, device) if self.drive is not None else None
         return ReflexLoopState(torch.zeros(self.history_len, 3, R, batch_size, dtype=dtype, device=device),
                                torch.zeros(3, R, batch_size, dtype=dtype, device=device),
@@ -410,20 +430,23 @@ class ReflexLoop:
 
     def delayed(self, state: ReflexLoopState) -> torch.Tensor:
         """Feedback ``delay_steps`` before the newest sample of ``state`` (whose ``step`` counts the
-        samples written, newest included), linearly interpolated between samples: (3, R, B)."""
+        samples written, newest included), linearly interpolated between samples: (3, R, B).
+
+        ``delay_steps`` () reads one slot of the ring buffer for the whole batch; (B,) one slot per
+        trial and (R, B) one per (muscle, trial), both by a gather along the history axis."""
         history, first = state.history, state.first
         H = history.shape[0]
         d = self.delay_steps
         whole = torch.floor(d.detach() + 1e-9).clamp(max=H - 2)
-        frac = (d - whole).clamp(min=0.0)
+        frac = (d - whole).clamp(min=0.0)  # (), (B,) or (R, B): broadcasts against a (3, R, B) sample
         newest = state.step - 1 - whole.long()  # step index of the sample `whole` steps back
         if d.ndim == 0:  # index_select, not history[k]: no data-dependent indexing for torch.compile
             def sample(k):
                 picked = history.index_select(0, (k % H).reshape(1))[0]
                 return torch.where(k >= 0, picked, first)
-        else:
+        else:  # slot per trial (B,) or per (muscle, trial) (R, B), the same for length, velocity, force
             def sample(k):
-                idx = (k % H).reshape(1, 1, 1, -1).expand(1, *history.shape[1:])
+                idx = (k % H).expand(history.shape[2:]).unsqueeze(0).unsqueeze(0).expand(1, *history.shape[1:])
                 return torch.where(k >= 0, history.gather(0, idx)[0], first)
         return sample(newest) * (1 - frac) + sample(newest - 1) * frac
 

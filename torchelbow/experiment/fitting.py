@@ -331,6 +331,11 @@ class StretchLoss:
         # every protocol option is checked here, before anything is simulated
         self.protocol.check(self.plant.q_range, self.plant.timestep)
         self.protocol.check_velocity(baseline_velocity_deg_s)
+        delay_shape = tuple(torch.as_tensor(self.protocol.reflex.delay_s).shape)
+        if delay_shape != ():  # the loss builds its own batch (S sets × C curves, and reflexes-off runs)
+            raise ValueError(f"protocol.reflex.delay_s must be one delay (a float) for a fit, got shape {delay_shape} "
+                             "(a per-trial or per-muscle delay); fit a shared delay with the 'delay_s' "
+                             "FitParameter (--fit-delay)")
         self.curves = list(curves)
         self.parameters = list(parameters)
         if trajectories is not None:

@@ -677,8 +677,9 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
 
     Raises ``ValueError``/``TypeError``/``TrajectoryError`` naming the option and its range: the
     protocol's settings (:meth:`StretchProtocol.check`), each trial's velocity, the trajectory's
-    batch, a trajectory faster than ``max_velocity_deg_s``, a reflex period longer than the
-    stretch, a stretch shorter than 3 plant steps, and work above ``protocol.limits``.
+    batch, a per-trial ((B,)) or per-muscle ((B, R)) ``reflex.delay_s`` whose B is not
+    ``len(trials)``, a trajectory faster than ``max_velocity_deg_s``, a reflex period longer than
+    the stretch, a stretch shorter than 3 plant steps, and work above ``protocol.limits``.
     """
     if not trials:
         raise ValueError("trials must not be empty")
@@ -689,6 +690,12 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
     for name in protocol.reflex.muscles:
         plant.model.muscles.index(name)  # KeyError listing valid names
     B = len(trials)
+    delay_batch = protocol.reflex.delay_batch_size()  # None: one delay for the batch
+    if delay_batch is not None and delay_batch != B:
+        shape = tuple(torch.as_tensor(protocol.reflex.delay_s).shape)
+        raise ValueError(f"reflex.delay_s has shape {shape}: one delay per trial ((B,)) or per trial and reflex "
+                         f"muscle ((B, R), R = {len(protocol.reflex.muscles)}) needs B = len(trials) = {B}; "
+                         "or give one float for every trial")
     h = float(plant.timestep)
     if trajectory is None:
         traj, _ = _protocol_trajectory(trials, protocol)
