@@ -91,7 +91,9 @@ def test_default_config_is_valid_and_documented():
     ({"reflex": {"threshold": {"dist": "normal", "mean": 0.2, "std": 0.1}}}, "reflex.threshold"),
     ({"reflex": {"delay_ms": {"dist": "uniform", "low": 10.0, "high": 250.0}}}, "reflex.delay_ms.high"),
     ({"reflex": {"model": "spastic"}}, "reflex.model"),
-    ({"reflex": {"per_muscle_delay": True}}, "reflex.per_muscle_delay"),
+    ({"reflex": {"per_muscle_delay": True, "delay_ms": "profile"}}, "reflex.per_muscle_delay"),
+    ({"reflex": {"per_muscle_delay": 1}}, "reflex.per_muscle_delay"),
+    ({"reflex": {"muscles": ["BIClong", "BRA"]}}, "reflex.muscles"),  # the published profile's normalisers
     ({"reflex": {"gain": {"dist": "uniform", "low": 2.0, "high": 1.0}}}, "reflex.gain.low"),
     ({"muscles": {"strength": {"flexors": 0.0}}}, "muscles.strength.flexors"),
     ({"muscles": {"strength": {"biceps": 1.0}}}, "muscles.strength.biceps"),
@@ -295,8 +297,10 @@ def test_clinical_metrics_follow_their_definitions(dataset):
             assert abs(fast["peak_reflex_torque_nm"]) < 0.1
         # the patient's generating parameters are in patients.parquet
         assert patients[j]["patient_id"] == j and patients[j]["end_deg"] == 100.0
-        assert patients[j]["reflex_delay_ms"] == pytest.approx(
-            sample_patients(parse_config(SMALL), N, MUSCLES).delay_ms[j])
+        drawn = sample_patients(parse_config(SMALL), N, MUSCLES).delay_ms[j]  # (R,), one shared delay
+        assert patients[j]["reflex_delay_ms"] == pytest.approx(drawn[0])
+        for r, m in enumerate(("BIClong", "BICshort", "BRA")):
+            assert patients[j][f"reflex_delay_ms_{m}"] == patients[j]["reflex_delay_ms"] == pytest.approx(drawn[r])
 
 
 def test_rerun_rewrites_nothing_and_redoes_what_is_missing(dataset, small_config):
@@ -485,3 +489,56 @@ def test_patients_table_records_each_profiles_timing():
             assert row["reflex_delay_ms"] == pytest.approx(30.0) and math.isnan(row["reflex_period_ms"])
     assert {r["profile"] for r in t} == {"published", "physiological"}
     assert [r["shard"] for r in t] == sorted(r["shard"] for r in t) and t[-1]["shard"] == 2
+
+
+# a per-muscle-delay cohort: one velocity, a 10° stretch, the physiological profile (about 90 steps a trial)
+PER_MUSCLE_DELAY = {
+    "seed": 5,
+    "protocol": {"profile": "physiological", "start_deg": 80.0, "end_deg": 90.0, "velocities_deg_s": [90.0],
+                 "hold_before_s": 0.02, "hold_after_s": 0.02},
+    "reflex": {"model": "hybrid", "gain": 2.0, "threshold": 0.05, "per_muscle_delay": True,
+               "delay_ms": {"dist": "uniform", "low": 5.0, "high": 40.0}},
+}
+
+
+def test_per_muscle_delays_are_drawn_written_and_simulated(monkeypatch):
+    """reflex.per_muscle_delay: each reflex muscle draws its own delay from reflex.delay_ms (its own
+    stream, per patient index, deterministic); patients.parquet carries reflex_delay_ms_<muscle>
+    (reflex_delay_ms NaN: no one delay); the shard runs the (B, R) delays and is reproducible."""
+    from torchelbow.cohort import runner
+    from torchelbow.cohort.runner import patients_table, simulate_shard, table_bytes
+
+    cfg = parse_config(PER_MUSCLE_DELAY)
+    a, b = sample_patients(cfg, 3, MUSCLES), sample_patients(cfg, 8, MUSCLES)
+    assert a.delay_ms.shape == (3, 3)
+    np.testing.assert_array_equal(a.delay_ms, b.delay_ms[:3])  # per patient index
+    np.testing.assert_array_equal(a.delay_ms, sample_patients(parse_config(PER_MUSCLE_DELAY), 3, MUSCLES).delay_ms)
+    d = b.delay_ms
+    assert ((d >= 5.0) & (d <= 40.0)).all()
+    assert (d[:, 0] != d[:, 1]).all() and (d[:, 1] != d[:, 2]).all()  # every muscle its own draw
+    shared = sample_patients(parse_config({**PER_MUSCLE_DELAY, "reflex": {**PER_MUSCLE_DELAY["reflex"],
+                                                                         "per_muscle_delay": False}}), 8, MUSCLES)
+    assert (shared.delay_ms == shared.delay_ms[:, :1]).all() and not np.isin(shared.delay_ms[:, 0], d).any()
+    other_seed = sample_patients(parse_config({**PER_MUSCLE_DELAY, "seed": 6}), 8, MUSCLES)
+    assert not np.isin(other_seed.delay_ms, d).any()
+    # the patients table
+    rows = patients_table(cfg, 3, 1).to_pylist()
+    for j, row in enumerate(rows):
+        assert math.isnan(row["reflex_delay_ms"])
+        assert [row[f"reflex_delay_ms_{m}"] for m in ("BIClong", "BICshort", "BRA")] == a.delay_ms[j].tolist()
+    # the shard passes each trial's (R,) delays (reflex trial and its reflexes-off pair alike) to run_stretch
+    seen = []
+
+    def spy(trials, protocol, **kwargs):
+        seen.append((len(trials), protocol.reflex.delay_s.detach().clone()))
+        return run_stretch(trials, protocol, **kwargs)
+
+    run_stretch = runner.run_stretch
+    monkeypatch.setattr(runner, "run_stretch", spy)
+    first = simulate_shard(cfg, 3, 1, 0)["trials"]
+    assert len(seen) == 1 and seen[0][0] == 6  # one group: 3 patients × (reflex, reflexes-off)
+    expected = torch.as_tensor(np.repeat(a.delay_ms, 2, axis=0), dtype=torch.float64) / 1000.0
+    assert torch.equal(seen[0][1], expected)
+    again = simulate_shard(cfg, 3, 1, 0)["trials"]
+    assert table_bytes(first) == table_bytes(again)
+    assert all(r["peak_reflex_torque_nm"] > 0.1 for r in first.to_pylist())  # the reflexes fired

@@ -370,3 +370,32 @@ def test_closed_loop_stretch_whole_trials_agree(plant, mujocos, case):
     print(f"closed-loop stretch {protocol.profile} {velocity:g} deg/s ({a.trajectory_source[0]}): "
           + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     _assert_within(errors, TOL_STRETCH, f"closed-loop stretch at {velocity} deg/s ({protocol})")
+
+
+@pytest.mark.parametrize("period_s", [None, 0.006])
+def test_closed_loop_stretch_with_per_muscle_delays_agrees(plant, period_s):
+    """A (B, R) reflex delay (one per trial and reflex muscle, fractional ones included): the same
+    torch controller on the torch plant and on MuJoCo, every spasticity model, whole trials within
+    TOL_STRETCH (the random-protocol test's tolerances). Measured (mujoco 4.0.1, torch 2.13.0+cpu):
+    torque 9.9e-14 N·m, q 2.2e-16 rad, excitation 2.0e-15; 4 s for both cases."""
+    from torchelbow.control.reflex import ReflexConfig, spasticity_preset
+    from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+
+    delays = torch.tensor([[0.0, 0.005, 0.030], [0.013, 0.0, 0.0071], [0.0238, 0.04, 0.002],
+                           [0.03, 0.0155, 0.0], [0.0091, 0.027, 0.0183]], dtype=torch.float64)
+    protocol = StretchProtocol(start_deg=80.0, end_deg=100.0, hold_before_s=0.1, hold_after_s=0.1, ramp="step",
+                               reflex=ReflexConfig(delay_s=delays, period_s=period_s))
+    trials = [Trial(spasticity_preset(m, g, lam), 50.0) for m, g, lam in STRETCH_MODELS]
+    with torch.no_grad():
+        a = run_stretch(trials, protocol, plant=plant)
+    b = run_stretch(trials, protocol, plant=plant, backend="mujoco")
+    assert torch.equal(a.n_steps, b.n_steps)
+    assert not bool((a.record.left_joint_range | b.record.left_joint_range).any())
+    valid = a.valid
+    errors = {"torque_nm": max(_max_err(a.resistance_torque_nm[valid], b.resistance_torque_nm[valid]),
+                               _max_err(a.feedback_torque_nm[valid], b.feedback_torque_nm[valid])),
+              "q_rad": _max_err(a.record.q[valid], b.record.q[valid]),
+              "excitation": _max_err(a.excitation[valid], b.excitation[valid])}
+    print("closed-loop stretch, per-muscle delays: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    assert float(a.excitation[1:].abs().max()) > 0.01  # the reflexes are on
+    _assert_within(errors, TOL_STRETCH, f"closed-loop stretch with per-muscle delays (period_s={period_s})")

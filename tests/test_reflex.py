@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -294,6 +295,25 @@ def test_per_trial_delay_must_match_the_batch(plant):
     loop = ReflexLoop(plant, memoryless(lambda l, v, f: l), ReflexConfig(delay_s=torch.full((2, 3), 0.01)))
     with pytest.raises(ValueError, match=r"delay_s is given for 2 trials .* the batch has 3"):
         loop.initial_state(3, torch.float64, "cpu")
+
+
+def test_closed_loop_per_muscle_delay_with_equal_columns_is_the_per_trial_delay(plant):
+    """run_stretch with a (B, R) delay whose columns are equal gives exactly the (B,) delay's
+    stretch; a delay given for another batch is refused before any simulation, naming delay_s."""
+    protocol = StretchProtocol(start_deg=80.0, end_deg=90.0, hold_before_s=0.02, hold_after_s=0.02,
+                               normalizers=PAPER_NORMALIZERS)
+    trials = [Trial(spasticity_preset("hybrid", 2.0, 0.05), 90.0), Trial(spasticity_preset("length", 2.0, 0.0), 60.0),
+              Trial(spasticity_preset("force", 3.0, 0.0), 90.0)]
+    per_trial = torch.tensor([0.0071, 0.030, 0.013], dtype=torch.float64)
+    with torch.no_grad():
+        a, b = (run_stretch(trials, replace(protocol, reflex=ReflexConfig(delay_s=d)),
+                            plant=plant) for d in (per_trial, per_trial.unsqueeze(1).expand(3, 3).contiguous()))
+    assert float(a.excitation.abs().max()) > 0.01  # the reflex is on
+    for name in ("q", "qdot", "motor_torque", "ctrl", "act"):
+        assert torch.equal(getattr(a.record, name), getattr(b.record, name)), name
+    bad = replace(protocol, reflex=ReflexConfig(delay_s=torch.full((2, 3), 0.01)))
+    with pytest.raises(ValueError, match=r"reflex.delay_s has shape \(2, 3\).*B = len\(trials\) = 3"):
+        run_stretch(trials, bad, plant=plant)
 
 
 def test_update_period_holds_between_updates(plant):
