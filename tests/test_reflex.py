@@ -311,6 +311,17 @@ def test_closed_loop_per_muscle_delay_with_equal_columns_is_the_per_trial_delay(
     assert float(a.excitation.abs().max()) > 0.01  # the reflex is on
     for name in ("q", "qdot", "motor_torque", "ctrl", "act"):
         assert torch.equal(getattr(a.record, name), getattr(b.record, name)), name
+    # a conditioned (neural) law gets the per-muscle delayed feedback from the same loop
+    torch.manual_seed(0)
+    net = NeuralReflex(NeuralReflexConfig(hidden=4, layers=1), PAPER_NORMALIZERS)
+    with torch.no_grad():
+        net.head.bias.add_(0.2)
+        c, d = (run_stretch(trials, replace(protocol, reflex=ReflexConfig(delay_s=x)), plant=plant, law=net)
+                for x in (per_trial, per_trial.unsqueeze(1).expand(3, 3).contiguous()))
+        e = run_stretch(trials, replace(protocol, reflex=ReflexConfig(delay_s=torch.tensor(PER_MUSCLE_DELAYS))),
+                        plant=plant, law=net)
+    assert float(c.excitation.abs().max()) > 0.01 and torch.equal(c.record.ctrl, d.record.ctrl)
+    assert not torch.equal(c.record.ctrl, e.record.ctrl)
     bad = replace(protocol, reflex=ReflexConfig(delay_s=torch.full((2, 3), 0.01)))
     with pytest.raises(ValueError, match=r"reflex.delay_s has shape \(2, 3\).*B = len\(trials\) = 3"):
         run_stretch(trials, bad, plant=plant)
