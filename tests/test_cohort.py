@@ -542,3 +542,19 @@ def test_per_muscle_delays_are_drawn_written_and_simulated(monkeypatch):
     again = simulate_shard(cfg, 3, 1, 0)["trials"]
     assert table_bytes(first) == table_bytes(again)
     assert all(r["peak_reflex_torque_nm"] > 0.1 for r in first.to_pylist())  # the reflexes fired
+
+
+def test_the_cohorts_reflex_muscles_are_the_loops():
+    """reflex.muscles other than the default three (physiological profile): G, λ and the per-muscle
+    delays are drawn for those muscles, and the shard's reflex loop acts on them."""
+    from torchelbow.cohort.runner import patients_table, simulate_shard
+
+    cfg = parse_config({**PER_MUSCLE_DELAY, "reflex": {**PER_MUSCLE_DELAY["reflex"], "muscles": ["BIClong", "BRA"]}})
+    assert sample_patients(cfg, 2, MUSCLES).delay_ms.shape == (2, 2)
+    columns = patients_table(cfg, 2, 1).column_names
+    assert "reflex_delay_ms_BRA" in columns and "reflex_delay_ms_BICshort" not in columns
+    out = simulate_shard(cfg, 1, 1, 0, timeseries=True)
+    ts = out["timeseries"]
+    assert ts.column_names[-2:] == ["excitation_BIClong", "excitation_BRA"]
+    assert max(ts.column("excitation_BRA").to_pylist()) > 0.01
+    assert out["trials"].to_pylist()[0]["peak_reflex_torque_nm"] > 0.1

@@ -272,34 +272,7 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
             holds[k] = v
     protocol = ProtocolSpec(profile, start, end_deg, velocities, holds.get("hold_before_s"), holds.get("hold_after_s"))
 
-    # --- reflex
-    r = _table(data, "reflex", ("model", "gain", "threshold", "delay_ms", "per_muscle", "per_muscle_delay", "muscles"))
-    rmuscles = r.get("muscles", list(DEFAULT_REFLEX_MUSCLES))
-    if not isinstance(rmuscles, (list, tuple)) or not rmuscles:
-        raise CohortConfigError("reflex.muscles must be a non-empty list of muscle names")
-    for m in rmuscles:
-        if m not in muscle_names:
-            raise CohortConfigError(f"reflex.muscles: {m!r} is not a muscle of the model {list(muscle_names)}")
-    if len(set(rmuscles)) != len(rmuscles):
-        raise CohortConfigError(f"reflex.muscles has repeated names: {rmuscles}")
-    profiles = {profile.value} if isinstance(profile, Fixed) else set(profile.values)
-    if "published" in profiles and tuple(rmuscles) != DEFAULT_REFLEX_MUSCLES:
-        raise CohortConfigError(f"reflex.muscles = {list(rmuscles)}: the published profile (protocol.profile) uses "
-                                f"the paper's normalisers, which exist for {list(DEFAULT_REFLEX_MUSCLES)} only; "
-                                "use those muscles or the physiological profile")
-    delay = r.get("delay_ms", "profile")
-    delay = delay if delay == "profile" else parse_distribution(delay, "reflex.delay_ms", bounds=DELAY_BOUNDS)
-    per_muscle_delay = _bool(r.get("per_muscle_delay", False), "reflex.per_muscle_delay")
-    if per_muscle_delay and delay == "profile":
-        raise CohortConfigError('reflex.per_muscle_delay = true needs a reflex.delay_ms distribution to draw each '
-                                'reflex muscle\'s delay from; reflex.delay_ms = "profile" (the profile\'s one '
-                                'delay) leaves nothing to draw: give reflex.delay_ms or set per_muscle_delay = false')
-    reflex = ReflexSpec(
-        model=parse_distribution(r.get("model", "hybrid"), "reflex.model", choices=SPASTICITY_MODELS),
-        gain=parse_distribution(r.get("gain", 1.0), "reflex.gain", bounds=GAIN_BOUNDS),
-        threshold=parse_distribution(r.get("threshold", 0.1), "reflex.threshold", bounds=THRESHOLD_BOUNDS),
-        delay_ms=delay, per_muscle=_bool(r.get("per_muscle", False), "reflex.per_muscle"),
-        per_muscle_delay=per_muscle_delay, muscles=tuple(rmuscles))
+    reflex = _reflex_spec(data, muscle_names, profile)
 
     # --- muscles
     m = _table(data, "muscles", ("groups", "strength", "passive"))
@@ -346,6 +319,37 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
     simulation = SimulationSpec(dtype, _bool(s.get("compile", False), "simulation.compile"), period)
     return CohortConfig(seed, data.get("name", ""), data.get("description", ""), protocol, reflex, muscles,
                         simulation, source)
+
+
+def _reflex_spec(data: dict, muscle_names: tuple[str, ...], profile: Distribution) -> ReflexSpec:
+    """The ``reflex`` table: model, G, λ, delay (shared or per reflex muscle) and the reflex muscles."""
+    r = _table(data, "reflex", ("model", "gain", "threshold", "delay_ms", "per_muscle", "per_muscle_delay", "muscles"))
+    rmuscles = r.get("muscles", list(DEFAULT_REFLEX_MUSCLES))
+    if not isinstance(rmuscles, (list, tuple)) or not rmuscles:
+        raise CohortConfigError("reflex.muscles must be a non-empty list of muscle names")
+    for m in rmuscles:
+        if m not in muscle_names:
+            raise CohortConfigError(f"reflex.muscles: {m!r} is not a muscle of the model {list(muscle_names)}")
+    if len(set(rmuscles)) != len(rmuscles):
+        raise CohortConfigError(f"reflex.muscles has repeated names: {rmuscles}")
+    profiles = {profile.value} if isinstance(profile, Fixed) else set(profile.values)
+    if "published" in profiles and tuple(rmuscles) != DEFAULT_REFLEX_MUSCLES:
+        raise CohortConfigError(f"reflex.muscles = {list(rmuscles)}: the published profile (protocol.profile) uses "
+                                f"the paper's normalisers, which exist for {list(DEFAULT_REFLEX_MUSCLES)} only; "
+                                "use those muscles or the physiological profile")
+    delay = r.get("delay_ms", "profile")
+    delay = delay if delay == "profile" else parse_distribution(delay, "reflex.delay_ms", bounds=DELAY_BOUNDS)
+    per_muscle_delay = _bool(r.get("per_muscle_delay", False), "reflex.per_muscle_delay")
+    if per_muscle_delay and delay == "profile":
+        raise CohortConfigError('reflex.per_muscle_delay = true needs a reflex.delay_ms distribution to draw each '
+                                'reflex muscle\'s delay from; reflex.delay_ms = "profile" (the profile\'s one '
+                                'delay) leaves nothing to draw: give reflex.delay_ms or set per_muscle_delay = false')
+    return ReflexSpec(
+        model=parse_distribution(r.get("model", "hybrid"), "reflex.model", choices=SPASTICITY_MODELS),
+        gain=parse_distribution(r.get("gain", 1.0), "reflex.gain", bounds=GAIN_BOUNDS),
+        threshold=parse_distribution(r.get("threshold", 0.1), "reflex.threshold", bounds=THRESHOLD_BOUNDS),
+        delay_ms=delay, per_muscle=_bool(r.get("per_muscle", False), "reflex.per_muscle"),
+        per_muscle_delay=per_muscle_delay, muscles=tuple(rmuscles))
 
 
 def _support_high(dist: Distribution) -> float:
