@@ -68,7 +68,15 @@ def dataset(small_config, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ds") / "D"
     r = _cli("--config", str(small_config), "--n", str(N), "--shards", str(SHARDS), "--out", str(out))
     assert r.returncode == 0, r.stderr
+    (out.parent / "stderr.txt").write_text(r.stderr)  # for test_progress_bar_counts_patients
     return out
+
+
+def test_progress_bar_counts_patients(dataset):
+    """A long run shows progress: a bar over the patients of the run, the per-shard lines above it."""
+    err = (dataset.parent / "stderr.txt").read_text()
+    assert f"cohort: 100%" in err and f"{N}/{N}" in err and "patient" in err, err
+    assert all(f"torchelbow cohort: shard {i + 1}/{SHARDS} written" in err for i in range(SHARDS)), err
 
 
 # ------------------------------------------------------------------------------------------ config

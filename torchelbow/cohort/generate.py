@@ -37,7 +37,8 @@ def default_shards(n: int) -> int:
 
 def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | None = None, shard: int | None = None,
              timeseries: bool = False, backend: str = "local", address: str | None = None,
-             device: str = "cpu", log: Callable[[str], None] | None = None) -> GenerateReport:
+             device: str = "cpu", log: Callable[[str], None] | None = None,
+             progress: Callable[[int, int], None] | None = None) -> GenerateReport:
     """Write (or complete) the dataset of ``n`` patients of ``config`` into ``out``.
 
     Args:
@@ -48,6 +49,8 @@ def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | Non
             :func:`~torchelbow.cohort.backends.ray_shards`).
         device: ``"cpu"`` or ``"cuda"`` (with ``ray``: each task asks for a GPU); part of the identity.
         log: called with one line per shard written.
+        progress: ``progress(patients_done, patients_to_do)`` of this call, once before the first
+            shard (0) and after each shard written.
 
     Everything is validated before any simulation (ValueError naming the option or field).
     """
@@ -85,10 +88,17 @@ def generate(config: CohortConfig, n: int, out: str | Path, *, shards: int | Non
     todo = pending_shards(root, spec, wanted)
     source = local_shards(spec, todo) if backend == "local" else ray_shards(spec, todo, address)
     written = []
+    to_do = sum(ranges[i][1] - ranges[i][0] for i in todo)
+    done = 0
+    if progress is not None:
+        progress(0, to_do)
     try:
         for index, tables, rows in source:
             write_shard(root, spec, index, tables, rows, ranges[index])
             written.append(index)
+            done += ranges[index][1] - ranges[index][0]
+            if progress is not None:
+                progress(done, to_do)
             if log is not None:
                 log(f"shard {index + 1}/{shards} written ({ranges[index][1] - ranges[index][0]} patients, {rows} "
                     f"rows; {len(written)}/{len(todo)} of this run, {time.perf_counter() - t0:.1f} s)")
