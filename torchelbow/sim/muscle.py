@@ -3,9 +3,18 @@
 Elementwise functions of tensors shaped ``(batch, n_muscles)`` with per-muscle parameters
 shaped ``(n_muscles,)``; they follow ``mju_muscleGain``, ``mju_muscleBias`` and
 ``mju_muscleDynamics`` (engine_util_misc.c), branch for branch.
+
+The plant's step uses the same equations split in two: :func:`muscle_constants` /
+:func:`activation_constants` evaluate every term that depends on the parameters only (once per
+parameter change, not once per step: the eager step is dominated by the number of ops), and
+:func:`muscle_force_from` / :func:`activation_rate_from` the terms that depend on the state, with
+the same operations in the same order as :func:`muscle_force` / :func:`activation_rate` (bitwise
+the same results).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 from torchelbow.conventions import MJ_MINVAL
@@ -19,6 +28,12 @@ __all__ = [
     "passive_force_length",
     "muscle_force",
     "activation_rate",
+    "MuscleConstants",
+    "muscle_constants",
+    "muscle_force_from",
+    "ActivationConstants",
+    "activation_constants",
+    "activation_rate_from",
 ]
 
 
@@ -94,4 +109,94 @@ def activation_rate(ctrl: torch.Tensor, act: torch.Tensor, tau_act: torch.Tensor
     hard = torch.where(dctrl > 0, t_act, t_deact)
     smooth = t_deact + (t_act - t_deact) * _smoothstep(dctrl / torch.clamp(tau_smooth, min=MJ_MINVAL) + 0.5)
     tau = torch.where(tau_smooth < MJ_MINVAL, hard, smooth)
+    return dctrl / torch.clamp(tau, min=MJ_MINVAL)
+
+
+# ----------------------------------------------------------------------------- step form
+class MuscleConstants(NamedTuple):
+    """The parameter-only terms of E2, each broadcasting against the (…) shape of the lengths
+    (e.g. (M, 1) columns against batch-last (M, B) lengths, or (M, B) with per-trial scales)."""
+
+    range0: torch.Tensor  # range[0]
+    lr0: torch.Tensor  # lengthrange[0]
+    optimal_length: torch.Tensor  # L0
+    velocity_scale: torch.Tensor  # max(mjMINVAL, L0 vmax)
+    lmin: torch.Tensor
+    lmax: torch.Tensor
+    fl_a: torch.Tensor  # (lmin + 1) / 2
+    fl_b: torch.Tensor  # (1 + lmax) / 2, also FP's b
+    fl_width: torch.Tensor  # (4, ...) max(mjMINVAL, ·) of a - lmin, 1 - a, b - 1, lmax - b
+    fvmax: torch.Tensor
+    fv_y: torch.Tensor  # fvmax - 1
+    fv_y_safe: torch.Tensor  # max(mjMINVAL, fvmax - 1)
+    neg_force: torch.Tensor  # -F0
+    neg_force_fpmax: torch.Tensor  # -F0 fpmax
+
+
+def muscle_constants(*, lengthrange: torch.Tensor, range_: torch.Tensor, optimal_length: torch.Tensor,
+                     force: torch.Tensor, lmin: torch.Tensor, lmax: torch.Tensor, vmax: torch.Tensor,
+                     fpmax: torch.Tensor, fvmax: torch.Tensor) -> MuscleConstants:
+    """The parameter-only terms of :func:`muscle_force` (same arguments, same broadcasting)."""
+    a = 0.5 * (lmin + 1)
+    b = 0.5 * (1 + lmax)
+    width = torch.stack([torch.clamp(a - lmin, min=MJ_MINVAL), torch.clamp(1 - a, min=MJ_MINVAL),
+                         torch.clamp(b - 1, min=MJ_MINVAL), torch.clamp(lmax - b, min=MJ_MINVAL)])
+    y = fvmax - 1
+    neg_force = -force
+    return MuscleConstants(range_[..., 0], lengthrange[..., 0], optimal_length,
+                           torch.clamp(optimal_length * vmax, min=MJ_MINVAL), lmin, lmax, a, b, width, fvmax, y,
+                           torch.clamp(y, min=MJ_MINVAL), neg_force, neg_force * fpmax)
+
+
+def muscle_force_from(c: MuscleConstants, length: torch.Tensor, velocity: torch.Tensor,
+                      act: torch.Tensor) -> torch.Tensor:
+    """E2 ``actuator_force = -F0*FL*FV*act - F0*fpmax*FP`` in N from :func:`muscle_constants`;
+    the operations of :func:`muscle_force` in its order."""
+    L = c.range0 + (length - c.lr0) / c.optimal_length
+    V = velocity / c.velocity_scale
+    # FL: the four quadratic pieces as one (4, ...) tensor (x1..x4 of active_force_length)
+    x = torch.stack([L - c.lmin, 1 - L, L - 1, c.lmax - L]) / c.fl_width
+    half_sq = 0.5 * x * x
+    p1, p2, p3, p4 = half_sq.unbind(0)
+    fl = torch.where(L <= c.fl_a, p1, torch.where(L <= 1, 1 - p2, torch.where(L <= c.fl_b, 1 - p3, p4)))
+    fl = torch.where((L >= c.lmin) & (L <= c.lmax), fl, 0.0)
+    fv = torch.where(V <= 0, (V + 1) ** 2, c.fvmax - (c.fv_y - V) ** 2 / c.fv_y_safe)
+    fv = torch.where(V <= -1, 0.0, fv)
+    fv = torch.where(V > c.fv_y, c.fvmax, fv)
+    # FP: its quadratic piece is FL's third (same x, same width)
+    fp = torch.where(L <= c.fl_b, p3, 0.5 + (L - c.fl_b) / c.fl_width[2])
+    fp = torch.where(L <= 1, 0.0, fp)
+    return c.neg_force * fl * fv * act + c.neg_force_fpmax * fp
+
+
+class ActivationConstants(NamedTuple):
+    """The parameter-only terms of E3 (:func:`activation_rate`)."""
+
+    tau_act: torch.Tensor
+    tau_deact: torch.Tensor
+    tau_smooth_safe: torch.Tensor  # max(mjMINVAL, tau_smooth)
+    hard_switch: torch.Tensor  # tau_smooth < mjMINVAL (bool)
+    smooth_any: bool  # some muscle has a smooth switch (False: the smooth branch is skipped)
+
+
+def activation_constants(tau_act: torch.Tensor, tau_deact: torch.Tensor, tau_smooth: torch.Tensor,
+                         smooth_any: bool = True) -> ActivationConstants:
+    """The parameter-only terms of :func:`activation_rate`; ``smooth_any=False`` only when no
+    muscle has ``tau_smooth >= mjMINVAL`` (the caller knows; a traced step keeps both branches)."""
+    return ActivationConstants(tau_act, tau_deact, torch.clamp(tau_smooth, min=MJ_MINVAL), tau_smooth < MJ_MINVAL,
+                               smooth_any)
+
+
+def activation_rate_from(c: ActivationConstants, ctrl: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """E3 from :func:`activation_constants`; the operations of :func:`activation_rate` in its order."""
+    u = ctrl.clamp(0.0, 1.0)
+    a = act.clamp(0.0, 1.0)
+    speed = 0.5 + 1.5 * a
+    t_act = c.tau_act * speed
+    t_deact = c.tau_deact / speed
+    dctrl = u - act
+    tau = torch.where(dctrl > 0, t_act, t_deact)
+    if c.smooth_any:
+        smooth = t_deact + (t_act - t_deact) * _smoothstep(dctrl / c.tau_smooth_safe + 0.5)
+        tau = torch.where(c.hard_switch, tau, smooth)
     return dctrl / torch.clamp(tau, min=MJ_MINVAL)

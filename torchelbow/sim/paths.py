@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from torchelbow.model.mjcf import ElbowModel, ModelError
-from torchelbow.sim.wrapping import MJ_MINVAL, _dot, _norm, _sub, wrap_local
+from torchelbow.sim.wrapping import MJ_MINVAL, dot, norm, wrap_local
 
 __all__ = ["MusclePaths", "check_paths_against_mujoco"]
 
@@ -111,47 +111,58 @@ class MusclePaths(torch.nn.Module):
         def buf(name: str, x) -> None:
             self.register_buffer(name, torch.as_tensor(np.asarray(x, dtype=np.float64)).to(dtype=dtype, device=device))
 
-        parts: list[tuple[str, list[int]]] = []  # (kind, tendon of each span), in evaluation order
-        self.kinds: dict[str, dict] = {}
-        for kind in _KINDS:
-            group_spans = [(t, sp) for t, sp in varying if sp.wrap_type == kind]
-            if not group_spans:
-                continue
-            parts.append((kind, [t for t, _ in group_spans]))
-            if kind == "none":  # the span's vector site1 - site0 in the world frame
-                buf("none_coef", [world_coeffs(*site(sp.site1)) - world_coeffs(*site(sp.site0)) for _, sp in group_spans])
-                self.kinds[kind] = {}
-                continue
-            geoms = [sp.wrap_geom for _, sp in group_spans]
-            sides = [sp.side_site for _, sp in group_spans]
-            if any(s >= 0 for s in sides) and not all(s >= 0 for s in sides):
-                # keep one code path per kind: split by presence of a side site
-                raise NotImplementedError("mixing wrap spans with and without side sites of one geom type")
-            buf(f"{kind}_coef0", [local_coeffs(*site(sp.site0), sp.wrap_geom) for _, sp in group_spans])
-            buf(f"{kind}_coef1", [local_coeffs(*site(sp.site1), sp.wrap_geom) for _, sp in group_spans])
-            radius = np.array(m.geom_size[geoms, 0], dtype=np.float64)
-            buf(f"{kind}_radius", radius)
-            has_side = sides[0] >= 0
-            if has_side:
-                # the side site is on its geom's body (checked when parsing): constant in the geom frame
-                side_local = np.stack([local_coeffs(*site(s), g)[0] for s, g in zip(sides, geoms)])
-                buf(f"{kind}_side", side_local)
-                if kind == "cylinder":  # projected onto the circle once (MuJoCo does it every step)
-                    planar = side_local[:, :2]
-                    norm = np.sqrt((planar ** 2).sum(-1, keepdims=True))
-                    ok = norm >= MJ_MINVAL
-                    e0 = np.broadcast_to(np.array([1.0, 0.0]), planar.shape)
-                    planar = np.where(ok, planar / np.where(ok, norm, 1.0), e0) * radius[:, None]
-                    buf(f"{kind}_side_planar", planar)
-            self.kinds[kind] = {"side": has_side}
-        # tendon t = const_length[t] + sum_j spans[:, slots[t, j]]; slot n_spans is a zero column
-        n_spans = sum(len(ts) for _, ts in parts)
-        span_tendon = [t for _, ts in parts for t in ts]
+        # Every moving point is a row of one coefficient table (E1, Rodrigues): the straight spans'
+        # vectors site1 - site0 in the world frame, then the wrap spans' sites 0, then their sites 1,
+        # each in its geom's frame; wrap spans in kind order (spheres, then cylinders), so that a
+        # step evaluates all points by one formula and all wrap spans by one wrap_local call.
+        straight = [(t, sp) for t, sp in varying if sp.wrap_type == "none"]
+        wraps = [(t, sp) for kind in ("sphere", "cylinder") for t, sp in varying if sp.wrap_type == kind]
+        self.n_straight, self.n_wrap = len(straight), len(wraps)
+        self.n_sphere = sum(sp.wrap_type == "sphere" for _, sp in wraps)
+        rows = [world_coeffs(*site(sp.site1)) - world_coeffs(*site(sp.site0)) for _, sp in straight]
+        rows += [local_coeffs(*site(sp.site0), sp.wrap_geom) for _, sp in wraps]
+        rows += [local_coeffs(*site(sp.site1), sp.wrap_geom) for _, sp in wraps]
+        coef = np.stack(rows, -1)[..., None] if rows else np.zeros((3, 3, 0, 1))  # (a/b/c, 3, P, 1)
+        for name, x in zip(("point_a", "point_b", "point_c"), coef):
+            buf(name, x)
+        buf("unit", [1.0, 0.0, 0.0])  # mju_normalize's fallback direction, made once
+        geoms = [sp.wrap_geom for _, sp in wraps]
+        sides = [sp.side_site for _, sp in wraps]
+        radius = np.array(m.geom_size[geoms, 0], dtype=np.float64).reshape(-1, 1)
+        buf("wrap_radius", radius)
+        self.wrap_has_side = any(s >= 0 for s in sides)
+        if self.wrap_has_side:
+            # the side site is on its geom's body (checked when parsing): constant in the geom frame
+            # (zeros for spans without one, masked by wrap_no_side)
+            side_local = np.stack([local_coeffs(*site(s), g)[0] if s >= 0 else np.zeros(3)
+                                   for s, g in zip(sides, geoms)], -1)[..., None]  # (3, Sw, 1)
+            buf("wrap_side", side_local)
+            # cylinders: projected onto the circle once (MuJoCo does it every step)
+            planar = side_local[:2, self.n_sphere:, 0].T
+            norm = np.sqrt((planar ** 2).sum(-1, keepdims=True))
+            ok = norm >= MJ_MINVAL
+            e0 = np.broadcast_to(np.array([1.0, 0.0]), planar.shape)
+            planar = np.where(ok, planar / np.where(ok, norm, 1.0), e0) * radius[self.n_sphere:]
+            buf("wrap_side_planar", planar.T[..., None])  # (2, Sc, 1)
+            if not all(s >= 0 for s in sides):
+                self.register_buffer("wrap_no_side", torch.tensor([[s < 0] for s in sides], device=device),
+                                     persistent=False)
+            else:
+                self.wrap_no_side = None
+        # tendon t = const_length[t] + sum_j spans[slots[t, j]] (spans: straight, then wrap); slot
+        # n_spans is a zero row, needed only if a tendon has no varying span
+        span_tendon = [t for t, _ in straight] + [t for t, _ in wraps]
+        n_spans = len(span_tendon)
         per_tendon = [[i for i, t in enumerate(span_tendon) if t == tt] for tt in range(self.n_tendons)]
         width = max(1, max(len(x) for x in per_tendon))
         slots = [x + [n_spans] * (width - len(x)) for x in per_tendon]
         self.register_buffer("slots", torch.tensor(slots, dtype=torch.long, device=device), persistent=False)
         self.n_spans = n_spans
+        # one span per tendon (the MyoSuite elbow): a single gather, or nothing if already in order
+        self.one_span_each = width == 1 and all(len(x) == 1 for x in per_tendon)
+        self.spans_in_tendon_order = self.one_span_each and [x[0] for x in per_tendon] == list(range(n_spans))
+        self.register_buffer("span_index", torch.tensor([x[0] if x else n_spans for x in per_tendon],
+                                                        dtype=torch.long, device=device), persistent=False)
 
     @staticmethod
     def _constant_lengths(model: ElbowModel, const) -> torch.Tensor:
@@ -186,50 +197,53 @@ class MusclePaths(torch.nn.Module):
     def forward_t(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Batch-last :meth:`forward`: ``q`` (B,) → ``(length, moment)``, each (n_tendons, B).
 
-        Every intermediate is a component tensor (n_spans, B) with the batch innermost, so that a
+        Vectors are (3, ..., B) tensors, components first and the batch innermost (see
+        :mod:`torchelbow.sim.wrapping`), so that the eager step is a few ops over all spans and a
         compiled step fuses and vectorises the whole geometry along the batch.
         """
+        Sn, Sw = self.n_straight, self.n_wrap
         theta = q - self.qpos0
         cos, sin = torch.cos(theta), torch.sin(theta)  # (B,)
+        # every point p(θ) = a + b cos θ + c sin θ and dp/dq = c cos θ - b sin θ at once: (3, P, B)
+        pos = self.point_a + self.point_b * cos + self.point_c * sin
+        rate = self.point_c * cos - self.point_b * sin
 
-        def point(coef: torch.Tensor):
-            """(S, 3, 3) coefficients → position and d/dq as component vectors of (S, B) tensors."""
-            a, b, c = (coef[:, i, :, None] for i in range(3))  # (S, 3, 1)
-            pos = (a + b * cos + c * sin).unbind(1)
-            rate = (c * cos - b * sin).unbind(1)
-            return pos, rate
-
-        def piece(delta, ddelta) -> tuple[torch.Tensor, torch.Tensor]:
-            """Length of a straight piece and its rate, from the vector between its ends and its rate."""
-            dist = _norm(delta)
-            return dist, _dot(delta, ddelta) / torch.where(dist > 1e-15, dist, torch.ones_like(dist))
-
-        lengths, moments = [], []
-        for kind, info in self.kinds.items():
-            if kind == "none":
-                delta, ddelta = point(self.none_coef)
-                span_len, span_mom = piece(delta, ddelta)
-            else:
-                rel0, drel0 = point(getattr(self, f"{kind}_coef0"))
-                rel1, drel1 = point(getattr(self, f"{kind}_coef1"))
-                radius = getattr(self, f"{kind}_radius").unsqueeze(-1)
-                side = planar = None
-                if info["side"]:
-                    side = getattr(self, f"{kind}_side").unsqueeze(-1).unbind(1)
-                    if kind == "cylinder":
-                        planar = self.cylinder_side_planar.unsqueeze(-1).unbind(1)
-                arc, t0, t1, wrapped = wrap_local(rel0, rel1, radius, kind, side, planar)
-                straight_len, straight_mom = piece(_sub(rel1, rel0), _sub(drel1, drel0))
-                in_len, in_mom = piece(_sub(t0, rel0), tuple(-v for v in drel0))  # tangent points are fixed in the geom frame
-                out_len, out_mom = piece(_sub(rel1, t1), drel1)
-                span_len = torch.where(wrapped, in_len + arc + out_len, straight_len)
-                span_mom = torch.where(wrapped, in_mom + out_mom, straight_mom)
-            lengths.append(span_len)
-            moments.append(span_mom)
-        zero = torch.zeros_like(cos).unsqueeze(0)
-        span_len = torch.cat(lengths + [zero], 0)  # (n_spans + 1, B)
-        span_mom = torch.cat(moments + [zero], 0)
+        # straight pieces (E1): the straight spans, then for each wrap span the direct segment
+        # site0→site1 and its two tangent segments (tangent points are fixed in the geom frame, so
+        # the relative velocity of a tangent segment's ends is minus that of its site)
+        delta, ddelta = [pos[:, :Sn]] if Sn else [], [rate[:, :Sn]] if Sn else []
+        if Sw:
+            rel = pos[:, Sn:].unflatten(1, (2, Sw))  # (3, 2 sites, Sw, B)
+            drel = rate[:, Sn:]
+            arc, points, wrapped = wrap_local(
+                rel, self.wrap_radius, self.n_sphere,
+                self.wrap_side if self.wrap_has_side else None,
+                self.wrap_side_planar if self.wrap_has_side else None,
+                self.wrap_no_side if self.wrap_has_side else None, self.unit)
+            r0, r1 = rel.unbind(1)
+            dr0, dr1 = drel.unflatten(1, (2, Sw)).unbind(1)
+            delta += [r1 - r0, (points - rel).flatten(1, 2)]
+            ddelta += [dr1 - dr0, -drel]
+        delta = delta[0] if len(delta) == 1 else torch.cat(delta, 1)
+        ddelta = ddelta[0] if len(ddelta) == 1 else torch.cat(ddelta, 1)
+        length = norm(delta)  # (n pieces, B)
+        moment = dot(delta, ddelta) / torch.where(length > 1e-15, length, 1.0)
+        if Sw:
+            sizes = [Sn, Sw, Sw, Sw] if Sn else [Sw, Sw, Sw]
+            *l_straight, l_direct, l_in, l_out = length.split(sizes)
+            *m_straight, m_direct, m_in, m_out = moment.split(sizes)
+            length = torch.where(wrapped, l_in + arc + l_out, l_direct)
+            moment = torch.where(wrapped, m_in + m_out, m_direct)
+            if Sn:
+                length, moment = torch.cat(l_straight + [length]), torch.cat(m_straight + [moment])
         const = self.const_length.unsqueeze(-1)
+        if self.spans_in_tendon_order:
+            return const + length, moment
+        if self.one_span_each:
+            return const + length[self.span_index], moment[self.span_index]
+        zero = torch.zeros_like(cos).unsqueeze(0)
+        span_len = torch.cat([length, zero], 0)  # (n_spans + 1, B)
+        span_mom = torch.cat([moment, zero], 0)
         if self.slots.shape[1] == 1:
             return const + span_len[self.slots[:, 0]], span_mom[self.slots[:, 0]]
         return const + span_len[self.slots].sum(1), span_mom[self.slots].sum(1)

@@ -16,7 +16,8 @@ import torch
 from torchelbow.conventions import MJ_MINVAL, check_dtype
 from torchelbow.model.mjcf import ElbowModel
 from torchelbow.sim.load import load_model
-from torchelbow.sim.muscle import activation_rate, muscle_force
+from torchelbow.sim.muscle import (ActivationConstants, MuscleConstants, activation_constants, activation_rate_from,
+                                   muscle_constants, muscle_force_from)
 from torchelbow.sim.paths import MusclePaths
 from torchelbow.sim.state import Observation, PlantState
 
@@ -101,6 +102,41 @@ def _t(x, dtype, device) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
 
 
+class _ObserveTerms(NamedTuple):
+    """The parameter-only terms of :meth:`ElbowPlant.observe` (batch-last columns)."""
+
+    muscle_gear: torch.Tensor  # (M, 1)
+    muscle: MuscleConstants  # E2, (M, 1) columns, (M, B) with per-trial scales
+
+
+class _AdvanceTerms(NamedTuple):
+    """The parameter-only terms of :meth:`ElbowPlant.advance` (batch-last columns)."""
+
+    activation: ActivationConstants  # E3, (M, 1)
+    ctrl_clamp: str  # "all", "none" or "some" actuators clamped to ctrlrange
+    ctrl_limited: torch.Tensor  # (U, 1) bool
+    ctrl_low: torch.Tensor  # (U, 1)
+    ctrl_high: torch.Tensor
+    act_clamp: str  # "all", "none" or "some" muscles clamped to actrange
+    act_limited: torch.Tensor  # (M, 1) bool
+    act_low: torch.Tensor  # (M, 1)
+    act_high: torch.Tensor
+    motor_gain: torch.Tensor  # (K, 1)
+    motor_gear: torch.Tensor  # (K, 1)
+
+
+_OBSERVE_SOURCES = ("lengthrange", "range_", "force", "lmin", "lmax", "vmax", "fpmax", "fvmax", "muscle_gear",
+                    "force_scale_t", "fpmax_scale_t")
+_ADVANCE_SOURCES = ("tau_act", "tau_deact", "tau_smooth", "ctrl_limited", "ctrl_low", "ctrl_high", "act_limited",
+                    "act_low", "act_high", "motor_gain", "motor_gear")
+
+
+def _clamp_kind(limited: torch.Tensor, known: bool) -> str:
+    if not known:
+        return "some"
+    return "all" if bool(limited.all()) else ("some" if bool(limited.any()) else "none")
+
+
 class ElbowPlant(torch.nn.Module):
     """Batched MuJoCo-equivalent elbow (docs/physics.md §2), a ``torch.nn.Module`` of buffers.
 
@@ -147,6 +183,7 @@ class ElbowPlant(torch.nn.Module):
         rows[np.asarray(mus.actuator_ids, dtype=np.int64)] = np.arange(len(mus.actuator_ids))
         rows[np.asarray(mot.actuator_ids, dtype=np.int64)] = len(mus.actuator_ids) + np.arange(len(mot.actuator_ids))
         self.register_buffer("actuator_rows", torch.as_tensor(rows, device=device), persistent=False)
+        self._actuator_zero_row = bool((rows == len(mus.actuator_ids) + len(mot.actuator_ids)).any())
         self.inertia = jnt.inertia
         self.damping = jnt.damping
         self.stiffness = jnt.stiffness
@@ -170,6 +207,9 @@ class ElbowPlant(torch.nn.Module):
         # per-trial muscle scales (None: every trial has the model's muscles); see with_muscle_scales
         self.force_scale_t: torch.Tensor | None = None
         self.fpmax_scale_t: torch.Tensor | None = None
+        # the step's parameter-only terms, (sources, versions, terms), see _terms
+        self._observe_cache: tuple | None = None
+        self._advance_cache: tuple | None = None
 
     def with_muscle_scales(self, force_scale: torch.Tensor, passive_scale: torch.Tensor | None = None) -> ElbowPlant:
         """A copy of this plant whose trials have their own muscle strength and passive force.
@@ -224,6 +264,7 @@ class ElbowPlant(torch.nn.Module):
         if self.force_scale_t is not None:
             self.force_scale_t = fn(self.force_scale_t)
             self.fpmax_scale_t = fn(self.fpmax_scale_t)
+        self._observe_cache = self._advance_cache = None
         return out
 
     # ------------------------------------------------------------------ helpers
@@ -308,26 +349,70 @@ class ElbowPlant(torch.nn.Module):
     # The step computes batch-last: per-muscle quantities are (M, B) tensors (batch innermost, so
     # that a compiled step vectorises along the batch), parameters (M, 1) columns. The public
     # Observation/StepResult fields are batch-first (B, M) views of them (``.T``, no copy).
+    #
+    # The terms that depend on parameters only (E2's piece widths, L0, the columns, ...) are built
+    # once and reused while their source buffers stay the same tensors with the same version
+    # counter (an eager step costs ~2 µs per op, whatever the op; these were ~40 % of the plant's
+    # own ops). They are rebuilt on every call where a source requires grad (each call then has
+    # its own graph) and inside torch.compile (computed in the traced step).
+    def _terms(self, slot: str, names: tuple[str, ...], build):
+        sources = tuple(getattr(self, n) for n in names)
+        if torch.compiler.is_compiling():
+            return build(False)
+        if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in sources):
+            return build(False)
+        try:
+            versions = tuple(-1 if t is None else t._version for t in sources)
+        except RuntimeError:  # inference tensors have no version counter: no reuse
+            return build(False)
+        hit = getattr(self, slot)
+        if hit is not None and hit[1] == versions and all(a is b for a, b in zip(hit[0], sources)):
+            return hit[2]
+        terms = build(True)
+        setattr(self, slot, (sources, versions, terms))
+        return terms
+
+    def _observe_terms(self) -> _ObserveTerms:
+        def build(known: bool) -> _ObserveTerms:
+            c = self._col
+            f0, fpmax = c(self.force), c(self.fpmax)
+            if self.force_scale_t is not None:  # per-trial strength and passive force, (M, B)
+                f0, fpmax = f0 * self.force_scale_t, fpmax * self.fpmax_scale_t
+            muscle = muscle_constants(lengthrange=self.lengthrange.unsqueeze(1), range_=self.range_.unsqueeze(1),
+                                      optimal_length=c(self.optimal_length), force=f0, lmin=c(self.lmin),
+                                      lmax=c(self.lmax), vmax=c(self.vmax), fpmax=fpmax, fvmax=c(self.fvmax))
+            return _ObserveTerms(c(self.muscle_gear), muscle)
+
+        return self._terms("_observe_cache", _OBSERVE_SOURCES, build)
+
+    def _advance_terms(self) -> _AdvanceTerms:
+        def build(known: bool) -> _AdvanceTerms:
+            # ``known``: the where-free forms may be chosen from the values (one host sync per build)
+            c = self._col
+            smooth_any = bool((self.tau_smooth >= MJ_MINVAL).any()) if known else True
+            act_kind = _clamp_kind(self.act_limited, known) if self.any_act_limited else "none"
+            return _AdvanceTerms(
+                activation_constants(c(self.tau_act), c(self.tau_deact), c(self.tau_smooth), smooth_any),
+                _clamp_kind(self.ctrl_limited, known), c(self.ctrl_limited), c(self.ctrl_low), c(self.ctrl_high),
+                act_kind, c(self.act_limited), c(self.act_low), c(self.act_high), c(self.motor_gain),
+                c(self.motor_gear))
+
+        return self._terms("_advance_cache", _ADVANCE_SOURCES, build)
+
     def _col(self, x: torch.Tensor) -> torch.Tensor:
         return x.unsqueeze(-1)
 
     def observe(self, state: PlantState, time: torch.Tensor | float = 0.0) -> Observation:
         """Position- and velocity-stage quantities at ``state`` (no control needed)."""
         q, qdot, act = state
+        k = self._observe_terms()
         tendon_length, tendon_moment = self.paths.forward_t(q)  # E1, (n_tendons, B)
         if not self._tendon_identity:
             tendon_length, tendon_moment = tendon_length[self.muscle_tendon], tendon_moment[self.muscle_tendon]
-        c = self._col
-        length = tendon_length * c(self.muscle_gear)  # (M, B)
-        moment = tendon_moment * c(self.muscle_gear)
+        length = tendon_length * k.muscle_gear  # (M, B)
+        moment = tendon_moment * k.muscle_gear
         velocity = moment * qdot
-        f0, fpmax = c(self.force), c(self.fpmax)
-        if self.force_scale_t is not None:  # per-trial strength and passive force, (M, B)
-            f0, fpmax = f0 * self.force_scale_t, fpmax * self.fpmax_scale_t
-        force = muscle_force(length, velocity, act.T, lengthrange=self.lengthrange.unsqueeze(1),
-                             range_=self.range_.unsqueeze(1), optimal_length=c(self.optimal_length),
-                             force=f0, lmin=c(self.lmin), lmax=c(self.lmax), vmax=c(self.vmax),
-                             fpmax=fpmax, fvmax=c(self.fvmax))  # E2
+        force = muscle_force_from(k.muscle, length, velocity, act.T)  # E2
         passive = self._gravity_torque(q)
         if self.stiffness != 0:
             passive = passive - self.stiffness * (q - self.spring_ref)
@@ -348,15 +433,17 @@ class ElbowPlant(torch.nn.Module):
         """Euler step from ``state`` with control ``ctrl`` (B, U), reusing ``obs = observe(state)``."""
         q, qdot, act = state
         h = self.timestep
-        c = self._col
+        k = self._advance_terms()
         ctrl = ctrl.T  # (U, B)
-        ctrl = torch.where(c(self.ctrl_limited), torch.minimum(torch.maximum(ctrl, c(self.ctrl_low)), c(self.ctrl_high)),
-                           ctrl)
+        if k.ctrl_clamp == "all":
+            ctrl = torch.minimum(torch.maximum(ctrl, k.ctrl_low), k.ctrl_high)
+        elif k.ctrl_clamp == "some":
+            ctrl = torch.where(k.ctrl_limited, torch.minimum(torch.maximum(ctrl, k.ctrl_low), k.ctrl_high), ctrl)
         excitation = ctrl[self.muscle_ctrl_index]  # (M, B)
         act = act.T
-        act_dot = activation_rate(excitation, act, c(self.tau_act), c(self.tau_deact), c(self.tau_smooth))  # E3
-        motor_force = c(self.motor_gain) * ctrl[self.motor_ctrl_index]  # (K, B)
-        motor_torque = (c(self.motor_gear) * motor_force).sum(0)
+        act_dot = activation_rate_from(k.activation, excitation, act)  # E3
+        motor_force = k.motor_gain * ctrl[self.motor_ctrl_index]  # (K, B)
+        motor_torque = (k.motor_gear * motor_force).sum(0)
         joint_torque = obs.muscle_torque.T.sum(0) + motor_torque + obs.passive_torque  # E4 tau_other
         damping = self.damping
         if self.eulerdamp:  # E4: damping implicit in the Euler step
@@ -366,11 +453,16 @@ class ElbowPlant(torch.nn.Module):
         qdot_next = qdot + h * qacc
         q_next = q + h * qdot_next
         act_next = act + h * act_dot
-        if self.any_act_limited:
-            act_next = torch.where(c(self.act_limited), torch.minimum(torch.maximum(act_next, c(self.act_low)),
-                                                                       c(self.act_high)), act_next)
+        if k.act_clamp == "all":
+            act_next = torch.minimum(torch.maximum(act_next, k.act_low), k.act_high)
+        elif k.act_clamp == "some":
+            act_next = torch.where(k.act_limited, torch.minimum(torch.maximum(act_next, k.act_low), k.act_high),
+                                   act_next)
         # actuator order: rows of [muscle forces; motor forces; 0] picked by actuator_rows (a gather, no scatter)
-        parts = torch.cat([obs.muscle_force.T, motor_force, torch.zeros_like(motor_torque).unsqueeze(0)], 0)
+        parts = [obs.muscle_force.T, motor_force]
+        if self._actuator_zero_row:  # an actuator that is neither a muscle nor a motor
+            parts.append(torch.zeros_like(motor_torque).unsqueeze(0))
+        parts = torch.cat(parts, 0)
         actuator_force = parts[self.actuator_rows]
         return StepResult(PlantState(q_next, qdot_next, act_next.T), obs, ctrl.T, actuator_force.T, motor_torque,
                           joint_torque, qacc)

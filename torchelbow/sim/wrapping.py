@@ -1,4 +1,4 @@
-"""Differentiable tendon wrapping around spheres and cylinders, as MuJoCo does it (E1).
+"""Differentiable tendon wrapping around spheres and cylinders, as MuJoCo does it (docs/physics.md E1).
 
 A batched re-derivation of MuJoCo's ``mju_wrap`` / ``wrap_circle`` (engine_util_misc.c): the
 two sites are mapped into the wrap geom's frame, reduced to a 2-D circle problem (the plane
@@ -8,10 +8,21 @@ cylinder's helix is unrolled. Written by hand because no library implements MuJo
 side-site semantics; every discrete choice (wrap or not, which side) is a ``torch.where``
 so the result is piecewise smooth in the site positions and differentiable inside each piece.
 
-The geometry is written on *components*: a vector is a tuple of tensors ``(x, y[, z])`` of any
-broadcastable shape, so that every operation is elementwise (``torch.compile`` fuses the whole
-wrap into one vectorised loop over the batch, whatever the batch's position in the shape).
-:func:`wrap` is the tensor interface, ``(..., 3)`` / ``(...)`` tensors that broadcast together.
+Representation: a vector is one tensor whose **first** dimension holds its components (3 in the
+geom frame, 2 in the wrap plane), ``(C, *lead, *batch)``; a dot product is ``(a * b).sum(0)``. The
+two sites of a span share a "point" dimension, and the two candidate tangent solutions a "sign"
+dimension, so that each step of the algorithm is one tensor op over all of them: e.g. the four
+tangent-point candidates of every span are ``(2 comp, 2 sign, 2 point, S, B)`` and built by five
+ops. Eager, an op costs ~2 µs of dispatch whatever its size at these sizes, so the count of ops
+is the cost; compiled, everything is elementwise and fuses along the batch (innermost).
+
+The operations and their order are those of MuJoCo's C code term by term (the component sums run
+over the first dimension in order x, y, z), so the results are bitwise those of the earlier
+component-tuple version of this module.
+
+:func:`wrap_local` evaluates many spans at once, spheres and cylinders through one circle
+problem (:func:`wrap_circle`), with per-span side-site masks; :func:`wrap` is the tensor
+interface, ``(..., 3)`` / ``(...)`` tensors that broadcast together.
 """
 
 from __future__ import annotations
@@ -23,9 +34,7 @@ import torch
 from torchelbow.conventions import MJ_MINVAL
 
 
-__all__ = ["WrapResult", "wrap", "wrap_local"]
-
-Vec = tuple  # tuple of component tensors
+__all__ = ["WrapResult", "wrap", "wrap_local", "wrap_circle", "PARALLEL_SIN"]
 
 
 class WrapResult(NamedTuple):
@@ -37,36 +46,31 @@ class WrapResult(NamedTuple):
     wrapped: torch.Tensor  # (...) bool
 
 
-def _dot(a: Vec, b: Vec) -> torch.Tensor:
-    out = a[0] * b[0]
-    for x, y in zip(a[1:], b[1:]):
-        out = out + x * y
-    return out
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Dot product over the component dimension 0: (C, ...) · (C, ...) → (...)."""
+    return (a * b).sum(0)
 
 
-def _norm(a: Vec) -> torch.Tensor:
-    return torch.sqrt(_dot(a, a))
+def norm(a: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the component dimension 0."""
+    return torch.sqrt(dot(a, a))
 
 
-def _sub(a: Vec, b: Vec) -> Vec:
-    return tuple(x - y for x, y in zip(a, b))
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """3-D cross product over dimension 0, MuJoCo's ``mju_cross`` term order (a1 b2 - a2 b1, ...).
+
+    By index rotation rather than ``torch.linalg.cross``, whose kernel rounds differently.
+    """
+    return a.roll(-1, 0) * b.roll(1, 0) - a.roll(1, 0) * b.roll(-1, 0)
 
 
-def _cross(a: Vec, b: Vec) -> Vec:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _safe(x: torch.Tensor, ok: torch.Tensor, fill: float = 1.0) -> torch.Tensor:
-    """x where ok, else a harmless constant: keeps NaN/inf out of gradients of unused branches."""
-    return torch.where(ok, x, torch.full_like(x, fill))
-
-
-def _normalize(v: Vec) -> Vec:
-    """MuJoCo's ``mju_normalize``: v / |v|, or the first unit vector where |v| < mjMINVAL."""
-    n = _norm(v)
+def normalize(v: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+    """MuJoCo's ``mju_normalize`` over dimension 0: v / |v|, or the first unit vector where
+    |v| < mjMINVAL. ``unit``: (3,) = (1, 0, 0) in v's dtype/device (a constant made once)."""
+    n = norm(v)
     ok = n >= MJ_MINVAL
-    ns = _safe(n, ok)
-    return tuple(torch.where(ok, c / ns, torch.full_like(c, 1.0 if i == 0 else 0.0)) for i, c in enumerate(v))
+    e0 = unit[: v.shape[0]].view((-1,) + (1,) * (v.ndim - 1))
+    return torch.where(ok, v / torch.where(ok, n, 1.0), e0)  # the inner where keeps 1/0 out of gradients
 
 
 # Segments closer to parallel than this (|sin| of the angle between them) count as not crossing.
@@ -79,137 +83,189 @@ def _normalize(v: Vec) -> Vec:
 PARALLEL_SIN = 1e-6
 
 
-def _segments_intersect(p1: Vec, p2: Vec, p3: Vec, p4: Vec) -> torch.Tensor:
-    """2-D segments p1–p2 and p3–p4 cross (MuJoCo's ``is_intersect``, nearly parallel segments
-    excepted, see :data:`PARALLEL_SIN`)."""
-    d21x, d21y = p2[0] - p1[0], p2[1] - p1[1]
-    d43x, d43y = p4[0] - p3[0], p4[1] - p3[1]
-    d13x, d13y = p1[0] - p3[0], p1[1] - p3[1]
-    det = d43y * d21x - d43x * d21y
-    scale = torch.sqrt(d21x * d21x + d21y * d21y) * torch.sqrt(d43x * d43x + d43y * d43y)
-    ok = (det.abs() >= MJ_MINVAL) & (det.abs() >= PARALLEL_SIN * scale)
-    det = _safe(det, ok)
-    a = (d43x * d13y - d43y * d13x) / det
-    b = (d21x * d13y - d21y * d13x) / det
-    return ok & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+def _segments_intersect(base: torch.Tensor, tip: torch.Tensor) -> torch.Tensor:
+    """MuJoCo's ``is_intersect(p1, p2, p3, p4)`` (nearly parallel segments excepted, see
+    :data:`PARALLEL_SIN`) for many segment pairs at once.
 
-
-def _wrap_circle(d0: Vec, d1: Vec, side: Vec | None, radius: torch.Tensor):
-    """Tangent points of the shortest/side-selected path from d0 to d1 around a circle at the origin.
-
-    2-D component vectors. Returns (t0, t1, arc_length, wrapped).
+    ``base`` (2, ..., 2, *rest): p1 and p3 along the point dimension (-3 from the batch: dim 2
+    here), ``tip`` the same shape (or broadcasting): p2 and p4. Returns (..., *rest) bool.
     """
-    sq0, sq1 = _dot(d0, d0), _dot(d1, d1)
+    e = tip - base  # point 0: d21 = p2 - p1, point 1: d43 = p4 - p3
+    e21, e43 = e.unbind(2)
+    b0, b1 = base.unbind(2)
+    d13 = b0 - b1  # p1 - p3
+    t = e43.flip(0) * e21  # (d43y d21x, d43x d21y)
+    det = t[0] - t[1]
+    scale = norm(e).prod(1)  # |d21| |d43|
+    adet = det.abs()
+    ok = (adet >= MJ_MINVAL) & (adet >= PARALLEL_SIN * scale)
+    det = torch.where(ok, det, 1.0)
+    m = e * d13.flip(0).unsqueeze(2)  # point 1: (d43x d13y, d43y d13x); point 0: the same with d21
+    ab = (m[0] - m[1]) / det.unsqueeze(1)  # (b, a): MuJoCo's a on d43, b on d21
+    return ok & ((ab >= 0) & (ab <= 1)).all(1)
+
+
+def wrap_circle(d: torch.Tensor, side: torch.Tensor | None, radius: torch.Tensor, unit: torch.Tensor,
+                no_side: torch.Tensor | None = None):
+    """Tangent points of the side-selected (or shortest) path around a circle at the origin (E1).
+
+    Args:
+        d: (2, 2, S, ...) the two end points (dim 1) in the circle's plane.
+        side: (2, S, ...) the side site projected onto the circle, or ``None`` (shortest path).
+        radius: (S, ...) broadcasting against the trailing dims.
+        unit: (3,) the constant (1, 0, 0).
+        no_side: (S, ...) bool, spans that have no side site although ``side`` is given (their
+            ``side`` entries are ignored), or ``None``.
+
+    Returns ``(t, arc_length, wrapped)``: ``t`` (2, 2, S, ...) tangent points after site 0 and
+    before site 1, the arc (S, ...), ``wrapped`` (S, ...) bool.
+    """
     sqr = radius * radius
-    dif = _sub(d1, d0)
-    dd = _dot(dif, dif)
-    wrapped = (sq0 >= sqr) & (sq1 >= sqr) & (radius >= MJ_MINVAL) & (dd >= MJ_MINVAL)
+    sq = dot(d, d)  # (2, S, ...) squared distances of both points
+    d0, d1 = d.unbind(1)
+    dif = d1 - d0
+    dd = dot(dif, dif)
+    dd_ok = dd >= MJ_MINVAL
+    wrapped = (sq.amin(0) >= sqr) & (radius >= MJ_MINVAL) & dd_ok
 
     # nearest point of the segment to the centre: no wrap if it misses the circle on the side-site side
-    a = (-_dot(dif, d0) / _safe(dd, dd >= MJ_MINVAL)).clamp(0.0, 1.0)
-    nearest = (a * dif[0] + d0[0], a * dif[1] + d0[1])
-    misses = _dot(nearest, nearest) > sqr
+    a = (-dot(dif, d0) / torch.where(dd_ok, dd, 1.0)).clamp(0.0, 1.0)
+    nearest = a * dif + d0
+    misses = dot(nearest, nearest) > sqr
     if side is not None:
-        misses = misses & (_dot(side, nearest) >= 0)
+        toward_side = dot(side, nearest) >= 0
+        misses = misses & (toward_side if no_side is None else toward_side | no_side)
     wrapped = wrapped & ~misses
 
-    # the two candidate tangent pairs (sign +1 / -1)
-    root0 = torch.sqrt(_safe(sq0 - sqr, wrapped))
-    root1 = torch.sqrt(_safe(sq1 - sqr, wrapped))
-    sq0s, sq1s = _safe(sq0, wrapped), _safe(sq1, wrapped)
-    perp0 = (d0[1], -d0[0])
-    perp1 = (-d1[1], d1[0])
-    cands = []
-    for sgn in (1.0, -1.0):
-        s0 = tuple((d * sqr + sgn * radius * p * root0) / sq0s for d, p in zip(d0, perp0))
-        s1 = tuple((d * sqr + sgn * radius * p * root1) / sq1s for d, p in zip(d1, perp1))
-        if side is not None:
-            good = _dot(_normalize((s0[0] + s1[0], s0[1] + s1[1])), side)
-        else:
-            diff = _sub(s0, s1)
-            good = -_dot(diff, diff)
-        good = torch.where(_segments_intersect(d0, s0, d1, s1), torch.full_like(good, -10000.0), good)
-        cands.append((s0, s1, good))
-    first = cands[0][2] > cands[1][2]
-    t0 = tuple(torch.where(first, u, v) for u, v in zip(cands[0][0], cands[1][0]))
-    t1 = tuple(torch.where(first, u, v) for u, v in zip(cands[0][1], cands[1][1]))
-    wrapped = wrapped & ~_segments_intersect(d0, t0, d1, t1)
+    # the two candidate tangent pairs, sign +1 / -1 along dim 1: (2, 2 sign, 2 point, S, ...)
+    root = torch.sqrt(torch.where(wrapped, sq - sqr, 1.0))
+    sqs = torch.where(wrapped, sq, 1.0)
+    # MuJoCo: s = (d sqr ± r perp root) / sq with perp = (d0y, -d0x) at point 0, (-d1y, d1x) at
+    # point 1; here perp = (dy, -dx) at both and point 1's sign is in the radius (negation is exact)
+    x, y = d.unbind(0)
+    perp = torch.stack([y, -x]).unsqueeze(1)  # (2, 1, 2 point, S, ...)
+    signed = torch.stack([radius, -radius])
+    signed_radius = torch.stack([signed, -signed], 1)  # (2 sign, 2 point, S, ...): [[r, -r], [-r, r]]
+    d_ = d.unsqueeze(1)
+    cand = (d_ * sqr + signed_radius * perp * root) / sqs
+    s0, s1 = cand.unbind(2)  # (2, 2 sign, S, ...)
+    good = None
+    if side is not None:
+        good = dot(normalize(s0 + s1, unit), side.unsqueeze(1))
+    if side is None or no_side is not None:
+        diff = s0 - s1
+        shortest = -dot(diff, diff)
+        good = shortest if good is None else torch.where(no_side, shortest, good)
+    crossing = _segments_intersect(d_, cand)  # (2 sign, S, ...)
+    good = torch.where(crossing, -10000.0, good)
+    first = good[0] > good[1]
+    c0, c1 = cand.unbind(1)
+    t = torch.where(first, c0, c1)
+    wrapped = wrapped & ~torch.where(first, crossing[0], crossing[1])  # is_intersect of the chosen pair
 
     # arc length; MuJoCo's mju_acos clamps to [-1, 1]: acos(1) = 0, acos(-1) = pi (the clamped ends
     # are filled in explicitly so that acos's infinite derivative there never reaches autograd)
-    cos_angle = _dot(_normalize(t0), _normalize(t1)).clamp(-1.0, 1.0)
-    angle = torch.acos(_safe(cos_angle, wrapped & (cos_angle.abs() < 1.0), 0.0))
-    angle = torch.where(wrapped & (cos_angle >= 1.0), torch.zeros_like(angle), angle)
-    angle = torch.where(wrapped & (cos_angle <= -1.0), torch.full_like(angle, math.pi), angle)
-    cross = t0[1] * t1[0] - t0[0] * t1[1]
-    flip = torch.where(first, cross < 0, cross > 0)
+    u0, u1 = normalize(t, unit).unbind(1)
+    cos_angle = dot(u0, u1).clamp(-1.0, 1.0)
+    angle = torch.acos(torch.where(wrapped & (cos_angle.abs() < 1.0), cos_angle, 0.0))
+    angle = torch.where(wrapped & (cos_angle >= 1.0), 0.0, angle)
+    angle = torch.where(wrapped & (cos_angle <= -1.0), math.pi, angle)
+    t0, t1 = t.unbind(1)
+    p = t0 * t1.flip(0)  # (t0x t1y, t0y t1x)
+    turn = p[1] - p[0]
+    flip = torch.where(first, turn < 0, turn > 0)
     angle = torch.where(flip, 2 * math.pi - angle, angle)
-    return t0, t1, radius * angle, wrapped
+    return t, radius * angle, wrapped
 
 
-def wrap_local(rel0: Vec, rel1: Vec, radius: torch.Tensor, geom_type: Literal["sphere", "cylinder"],
-               side: Vec | None = None, side_planar: Vec | None = None):
-    """:func:`wrap` in the wrap geom's frame, on component vectors ``(x, y, z)``.
+def _sphere_plane(rel: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+    """(3, 2, S, ...) site positions → (3, 2, S, ...) axes of the wrap plane through both sites and
+    the sphere's centre: axis 0 towards site 0, axis 1 in the plane (along dim 1)."""
+    r0, r1 = rel.unbind(1)
+    axis0 = normalize(r0, unit)
+    normal = cross(r0, r1)
+    parallel = norm(normal) < MJ_MINVAL
+    # (p0, p1) parallel: MuJoCo builds the plane from p0 and a vector with a 0 at p0's largest
+    # entry (the first one of equal magnitudes, as argmax)
+    largest = axis0.abs().argmax(0, keepdim=True)
+    alt = (largest != torch.arange(3, device=rel.device).view((3,) + (1,) * (rel.ndim - 2))).to(rel.dtype)
+    normal = normalize(torch.where(parallel, cross(axis0, alt), normal), unit)
+    axis1 = normalize(cross(normal, axis0), unit)
+    return torch.stack([axis0, axis1], 1)
 
-    ``rel0``, ``rel1``, ``side``: the sites relative to the geom centre in its local axes.
-    ``side_planar`` ``(x, y)``: for a cylinder, the side site already projected onto the circle
-    (``normalize(side[:2]) * radius``), when it is a constant computed once (the side site moves with
-    its geom). Returns ``(length, point0, point1, wrapped)``, the tangent points as component
-    vectors in the same local frame.
+
+def wrap_local(rel: torch.Tensor, radius: torch.Tensor, n_sphere: int, side: torch.Tensor | None = None,
+               side_planar: torch.Tensor | None = None, no_side: torch.Tensor | None = None,
+               unit: torch.Tensor | None = None):
+    """:func:`wrap` for many spans at once, in each wrap geom's frame (E1).
+
+    Args:
+        rel: (3, 2, S, ...) the two sites of each span (dim 1) relative to its geom's centre in the
+            geom's axes; spans ``[0, n_sphere)`` wrap spheres, the others cylinders (axis = local z).
+        radius: (S, ...) geom radii, broadcasting against the trailing dims.
+        side: (3, S, ...) side sites in the geom frames, or ``None`` (no span has one).
+        side_planar: (2, S - n_sphere, ...) for the cylinder spans, their side site already projected
+            onto the circle (``normalize(side[:2]) * radius``), when it is a constant computed once;
+            ``None``: computed here from ``side``.
+        no_side: (S, ...) bool, the spans without a side site when ``side`` is given for the others
+            (their ``side`` entries are ignored); ``None``: every span has one.
+        unit: (3,) the constant (1, 0, 0) in ``rel``'s dtype/device (made here if ``None``).
+
+    Returns ``(length, points, wrapped)``: the path length on the geom surface (S, ...), the two
+    tangent points (3, 2, S, ...) in the same local frames, ``wrapped`` (S, ...) bool.
     """
-    ok = (_norm(rel0) >= MJ_MINVAL) & (_norm(rel1) >= MJ_MINVAL)
-
-    sd = None
-    if geom_type == "sphere":
-        axis0 = _normalize(rel0)
-        normal = _cross(rel0, rel1)
-        parallel = _norm(normal) < MJ_MINVAL
-        # (p0, p1) parallel: MuJoCo builds the plane from p0 and a vector with a 0 at p0's largest
-        # entry (the first one of equal magnitudes, as argmax)
-        ax, ay, az = (c.abs() for c in axis0)
-        is_x = (ax >= ay) & (ax >= az)
-        is_y = ~is_x & (ay >= az)
-        is_z = ~is_x & ~is_y
-        one = torch.ones_like(ax)
-        alt = tuple(torch.where(m, torch.zeros_like(one), one) for m in (is_x, is_y, is_z))
-        alt_normal = _cross(axis0, alt)
-        normal = _normalize(tuple(torch.where(parallel, u, v) for u, v in zip(alt_normal, normal)))
-        axis1 = _normalize(_cross(normal, axis0))
-        d0 = (_dot(rel0, axis0), _dot(rel0, axis1))
-        d1 = (_dot(rel1, axis0), _dot(rel1, axis1))
-        if side is not None:
-            sd = (_dot(side, axis0), _dot(side, axis1))
-    elif geom_type == "cylinder":
+    if unit is None:
+        unit = rel.new_tensor([1.0, 0.0, 0.0])
+    S = rel.shape[2]
+    ok = (norm(rel) >= MJ_MINVAL).all(0)
+    n_cyl = S - n_sphere
+    ds, sds = [], []
+    if n_sphere:
+        rel_s = rel[:, :, :n_sphere]
+        axes = _sphere_plane(rel_s, unit)  # (3, 2 axis, Ss, ...)
+        ds.append(dot(rel_s.unsqueeze(1), axes.unsqueeze(2)))  # (2 axis = plane comp, 2 point, Ss, ...)
+        if side is not None:  # projected onto the circle (outside by parse-time check)
+            sd = dot(side[:, :n_sphere].unsqueeze(1), axes)
+            sds.append(normalize(sd, unit) * radius[:n_sphere])
+    if n_cyl:
         # the plane is the cross-section: (x, y) of the local frame (a dot with e_x, e_y is exact)
-        d0, d1 = rel0[:2], rel1[:2]
-        if side_planar is not None:
-            sd = side_planar
-        elif side is not None:
-            sd = side[:2]
-    else:
-        raise ValueError(f"geom_type must be 'sphere' or 'cylinder', got {geom_type!r}")
-    if sd is not None and side_planar is None:
-        sd = tuple(c * radius for c in _normalize(sd))  # projected onto the circle (outside by parse-time check)
-
-    t0, t1, arc, wrapped = _wrap_circle(d0, d1, sd, radius)
+        rel_c = rel[:, :, n_sphere:] if n_sphere else rel
+        ds.append(rel_c[:2])
+        if side is not None:
+            if side_planar is None:
+                side_planar = normalize(side[:2, n_sphere:], unit) * radius[n_sphere:]
+            sds.append(side_planar)
+    d = ds[0] if len(ds) == 1 else torch.cat(ds, 2)
+    if len(sds) == 2:  # the spheres' side (2, Ss, ...) moves, the cylinders' may be a constant (2, Sc, 1)
+        sds[1] = sds[1].expand(sds[1].shape[:2] + sds[0].shape[2:])
+    sd = None if side is None else (sds[0] if len(sds) == 1 else torch.cat(sds, 1))
+    t, arc, wrapped = wrap_circle(d, sd, radius, unit, no_side)
     wrapped = wrapped & ok
 
-    if geom_type == "cylinder":
+    points = []
+    if n_sphere:  # back to 3-D: axis0 * t_x + axis1 * t_y
+        t_s = t[:, :, :n_sphere] if n_cyl else t
+        points.append((axes.unsqueeze(2) * t_s.unsqueeze(0)).sum(1))
+        arc_s = arc[:n_sphere] if n_cyl else arc
+    if n_cyl:
         # unroll the helix: height varies linearly with planar path length
-        len0 = _norm(_sub(d0, t0))
-        len1 = _norm(_sub(d1, t1))
-        total = _safe(len0 + arc + len1, wrapped)
-        dz = rel1[2] - rel0[2]
-        z0 = rel0[2] + dz * len0 / total
-        z1 = rel0[2] + dz * (len0 + arc) / total
-        res0 = (t0[0], t0[1], z0)
-        res1 = (t1[0], t1[1], z1)
-        height = z1 - z0
-        arc = torch.sqrt(_safe(arc * arc + height * height, wrapped))
-    else:
-        res0 = tuple(u * t0[0] + v * t0[1] for u, v in zip(axis0, axis1))
-        res1 = tuple(u * t1[0] + v * t1[1] for u, v in zip(axis0, axis1))
-    return arc, res0, res1, wrapped
+        w = wrapped[n_sphere:] if n_sphere else wrapped
+        a = arc[n_sphere:] if n_sphere else arc
+        t_c = t[:, :, n_sphere:] if n_sphere else t
+        d_c = d[:, :, n_sphere:] if n_sphere else d
+        len0, len1 = norm(d_c - t_c).unbind(0)
+        to_t1 = len0 + a
+        total = torch.where(w, to_t1 + len1, 1.0)
+        z0, z1 = rel_c[2].unbind(0)
+        z = z0 + (z1 - z0) * torch.stack([len0, to_t1]) / total  # heights of both tangent points
+        za, zb = z.unbind(0)
+        height = zb - za
+        a = torch.sqrt(torch.where(w, a * a + height * height, 1.0))
+        points.append(torch.cat([t_c, z.unsqueeze(0)], 0))
+        arc = torch.cat([arc_s, a], 0) if n_sphere else a
+    elif n_sphere:
+        arc = arc_s
+    return arc, points[0] if len(points) == 1 else torch.cat(points, 2), wrapped
 
 
 def wrap(x0: torch.Tensor, x1: torch.Tensor, geom_pos: torch.Tensor, geom_mat: torch.Tensor,
@@ -226,12 +282,21 @@ def wrap(x0: torch.Tensor, x1: torch.Tensor, geom_pos: torch.Tensor, geom_mat: t
 
     Side sites inside the geom (MuJoCo's "inside wrap") are rejected when the model is parsed.
     """
-    def local(x: torch.Tensor) -> Vec:
-        return torch.einsum("...ji,...j->...i", geom_mat, x - geom_pos).unbind(-1)  # R^T (x - c)
+    if geom_type not in ("sphere", "cylinder"):
+        raise ValueError(f"geom_type must be 'sphere' or 'cylinder', got {geom_type!r}")
 
-    rel_s = local(side) if side is not None else None
-    arc, res0, res1, wrapped = wrap_local(local(x0), local(x1), radius, geom_type, rel_s)
-    res0, res1 = torch.stack(torch.broadcast_tensors(*res0), -1), torch.stack(torch.broadcast_tensors(*res1), -1)
+    def local(x: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("...ji,...j->...i", geom_mat, x - geom_pos)  # R^T (x - c)
+
+    parts = [local(x0), local(x1)] + ([local(side)] if side is not None else [])
+    parts = torch.broadcast_tensors(*parts, radius.unsqueeze(-1))[:-1]
+    shape = parts[0].shape[:-1]
+    flat = [p.reshape(-1, 3).T for p in parts]  # (3, N): the N segments are the spans
+    rel = torch.stack(flat[:2], 1)
+    rad = torch.broadcast_to(radius, shape).reshape(-1)
+    arc, points, wrapped = wrap_local(rel, rad, rel.shape[2] if geom_type == "sphere" else 0,
+                                      flat[2] if side is not None else None)
+    res0, res1 = (p.T.reshape(shape + (3,)) for p in points.unbind(1))
     point0 = torch.einsum("...ij,...j->...i", geom_mat, res0) + geom_pos
     point1 = torch.einsum("...ij,...j->...i", geom_mat, res1) + geom_pos
-    return WrapResult(arc, point0, point1, wrapped)
+    return WrapResult(arc.reshape(shape), point0, point1, wrapped.reshape(shape))
