@@ -348,3 +348,17 @@ def test_float32_paths_close_to_float64(model, paths):
     # float32 round-off through the chain: measured 2.2e-7 m / 5.7e-8 m/rad
     np.testing.assert_allclose(L32.double().numpy(), L64.numpy(), rtol=0, atol=3e-6)
     np.testing.assert_allclose(J32.double().numpy(), J64.numpy(), rtol=0, atol=1e-6)
+
+
+def test_cylinder_spans_with_and_without_side_sites(project_xml):
+    """One geom type, some spans with a side site and some without (BRA's taken away): the wrap
+    evaluates them in one call with a per-span mask (this combination was refused before) and
+    matches MuJoCo on both sides of every switch."""
+    text = project_xml.read_text()
+    bra_on_tri = '<geom geom="TRI_wrap" sidesite="TRI_site_BRA_side"></geom>'
+    assert bra_on_tri in text
+    model = torchelbow.load_model(xml=text.replace(bra_on_tri, '<geom geom="TRI_wrap"></geom>'))
+    paths = MusclePaths(model)
+    assert paths.wrap_no_side is not None and 0 < int(paths.wrap_no_side.sum()) < paths.n_wrap
+    switches = _check_model_parity(model)
+    assert any("BRA_tendon" in s["tendons"] for s in switches)

@@ -115,7 +115,8 @@ def activation_rate(ctrl: torch.Tensor, act: torch.Tensor, tau_act: torch.Tensor
 # ----------------------------------------------------------------------------- step form
 class MuscleConstants(NamedTuple):
     """The parameter-only terms of E2, each broadcasting against the (…) shape of the lengths
-    (e.g. (M, 1) columns against batch-last (M, B) lengths, or (M, B) with per-trial scales)."""
+    (e.g. (M, 1) columns against batch-last (M, B) lengths, or (M, B) with per-trial scales), and
+    0-d tensors for the scalars (an eager op with a Python scalar costs ~0.7 µs more)."""
 
     range0: torch.Tensor  # range[0]
     lr0: torch.Tensor  # lengthrange[0]
@@ -125,12 +126,20 @@ class MuscleConstants(NamedTuple):
     lmax: torch.Tensor
     fl_a: torch.Tensor  # (lmin + 1) / 2
     fl_b: torch.Tensor  # (1 + lmax) / 2, also FP's b
+    fl_sign: torch.Tensor  # (4, 1, ...) +1, -1, +1, -1: FL's numerators are sign * L + offset
+    fl_offset: torch.Tensor  # (4, ...) -lmin, 1, -1, lmax
     fl_width: torch.Tensor  # (4, ...) max(mjMINVAL, ·) of a - lmin, 1 - a, b - 1, lmax - b
+    fl_piece_sign: torch.Tensor  # (4, 1, ...) +1, -1, -1, +1: FL's pieces are piece_sign * x²/2 + piece_offset
+    fl_piece_offset: torch.Tensor  # (4, 1, ...) 0, 1, 1, 0
     fvmax: torch.Tensor
     fv_y: torch.Tensor  # fvmax - 1
     fv_y_safe: torch.Tensor  # max(mjMINVAL, fvmax - 1)
     neg_force: torch.Tensor  # -F0
     neg_force_fpmax: torch.Tensor  # -F0 fpmax
+    zero: torch.Tensor  # 0-d
+    half: torch.Tensor
+    one: torch.Tensor
+    minus_one: torch.Tensor
 
 
 def muscle_constants(*, lengthrange: torch.Tensor, range_: torch.Tensor, optimal_length: torch.Tensor,
@@ -141,62 +150,76 @@ def muscle_constants(*, lengthrange: torch.Tensor, range_: torch.Tensor, optimal
     b = 0.5 * (1 + lmax)
     width = torch.stack([torch.clamp(a - lmin, min=MJ_MINVAL), torch.clamp(1 - a, min=MJ_MINVAL),
                          torch.clamp(b - 1, min=MJ_MINVAL), torch.clamp(lmax - b, min=MJ_MINVAL)])
+    ones = torch.ones_like(lmin)
+    offset = torch.stack([-lmin, ones, -ones, lmax])
     y = fvmax - 1
     neg_force = -force
+    scalars = torch.tensor([0.0, 0.5, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, -1.0, 1.0, 0.0, 1.0, 1.0, 0.0],
+                           dtype=lmin.dtype, device=lmin.device)
+    column = (4,) + (1,) * (width.ndim - 1)
+    zero, half, one, minus_one = scalars[:4].unbind(0)
+    fl_sign, piece_sign, piece_offset = (x.view(column) for x in scalars[4:].view(3, 4).unbind(0))
     return MuscleConstants(range_[..., 0], lengthrange[..., 0], optimal_length,
-                           torch.clamp(optimal_length * vmax, min=MJ_MINVAL), lmin, lmax, a, b, width, fvmax, y,
-                           torch.clamp(y, min=MJ_MINVAL), neg_force, neg_force * fpmax)
+                           torch.clamp(optimal_length * vmax, min=MJ_MINVAL), lmin, lmax, a, b, fl_sign, offset, width,
+                           piece_sign, piece_offset, fvmax, y, torch.clamp(y, min=MJ_MINVAL), neg_force,
+                           neg_force * fpmax, zero, half, one, minus_one)
 
 
 def muscle_force_from(c: MuscleConstants, length: torch.Tensor, velocity: torch.Tensor,
                       act: torch.Tensor) -> torch.Tensor:
     """E2 ``actuator_force = -F0*FL*FV*act - F0*fpmax*FP`` in N from :func:`muscle_constants`;
-    the operations of :func:`muscle_force` in its order."""
+    the operations of :func:`muscle_force` in its order (``x - y`` as ``x + (-y)`` and ``1 - x``
+    as ``(-1) x + 1``: exact, the same numbers)."""
     L = c.range0 + (length - c.lr0) / c.optimal_length
     V = velocity / c.velocity_scale
-    # FL: the four quadratic pieces as one (4, ...) tensor (x1..x4 of active_force_length)
-    x = torch.stack([L - c.lmin, 1 - L, L - 1, c.lmax - L]) / c.fl_width
-    half_sq = 0.5 * x * x
-    p1, p2, p3, p4 = half_sq.unbind(0)
-    fl = torch.where(L <= c.fl_a, p1, torch.where(L <= 1, 1 - p2, torch.where(L <= c.fl_b, 1 - p3, p4)))
-    fl = torch.where((L >= c.lmin) & (L <= c.lmax), fl, 0.0)
-    fv = torch.where(V <= 0, (V + 1) ** 2, c.fvmax - (c.fv_y - V) ** 2 / c.fv_y_safe)
-    fv = torch.where(V <= -1, 0.0, fv)
+    # FL: x1..x4 of active_force_length, (L - lmin, 1 - L, L - 1, lmax - L) / width, as one tensor
+    x = (L.unsqueeze(0) * c.fl_sign + c.fl_offset) / c.fl_width
+    half_sq = c.half * x * x
+    p1, p2, p3, p4 = (half_sq * c.fl_piece_sign + c.fl_piece_offset).unbind(0)  # x1²/2, 1 - x2²/2, ...
+    fl = torch.where(L <= c.fl_a, p1, torch.where(L <= c.one, p2, torch.where(L <= c.fl_b, p3, p4)))
+    fl = torch.where((L >= c.lmin) & (L <= c.lmax), fl, c.zero)
+    fv = torch.where(V <= c.zero, (V + c.one) ** 2, c.fvmax - (c.fv_y - V) ** 2 / c.fv_y_safe)
+    fv = torch.where(V <= c.minus_one, c.zero, fv)
     fv = torch.where(V > c.fv_y, c.fvmax, fv)
-    # FP: its quadratic piece is FL's third (same x, same width)
-    fp = torch.where(L <= c.fl_b, p3, 0.5 + (L - c.fl_b) / c.fl_width[2])
-    fp = torch.where(L <= 1, 0.0, fp)
+    # FP: its quadratic piece is FL's third x²/2 (same x, same width)
+    fp = torch.where(L <= c.fl_b, half_sq[2], c.half + (L - c.fl_b) / c.fl_width[2])
+    fp = torch.where(L <= c.one, c.zero, fp)
     return c.neg_force * fl * fv * act + c.neg_force_fpmax * fp
 
 
 class ActivationConstants(NamedTuple):
-    """The parameter-only terms of E3 (:func:`activation_rate`)."""
+    """The parameter-only terms of E3 (:func:`activation_rate`), and its scalars as 0-d tensors."""
 
     tau_act: torch.Tensor
     tau_deact: torch.Tensor
     tau_smooth_safe: torch.Tensor  # max(mjMINVAL, tau_smooth)
     hard_switch: torch.Tensor  # tau_smooth < mjMINVAL (bool)
     smooth_any: bool  # some muscle has a smooth switch (False: the smooth branch is skipped)
+    zero: torch.Tensor  # 0-d
+    half: torch.Tensor
+    three_halves: torch.Tensor
+    minval: torch.Tensor  # mjMINVAL
 
 
 def activation_constants(tau_act: torch.Tensor, tau_deact: torch.Tensor, tau_smooth: torch.Tensor,
                          smooth_any: bool = True) -> ActivationConstants:
     """The parameter-only terms of :func:`activation_rate`; ``smooth_any=False`` only when no
     muscle has ``tau_smooth >= mjMINVAL`` (the caller knows; a traced step keeps both branches)."""
+    scalars = torch.tensor([0.0, 0.5, 1.5, MJ_MINVAL], dtype=tau_act.dtype, device=tau_act.device)
     return ActivationConstants(tau_act, tau_deact, torch.clamp(tau_smooth, min=MJ_MINVAL), tau_smooth < MJ_MINVAL,
-                               smooth_any)
+                               smooth_any, *scalars.unbind(0))
 
 
 def activation_rate_from(c: ActivationConstants, ctrl: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
     """E3 from :func:`activation_constants`; the operations of :func:`activation_rate` in its order."""
     u = ctrl.clamp(0.0, 1.0)
     a = act.clamp(0.0, 1.0)
-    speed = 0.5 + 1.5 * a
+    speed = c.half + c.three_halves * a
     t_act = c.tau_act * speed
     t_deact = c.tau_deact / speed
     dctrl = u - act
-    tau = torch.where(dctrl > 0, t_act, t_deact)
+    tau = torch.where(dctrl > c.zero, t_act, t_deact)
     if c.smooth_any:
         smooth = t_deact + (t_act - t_deact) * _smoothstep(dctrl / c.tau_smooth_safe + 0.5)
         tau = torch.where(c.hard_switch, tau, smooth)
-    return dctrl / torch.clamp(tau, min=MJ_MINVAL)
+    return dctrl / torch.maximum(tau, c.minval)  # = clamp(tau, min=mjMINVAL)

@@ -1,10 +1,19 @@
-"""Muscle-path geometry: tendon length L_mt(q) and moment arm J(q) = dL_mt/dq (E1).
+"""Muscle-path geometry: tendon length L_mt(q) and moment arm J(q) = dL_mt/dq (docs/physics.md E1).
 
 Every tendon is a chain of *spans* (site→site, or site→wrap geom→site). All spans of all
-tendons are evaluated together, grouped by kind (straight / sphere / cylinder), and summed
-into tendons with ``index_add``: no Python work per muscle or per step. Spans whose end points
-and geom sit on one rigid group (all static, or all moving with the forearm) have a constant
-length that is computed once.
+tendons are evaluated together and gathered into tendons: no Python work per muscle or per
+step. Spans whose end points and geom sit on one rigid group (all static, or all moving with
+the forearm) have a constant length that is computed once.
+
+Representation (see :mod:`torchelbow.sim.wrapping`): vectors are tensors with their 3
+components first and the batch last, ``(3, ..., B)``. Every moving point (the straight spans'
+vectors, the wrap spans' two sites in their geom frames) is a row of one coefficient table, so
+one formula evaluates all of them; all wrap spans (spheres and cylinders) go through one
+:func:`~torchelbow.sim.wrapping.wrap_local` call; all straight pieces (straight spans, and each
+wrap span's direct segment and two tangent segments) are measured by one norm and one dot. The
+eager step is overhead-bound (~2 µs per op at (S ≤ 6 spans, B) sizes), so this costs ~2.4× fewer
+ops than evaluating by kind and component (``python -m validate.eager_ops``), with bitwise the
+same results.
 
 The moment arm is MuJoCo's tendon Jacobian: for each straight piece between points on
 different rigid groups, the unit direction dotted with the relative velocity of its ends per
@@ -21,12 +30,9 @@ import numpy as np
 import torch
 
 from torchelbow.model.mjcf import ElbowModel, ModelError
-from torchelbow.sim.wrapping import MJ_MINVAL, dot, norm, wrap_local
+from torchelbow.sim.wrapping import WRAP_SCALAR_VALUES, MJ_MINVAL, WrapConstants, dot, norm, wrap_constants, wrap_local
 
 __all__ = ["MusclePaths", "check_paths_against_mujoco"]
-
-_KINDS = ("none", "sphere", "cylinder")
-
 
 def _quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) wxyz unit quaternion → (..., 3, 3) rotation matrix (MuJoCo's mju_quat2Mat)."""
@@ -125,11 +131,20 @@ class MusclePaths(torch.nn.Module):
         coef = np.stack(rows, -1)[..., None] if rows else np.zeros((3, 3, 0, 1))  # (a/b/c, 3, P, 1)
         for name, x in zip(("point_a", "point_b", "point_c"), coef):
             buf(name, x)
-        buf("unit", [1.0, 0.0, 0.0])  # mju_normalize's fallback direction, made once
+        buf("min_piece_length", 1e-15)  # a straight piece shorter than this has no direction
+        buf("one", 1.0)
         geoms = [sp.wrap_geom for _, sp in wraps]
         sides = [sp.side_site for _, sp in wraps]
         radius = np.array(m.geom_size[geoms, 0], dtype=np.float64).reshape(-1, 1)
         buf("wrap_radius", radius)
+        # the wrap's constants (WrapConstants), made once: its scalars and signed radii (exact in any dtype)
+        consts = wrap_constants(torch.as_tensor(radius))
+        buf("wrap_scalars", list(WRAP_SCALAR_VALUES))
+        buf("wrap_signed_radius", consts.signed_radius)
+        if bool(consts.radius_ok.all()):
+            self.wrap_radius_ok = None
+        else:
+            self.register_buffer("wrap_radius_ok", consts.radius_ok.to(device), persistent=False)
         self.wrap_has_side = any(s >= 0 for s in sides)
         if self.wrap_has_side:
             # the side site is on its geom's body (checked when parsing): constant in the geom frame
@@ -215,11 +230,15 @@ class MusclePaths(torch.nn.Module):
         if Sw:
             rel = pos[:, Sn:].unflatten(1, (2, Sw))  # (3, 2 sites, Sw, B)
             drel = rate[:, Sn:]
+            scalars = self.wrap_scalars
+            # radius² squared here, in the module's dtype (as MuJoCo, also after .to(float32))
+            consts = WrapConstants(*scalars.unbind(0)[:7], scalars[7:], self.wrap_radius * self.wrap_radius,
+                                   self.wrap_signed_radius, self.wrap_radius_ok)
             arc, points, wrapped = wrap_local(
                 rel, self.wrap_radius, self.n_sphere,
                 self.wrap_side if self.wrap_has_side else None,
                 self.wrap_side_planar if self.wrap_has_side else None,
-                self.wrap_no_side if self.wrap_has_side else None, self.unit)
+                self.wrap_no_side if self.wrap_has_side else None, consts)
             r0, r1 = rel.unbind(1)
             dr0, dr1 = drel.unflatten(1, (2, Sw)).unbind(1)
             delta += [r1 - r0, (points - rel).flatten(1, 2)]
@@ -227,15 +246,18 @@ class MusclePaths(torch.nn.Module):
         delta = delta[0] if len(delta) == 1 else torch.cat(delta, 1)
         ddelta = ddelta[0] if len(ddelta) == 1 else torch.cat(ddelta, 1)
         length = norm(delta)  # (n pieces, B)
-        moment = dot(delta, ddelta) / torch.where(length > 1e-15, length, 1.0)
+        moment = dot(delta, ddelta) / torch.where(length > self.min_piece_length, length, self.one)
         if Sw:
-            sizes = [Sn, Sw, Sw, Sw] if Sn else [Sw, Sw, Sw]
-            *l_straight, l_direct, l_in, l_out = length.split(sizes)
-            *m_straight, m_direct, m_in, m_out = moment.split(sizes)
-            length = torch.where(wrapped, l_in + arc + l_out, l_direct)
-            moment = torch.where(wrapped, m_in + m_out, m_direct)
+            # pieces: [straight spans (Sn), direct (Sw), tangent in (Sw), tangent out (Sw)]
+            l_direct, l_in, l_out = length[Sn:].unflatten(0, (3, Sw)).unbind(0)
+            m_direct, m_in, m_out = moment[Sn:].unflatten(0, (3, Sw)).unbind(0)
+            wrap_length = torch.where(wrapped, l_in + arc + l_out, l_direct)
+            wrap_moment = torch.where(wrapped, m_in + m_out, m_direct)
             if Sn:
-                length, moment = torch.cat(l_straight + [length]), torch.cat(m_straight + [moment])
+                length = torch.cat([length[:Sn], wrap_length])
+                moment = torch.cat([moment[:Sn], wrap_moment])
+            else:
+                length, moment = wrap_length, wrap_moment
         const = self.const_length.unsqueeze(-1)
         if self.spans_in_tendon_order:
             return const + length, moment

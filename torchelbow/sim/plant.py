@@ -123,6 +123,9 @@ class _AdvanceTerms(NamedTuple):
     act_high: torch.Tensor
     motor_gain: torch.Tensor  # (K, 1)
     motor_gear: torch.Tensor  # (K, 1)
+    timestep: torch.Tensor  # 0-d, s (an eager op with a Python scalar costs ~0.7 µs more)
+    damping: torch.Tensor  # 0-d, N·m·s/rad
+    qacc_denominator: torch.Tensor  # 0-d: inertia + h damping (implicit damping, E4) or inertia
 
 
 _OBSERVE_SOURCES = ("lengthrange", "range_", "force", "lmin", "lmax", "vmax", "fpmax", "fvmax", "muscle_gear",
@@ -355,14 +358,14 @@ class ElbowPlant(torch.nn.Module):
     # counter (an eager step costs ~2 µs per op, whatever the op; these were ~40 % of the plant's
     # own ops). They are rebuilt on every call where a source requires grad (each call then has
     # its own graph) and inside torch.compile (computed in the traced step).
-    def _terms(self, slot: str, names: tuple[str, ...], build):
+    def _terms(self, slot: str, names: tuple[str, ...], build, scalars: tuple = ()):
         sources = tuple(getattr(self, n) for n in names)
         if torch.compiler.is_compiling():
             return build(False)
         if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in sources):
             return build(False)
         try:
-            versions = tuple(-1 if t is None else t._version for t in sources)
+            versions = tuple(-1 if t is None else t._version for t in sources) + scalars
         except RuntimeError:  # inference tensors have no version counter: no reuse
             return build(False)
         hit = getattr(self, slot)
@@ -391,13 +394,17 @@ class ElbowPlant(torch.nn.Module):
             c = self._col
             smooth_any = bool((self.tau_smooth >= MJ_MINVAL).any()) if known else True
             act_kind = _clamp_kind(self.act_limited, known) if self.any_act_limited else "none"
+            h = self.timestep
+            den = self.inertia + h * self.damping if self.eulerdamp else self.inertia  # E4
+            scalars = torch.tensor([h, self.damping, den], dtype=self.dtype, device=self.device)
             return _AdvanceTerms(
                 activation_constants(c(self.tau_act), c(self.tau_deact), c(self.tau_smooth), smooth_any),
                 _clamp_kind(self.ctrl_limited, known), c(self.ctrl_limited), c(self.ctrl_low), c(self.ctrl_high),
                 act_kind, c(self.act_limited), c(self.act_low), c(self.act_high), c(self.motor_gain),
-                c(self.motor_gear))
+                c(self.motor_gear), *scalars.unbind(0))
 
-        return self._terms("_advance_cache", _ADVANCE_SOURCES, build)
+        return self._terms("_advance_cache", _ADVANCE_SOURCES, build,
+                           (self.timestep, self.damping, self.inertia, self.eulerdamp, self.any_act_limited))
 
     def _col(self, x: torch.Tensor) -> torch.Tensor:
         return x.unsqueeze(-1)
@@ -432,8 +439,8 @@ class ElbowPlant(torch.nn.Module):
     def advance(self, state: PlantState, ctrl: torch.Tensor, obs: Observation) -> StepResult:
         """Euler step from ``state`` with control ``ctrl`` (B, U), reusing ``obs = observe(state)``."""
         q, qdot, act = state
-        h = self.timestep
         k = self._advance_terms()
+        h = k.timestep
         ctrl = ctrl.T  # (U, B)
         if k.ctrl_clamp == "all":
             ctrl = torch.minimum(torch.maximum(ctrl, k.ctrl_low), k.ctrl_high)
@@ -445,11 +452,7 @@ class ElbowPlant(torch.nn.Module):
         motor_force = k.motor_gain * ctrl[self.motor_ctrl_index]  # (K, B)
         motor_torque = (k.motor_gear * motor_force).sum(0)
         joint_torque = obs.muscle_torque.T.sum(0) + motor_torque + obs.passive_torque  # E4 tau_other
-        damping = self.damping
-        if self.eulerdamp:  # E4: damping implicit in the Euler step
-            qacc = (joint_torque - damping * qdot) / (self.inertia + h * damping)
-        else:
-            qacc = (joint_torque - damping * qdot) / self.inertia
+        qacc = (joint_torque - k.damping * qdot) / k.qacc_denominator  # E4 (implicit damping if eulerdamp)
         qdot_next = qdot + h * qacc
         q_next = q + h * qdot_next
         act_next = act + h * act_dot

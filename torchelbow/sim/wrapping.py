@@ -34,7 +34,7 @@ import torch
 from torchelbow.conventions import MJ_MINVAL
 
 
-__all__ = ["WrapResult", "wrap", "wrap_local", "wrap_circle", "PARALLEL_SIN"]
+__all__ = ["WrapResult", "WrapConstants", "wrap_constants", "wrap", "wrap_local", "wrap_circle", "PARALLEL_SIN"]
 
 
 class WrapResult(NamedTuple):
@@ -44,6 +44,54 @@ class WrapResult(NamedTuple):
     point0: torch.Tensor  # (..., 3) tangent point after site 0, world frame
     point1: torch.Tensor  # (..., 3) tangent point before site 1, world frame
     wrapped: torch.Tensor  # (...) bool
+
+
+# Segments closer to parallel than this (|sin| of the angle between them) count as not crossing.
+# MuJoCo's is_intersect only skips |det| < mjMINVAL; next to a wrap switch the two tangent segments
+# of the right solution become collinear, their crossing parameters a, b -> 1 are decided by
+# round-off (relative error ~eps/sin), and the right tangent solution was rejected at random in a
+# band of ~1e-8 rad of joint angle below the switch, giving 2.7 cm length jumps that MuJoCo's own
+# evaluation does not show (tests/test_paths.py). Nearly parallel tangent segments can only be the
+# near-tangent case, where "not crossing" is the right answer.
+PARALLEL_SIN = 1e-6
+
+#: the values of :class:`WrapConstants`' scalars, in field order, then ``unit`` (for a module buffer)
+WRAP_SCALAR_VALUES = (0.0, 1.0, MJ_MINVAL, PARALLEL_SIN, -10000.0, math.pi, 2 * math.pi, 1.0, 0.0, 0.0)
+
+
+class WrapConstants(NamedTuple):
+    """Constants of the wrap computation, made once: 0-d tensors for its scalars (an eager op with
+    a Python scalar operand costs ~0.7 µs more than with a tensor: the scalar is wrapped each
+    time), and the terms that depend on the radii only. Build with :func:`wrap_constants`."""
+
+    zero: torch.Tensor
+    one: torch.Tensor
+    minval: torch.Tensor  # mjMINVAL
+    parallel_sin: torch.Tensor  # PARALLEL_SIN
+    rejected: torch.Tensor  # -10000: MuJoCo's score of a tangent solution whose segments cross
+    pi: torch.Tensor
+    two_pi: torch.Tensor
+    unit: torch.Tensor  # (3,) (1, 0, 0): mju_normalize's fallback direction
+    sqr: torch.Tensor  # (S, ...) radius²
+    signed_radius: torch.Tensor  # (2 sign, 2 point, S, ...) [[r, -r], [-r, r]] (see wrap_circle)
+    radius_ok: torch.Tensor | None  # (S, ...) radius >= mjMINVAL; None: every radius is
+
+
+def wrap_constants(radius: torch.Tensor, scalars: torch.Tensor | None = None,
+                   radius_ok: torch.Tensor | None | bool = True) -> WrapConstants:
+    """:class:`WrapConstants` for spans of radii ``radius`` (S, ...) in its dtype/device.
+
+    ``scalars``: a tensor holding :data:`WRAP_SCALAR_VALUES` (e.g. a module buffer; made here if ``None``).
+    ``radius_ok``: ``True`` computes ``radius >= mjMINVAL`` here, ``None`` states that every
+    radius passes (a caller that checked once), or the mask itself.
+    """
+    if scalars is None:
+        scalars = torch.tensor(WRAP_SCALAR_VALUES, dtype=radius.dtype, device=radius.device)
+    *values, u0, u1, u2 = scalars.unbind(0)
+    signed = torch.stack([radius, -radius])
+    if radius_ok is True:
+        radius_ok = radius >= MJ_MINVAL
+    return WrapConstants(*values[:7], scalars[7:], radius * radius, torch.stack([signed, -signed], 1), radius_ok)
 
 
 def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -64,26 +112,16 @@ def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a.roll(-1, 0) * b.roll(1, 0) - a.roll(1, 0) * b.roll(-1, 0)
 
 
-def normalize(v: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+def normalize(v: torch.Tensor, c: WrapConstants) -> torch.Tensor:
     """MuJoCo's ``mju_normalize`` over dimension 0: v / |v|, or the first unit vector where
-    |v| < mjMINVAL. ``unit``: (3,) = (1, 0, 0) in v's dtype/device (a constant made once)."""
+    |v| < mjMINVAL."""
     n = norm(v)
-    ok = n >= MJ_MINVAL
-    e0 = unit[: v.shape[0]].view((-1,) + (1,) * (v.ndim - 1))
-    return torch.where(ok, v / torch.where(ok, n, 1.0), e0)  # the inner where keeps 1/0 out of gradients
+    ok = n >= c.minval
+    e0 = c.unit[: v.shape[0]].view((-1,) + (1,) * (v.ndim - 1))
+    return torch.where(ok, v / torch.where(ok, n, c.one), e0)  # the inner where keeps 1/0 out of gradients
 
 
-# Segments closer to parallel than this (|sin| of the angle between them) count as not crossing.
-# MuJoCo's is_intersect only skips |det| < mjMINVAL; next to a wrap switch the two tangent segments
-# of the right solution become collinear, their crossing parameters a, b -> 1 are decided by
-# round-off (relative error ~eps/sin), and the right tangent solution was rejected at random in a
-# band of ~1e-8 rad of joint angle below the switch, giving 2.7 cm length jumps that MuJoCo's own
-# evaluation does not show (tests/test_paths.py). Nearly parallel tangent segments can only be the
-# near-tangent case, where "not crossing" is the right answer.
-PARALLEL_SIN = 1e-6
-
-
-def _segments_intersect(base: torch.Tensor, tip: torch.Tensor) -> torch.Tensor:
+def _segments_intersect(base: torch.Tensor, tip: torch.Tensor, c: WrapConstants) -> torch.Tensor:
     """MuJoCo's ``is_intersect(p1, p2, p3, p4)`` (nearly parallel segments excepted, see
     :data:`PARALLEL_SIN`) for many segment pairs at once.
 
@@ -94,18 +132,18 @@ def _segments_intersect(base: torch.Tensor, tip: torch.Tensor) -> torch.Tensor:
     e21, e43 = e.unbind(2)
     b0, b1 = base.unbind(2)
     d13 = b0 - b1  # p1 - p3
-    t = e43.flip(0) * e21  # (d43y d21x, d43x d21y)
-    det = t[0] - t[1]
+    t0, t1 = (e43.flip(0) * e21).unbind(0)  # d43y d21x, d43x d21y
+    det = t0 - t1
     scale = norm(e).prod(1)  # |d21| |d43|
     adet = det.abs()
-    ok = (adet >= MJ_MINVAL) & (adet >= PARALLEL_SIN * scale)
-    det = torch.where(ok, det, 1.0)
-    m = e * d13.flip(0).unsqueeze(2)  # point 1: (d43x d13y, d43y d13x); point 0: the same with d21
-    ab = (m[0] - m[1]) / det.unsqueeze(1)  # (b, a): MuJoCo's a on d43, b on d21
-    return ok & ((ab >= 0) & (ab <= 1)).all(1)
+    ok = (adet >= c.minval) & (adet >= c.parallel_sin * scale)
+    det = torch.where(ok, det, c.one)
+    m0, m1 = (e * d13.flip(0).unsqueeze(2)).unbind(0)  # point 1: d43x d13y, d43y d13x; point 0: with d21
+    ab = (m0 - m1) / det.unsqueeze(1)  # (b, a): MuJoCo's a on d43, b on d21
+    return ok & ((ab >= c.zero) & (ab <= c.one)).all(1)
 
 
-def wrap_circle(d: torch.Tensor, side: torch.Tensor | None, radius: torch.Tensor, unit: torch.Tensor,
+def wrap_circle(d: torch.Tensor, side: torch.Tensor | None, radius: torch.Tensor, c: WrapConstants,
                 no_side: torch.Tensor | None = None):
     """Tangent points of the side-selected (or shortest) path around a circle at the origin (E1).
 
@@ -113,90 +151,92 @@ def wrap_circle(d: torch.Tensor, side: torch.Tensor | None, radius: torch.Tensor
         d: (2, 2, S, ...) the two end points (dim 1) in the circle's plane.
         side: (2, S, ...) the side site projected onto the circle, or ``None`` (shortest path).
         radius: (S, ...) broadcasting against the trailing dims.
-        unit: (3,) the constant (1, 0, 0).
+        c: :func:`wrap_constants` of ``radius``.
         no_side: (S, ...) bool, spans that have no side site although ``side`` is given (their
             ``side`` entries are ignored), or ``None``.
 
     Returns ``(t, arc_length, wrapped)``: ``t`` (2, 2, S, ...) tangent points after site 0 and
     before site 1, the arc (S, ...), ``wrapped`` (S, ...) bool.
     """
-    sqr = radius * radius
+    sqr = c.sqr
     sq = dot(d, d)  # (2, S, ...) squared distances of both points
     d0, d1 = d.unbind(1)
     dif = d1 - d0
     dd = dot(dif, dif)
-    dd_ok = dd >= MJ_MINVAL
-    wrapped = (sq.amin(0) >= sqr) & (radius >= MJ_MINVAL) & dd_ok
+    dd_ok = dd >= c.minval
+    wrapped = (sq.amin(0) >= sqr) & dd_ok
+    if c.radius_ok is not None:
+        wrapped = wrapped & c.radius_ok
 
     # nearest point of the segment to the centre: no wrap if it misses the circle on the side-site side
-    a = (-dot(dif, d0) / torch.where(dd_ok, dd, 1.0)).clamp(0.0, 1.0)
+    a = (-dot(dif, d0) / torch.where(dd_ok, dd, c.one)).clamp(0.0, 1.0)
     nearest = a * dif + d0
     misses = dot(nearest, nearest) > sqr
     if side is not None:
-        toward_side = dot(side, nearest) >= 0
+        toward_side = dot(side, nearest) >= c.zero
         misses = misses & (toward_side if no_side is None else toward_side | no_side)
     wrapped = wrapped & ~misses
 
     # the two candidate tangent pairs, sign +1 / -1 along dim 1: (2, 2 sign, 2 point, S, ...)
-    root = torch.sqrt(torch.where(wrapped, sq - sqr, 1.0))
-    sqs = torch.where(wrapped, sq, 1.0)
+    root = torch.sqrt(torch.where(wrapped, sq - sqr, c.one))
+    sqs = torch.where(wrapped, sq, c.one)
     # MuJoCo: s = (d sqr ± r perp root) / sq with perp = (d0y, -d0x) at point 0, (-d1y, d1x) at
     # point 1; here perp = (dy, -dx) at both and point 1's sign is in the radius (negation is exact)
     x, y = d.unbind(0)
     perp = torch.stack([y, -x]).unsqueeze(1)  # (2, 1, 2 point, S, ...)
-    signed = torch.stack([radius, -radius])
-    signed_radius = torch.stack([signed, -signed], 1)  # (2 sign, 2 point, S, ...): [[r, -r], [-r, r]]
     d_ = d.unsqueeze(1)
-    cand = (d_ * sqr + signed_radius * perp * root) / sqs
+    cand = (d_ * sqr + c.signed_radius * perp * root) / sqs  # signed_radius: [[r, -r], [-r, r]]
     s0, s1 = cand.unbind(2)  # (2, 2 sign, S, ...)
     good = None
     if side is not None:
-        good = dot(normalize(s0 + s1, unit), side.unsqueeze(1))
+        good = dot(normalize(s0 + s1, c), side.unsqueeze(1))
     if side is None or no_side is not None:
         diff = s0 - s1
         shortest = -dot(diff, diff)
         good = shortest if good is None else torch.where(no_side, shortest, good)
-    crossing = _segments_intersect(d_, cand)  # (2 sign, S, ...)
-    good = torch.where(crossing, -10000.0, good)
-    first = good[0] > good[1]
-    c0, c1 = cand.unbind(1)
-    t = torch.where(first, c0, c1)
-    wrapped = wrapped & ~torch.where(first, crossing[0], crossing[1])  # is_intersect of the chosen pair
+    crossing = _segments_intersect(d_, cand, c)  # (2 sign, S, ...)
+    good0, good1 = torch.where(crossing, c.rejected, good).unbind(0)
+    first = good0 > good1
+    cand0, cand1 = cand.unbind(1)
+    t = torch.where(first, cand0, cand1)
+    cross0, cross1 = crossing.unbind(0)
+    wrapped = wrapped & ~torch.where(first, cross0, cross1)  # is_intersect of the chosen pair
 
     # arc length; MuJoCo's mju_acos clamps to [-1, 1]: acos(1) = 0, acos(-1) = pi (the clamped ends
     # are filled in explicitly so that acos's infinite derivative there never reaches autograd)
-    u0, u1 = normalize(t, unit).unbind(1)
+    # (where not wrapped the angle is unused; only its gradient must stay finite)
+    u0, u1 = normalize(t, c).unbind(1)
     cos_angle = dot(u0, u1).clamp(-1.0, 1.0)
-    angle = torch.acos(torch.where(wrapped & (cos_angle.abs() < 1.0), cos_angle, 0.0))
-    angle = torch.where(wrapped & (cos_angle >= 1.0), 0.0, angle)
-    angle = torch.where(wrapped & (cos_angle <= -1.0), math.pi, angle)
+    inside = cos_angle.abs() < c.one
+    angle = torch.where(inside, torch.acos(torch.where(inside, cos_angle, c.zero)),
+                        torch.where(cos_angle >= c.one, c.zero, c.pi))
     t0, t1 = t.unbind(1)
-    p = t0 * t1.flip(0)  # (t0x t1y, t0y t1x)
-    turn = p[1] - p[0]
-    flip = torch.where(first, turn < 0, turn > 0)
-    angle = torch.where(flip, 2 * math.pi - angle, angle)
+    p0, p1 = (t0 * t1.flip(0)).unbind(0)  # t0x t1y, t0y t1x
+    turn = p1 - p0
+    flip = torch.where(first, turn < c.zero, turn > c.zero)
+    angle = torch.where(flip, c.two_pi - angle, angle)
     return t, radius * angle, wrapped
 
 
-def _sphere_plane(rel: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+def _sphere_plane(rel: torch.Tensor, c: WrapConstants) -> torch.Tensor:
     """(3, 2, S, ...) site positions → (3, 2, S, ...) axes of the wrap plane through both sites and
     the sphere's centre: axis 0 towards site 0, axis 1 in the plane (along dim 1)."""
     r0, r1 = rel.unbind(1)
-    axis0 = normalize(r0, unit)
+    axis0 = normalize(r0, c)
     normal = cross(r0, r1)
-    parallel = norm(normal) < MJ_MINVAL
+    parallel = norm(normal) < c.minval
     # (p0, p1) parallel: MuJoCo builds the plane from p0 and a vector with a 0 at p0's largest
     # entry (the first one of equal magnitudes, as argmax)
     largest = axis0.abs().argmax(0, keepdim=True)
     alt = (largest != torch.arange(3, device=rel.device).view((3,) + (1,) * (rel.ndim - 2))).to(rel.dtype)
-    normal = normalize(torch.where(parallel, cross(axis0, alt), normal), unit)
-    axis1 = normalize(cross(normal, axis0), unit)
+    normal = normalize(torch.where(parallel, cross(axis0, alt), normal), c)
+    axis1 = normalize(cross(normal, axis0), c)
     return torch.stack([axis0, axis1], 1)
 
 
 def wrap_local(rel: torch.Tensor, radius: torch.Tensor, n_sphere: int, side: torch.Tensor | None = None,
                side_planar: torch.Tensor | None = None, no_side: torch.Tensor | None = None,
-               unit: torch.Tensor | None = None):
+               c: WrapConstants | None = None):
     """:func:`wrap` for many spans at once, in each wrap geom's frame (E1).
 
     Args:
@@ -209,37 +249,37 @@ def wrap_local(rel: torch.Tensor, radius: torch.Tensor, n_sphere: int, side: tor
             ``None``: computed here from ``side``.
         no_side: (S, ...) bool, the spans without a side site when ``side`` is given for the others
             (their ``side`` entries are ignored); ``None``: every span has one.
-        unit: (3,) the constant (1, 0, 0) in ``rel``'s dtype/device (made here if ``None``).
+        c: :func:`wrap_constants` of ``radius`` (made here if ``None``).
 
     Returns ``(length, points, wrapped)``: the path length on the geom surface (S, ...), the two
     tangent points (3, 2, S, ...) in the same local frames, ``wrapped`` (S, ...) bool.
     """
-    if unit is None:
-        unit = rel.new_tensor([1.0, 0.0, 0.0])
+    if c is None:
+        c = wrap_constants(radius.to(rel.dtype))
     S = rel.shape[2]
-    ok = (norm(rel) >= MJ_MINVAL).all(0)
+    ok = (norm(rel) >= c.minval).all(0)
     n_cyl = S - n_sphere
     ds, sds = [], []
     if n_sphere:
         rel_s = rel[:, :, :n_sphere]
-        axes = _sphere_plane(rel_s, unit)  # (3, 2 axis, Ss, ...)
+        axes = _sphere_plane(rel_s, c)  # (3, 2 axis, Ss, ...)
         ds.append(dot(rel_s.unsqueeze(1), axes.unsqueeze(2)))  # (2 axis = plane comp, 2 point, Ss, ...)
         if side is not None:  # projected onto the circle (outside by parse-time check)
             sd = dot(side[:, :n_sphere].unsqueeze(1), axes)
-            sds.append(normalize(sd, unit) * radius[:n_sphere])
+            sds.append(normalize(sd, c) * radius[:n_sphere])
     if n_cyl:
         # the plane is the cross-section: (x, y) of the local frame (a dot with e_x, e_y is exact)
         rel_c = rel[:, :, n_sphere:] if n_sphere else rel
         ds.append(rel_c[:2])
         if side is not None:
             if side_planar is None:
-                side_planar = normalize(side[:2, n_sphere:], unit) * radius[n_sphere:]
+                side_planar = normalize(side[:2, n_sphere:], c) * radius[n_sphere:]
             sds.append(side_planar)
     d = ds[0] if len(ds) == 1 else torch.cat(ds, 2)
     if len(sds) == 2:  # the spheres' side (2, Ss, ...) moves, the cylinders' may be a constant (2, Sc, 1)
         sds[1] = sds[1].expand(sds[1].shape[:2] + sds[0].shape[2:])
     sd = None if side is None else (sds[0] if len(sds) == 1 else torch.cat(sds, 1))
-    t, arc, wrapped = wrap_circle(d, sd, radius, unit, no_side)
+    t, arc, wrapped = wrap_circle(d, sd, radius, c, no_side)
     wrapped = wrapped & ok
 
     points = []
@@ -255,12 +295,12 @@ def wrap_local(rel: torch.Tensor, radius: torch.Tensor, n_sphere: int, side: tor
         d_c = d[:, :, n_sphere:] if n_sphere else d
         len0, len1 = norm(d_c - t_c).unbind(0)
         to_t1 = len0 + a
-        total = torch.where(w, to_t1 + len1, 1.0)
+        total = torch.where(w, to_t1 + len1, c.one)
         z0, z1 = rel_c[2].unbind(0)
         z = z0 + (z1 - z0) * torch.stack([len0, to_t1]) / total  # heights of both tangent points
         za, zb = z.unbind(0)
         height = zb - za
-        a = torch.sqrt(torch.where(w, a * a + height * height, 1.0))
+        a = torch.sqrt(torch.where(w, a * a + height * height, c.one))
         points.append(torch.cat([t_c, z.unsqueeze(0)], 0))
         arc = torch.cat([arc_s, a], 0) if n_sphere else a
     elif n_sphere:
