@@ -142,6 +142,13 @@ class MuscleConstants(NamedTuple):
     minus_one: torch.Tensor
 
 
+def _constants(values: tuple[float, ...], like: torch.Tensor) -> list[torch.Tensor]:
+    """0-d tensors of ``values`` in ``like``'s dtype/device, made by ops (``torch.full``), not
+    from a Python list: inside a compiled step a ``torch.tensor([...])`` becomes a lifted
+    constant, which Inductor's scan (while-loop) code in torch 2.13 cannot take."""
+    return [torch.full((), v, dtype=like.dtype, device=like.device) for v in values]
+
+
 def muscle_constants(*, lengthrange: torch.Tensor, range_: torch.Tensor, optimal_length: torch.Tensor,
                      force: torch.Tensor, lmin: torch.Tensor, lmax: torch.Tensor, vmax: torch.Tensor,
                      fpmax: torch.Tensor, fvmax: torch.Tensor) -> MuscleConstants:
@@ -154,11 +161,11 @@ def muscle_constants(*, lengthrange: torch.Tensor, range_: torch.Tensor, optimal
     offset = torch.stack([-lmin, ones, -ones, lmax])
     y = fvmax - 1
     neg_force = -force
-    scalars = torch.tensor([0.0, 0.5, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, -1.0, 1.0, 0.0, 1.0, 1.0, 0.0],
-                           dtype=lmin.dtype, device=lmin.device)
+    zero, half, one, minus_one = _constants((0.0, 0.5, 1.0, -1.0), lmin)
     column = (4,) + (1,) * (width.ndim - 1)
-    zero, half, one, minus_one = scalars[:4].unbind(0)
-    fl_sign, piece_sign, piece_offset = (x.view(column) for x in scalars[4:].view(3, 4).unbind(0))
+    fl_sign = torch.stack([one, minus_one, one, minus_one]).view(column)
+    piece_sign = torch.stack([one, minus_one, minus_one, one]).view(column)
+    piece_offset = torch.stack([zero, one, one, zero]).view(column)
     return MuscleConstants(range_[..., 0], lengthrange[..., 0], optimal_length,
                            torch.clamp(optimal_length * vmax, min=MJ_MINVAL), lmin, lmax, a, b, fl_sign, offset, width,
                            piece_sign, piece_offset, fvmax, y, torch.clamp(y, min=MJ_MINVAL), neg_force,
@@ -205,9 +212,8 @@ def activation_constants(tau_act: torch.Tensor, tau_deact: torch.Tensor, tau_smo
                          smooth_any: bool = True) -> ActivationConstants:
     """The parameter-only terms of :func:`activation_rate`; ``smooth_any=False`` only when no
     muscle has ``tau_smooth >= mjMINVAL`` (the caller knows; a traced step keeps both branches)."""
-    scalars = torch.tensor([0.0, 0.5, 1.5, MJ_MINVAL], dtype=tau_act.dtype, device=tau_act.device)
     return ActivationConstants(tau_act, tau_deact, torch.clamp(tau_smooth, min=MJ_MINVAL), tau_smooth < MJ_MINVAL,
-                               smooth_any, *scalars.unbind(0))
+                               smooth_any, *_constants((0.0, 0.5, 1.5, MJ_MINVAL), tau_act))
 
 
 def activation_rate_from(c: ActivationConstants, ctrl: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

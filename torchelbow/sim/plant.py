@@ -396,12 +396,12 @@ class ElbowPlant(torch.nn.Module):
             act_kind = _clamp_kind(self.act_limited, known) if self.any_act_limited else "none"
             h = self.timestep
             den = self.inertia + h * self.damping if self.eulerdamp else self.inertia  # E4
-            scalars = torch.tensor([h, self.damping, den], dtype=self.dtype, device=self.device)
+            scalars = [torch.full((), v, dtype=self.dtype, device=self.device) for v in (h, self.damping, den)]
             return _AdvanceTerms(
                 activation_constants(c(self.tau_act), c(self.tau_deact), c(self.tau_smooth), smooth_any),
                 _clamp_kind(self.ctrl_limited, known), c(self.ctrl_limited), c(self.ctrl_low), c(self.ctrl_high),
                 act_kind, c(self.act_limited), c(self.act_low), c(self.act_high), c(self.motor_gain),
-                c(self.motor_gear), *scalars.unbind(0))
+                c(self.motor_gear), *scalars)
 
         return self._terms("_advance_cache", _ADVANCE_SOURCES, build,
                            (self.timestep, self.damping, self.inertia, self.eulerdamp, self.any_act_limited))

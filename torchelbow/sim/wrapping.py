@@ -85,13 +85,14 @@ def wrap_constants(radius: torch.Tensor, scalars: torch.Tensor | None = None,
     ``radius_ok``: ``True`` computes ``radius >= mjMINVAL`` here, ``None`` states that every
     radius passes (a caller that checked once), or the mask itself.
     """
-    if scalars is None:
-        scalars = torch.tensor(WRAP_SCALAR_VALUES, dtype=radius.dtype, device=radius.device)
-    *values, u0, u1, u2 = scalars.unbind(0)
+    if scalars is None:  # by ops, not from a list: no lifted constant when traced (see muscle._constants)
+        scalars = torch.stack([torch.full((), v, dtype=radius.dtype, device=radius.device)
+                               for v in WRAP_SCALAR_VALUES])
     signed = torch.stack([radius, -radius])
     if radius_ok is True:
         radius_ok = radius >= MJ_MINVAL
-    return WrapConstants(*values[:7], scalars[7:], radius * radius, torch.stack([signed, -signed], 1), radius_ok)
+    return WrapConstants(*scalars.unbind(0)[:7], scalars[7:], radius * radius, torch.stack([signed, -signed], 1),
+                         radius_ok)
 
 
 def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
