@@ -34,6 +34,9 @@ from torchelbow.sim.wrapping import WRAP_SCALAR_VALUES, MJ_MINVAL, WrapConstants
 
 __all__ = ["MusclePaths", "check_paths_against_mujoco"]
 
+#: terms of the points' basis sum (3 used, zero-padded past Inductor's small-reduction unroll limit, 8)
+POINT_TERMS = 9
+
 def _quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) wxyz unit quaternion → (..., 3, 3) rotation matrix (MuJoCo's mju_quat2Mat)."""
     w, x, y, z = q.unbind(-1)
@@ -131,6 +134,13 @@ class MusclePaths(torch.nn.Module):
         coef = np.stack(rows, -1)[..., None] if rows else np.zeros((3, 3, 0, 1))  # (a/b/c, 3, P, 1)
         for name, x in zip(("point_a", "point_b", "point_c"), coef):
             buf(name, x)
+        # the same as one reduction over the basis (1, cos θ, sin θ, 0, ...): position a + b cos + c sin
+        # and rate 0 + c cos + (-b) sin (the zeros pad it to POINT_TERMS > 8, see forward_t)
+        a, b, c = coef
+        terms = np.zeros((POINT_TERMS, 2) + a.shape)
+        terms[:3, 0] = a, b, c
+        terms[1:3, 1] = c, -b
+        buf("point_terms", terms)  # (POINT_TERMS, 2 position/rate, 3, P, 1)
         buf("min_piece_length", 1e-15)  # a straight piece shorter than this has no direction
         buf("one", 1.0)
         geoms = [sp.wrap_geom for _, sp in wraps]
@@ -219,9 +229,13 @@ class MusclePaths(torch.nn.Module):
         Sn, Sw = self.n_straight, self.n_wrap
         theta = q - self.qpos0
         cos, sin = torch.cos(theta), torch.sin(theta)  # (B,)
-        # every point p(θ) = a + b cos θ + c sin θ and dp/dq = c cos θ - b sin θ at once: (3, P, B)
-        pos = self.point_a + self.point_b * cos + self.point_c * sin
-        rate = self.point_c * cos - self.point_b * sin
+        # every point p(θ) = a + b cos θ + c sin θ and dp/dq = c cos θ - b sin θ at once: (3, P, B),
+        # as one sum over the basis (1, cos, sin, 0, ...), in this order (bitwise the two-term forms).
+        # A sum over more than 8 terms is not unrolled by Inductor: a compiled step stores the
+        # points once instead of re-evaluating cos/sin in every loop that broadcasts them (2x slower)
+        zero = torch.zeros_like(cos)
+        basis = torch.stack([torch.ones_like(cos), cos, sin] + [zero] * (POINT_TERMS - 3)).view(POINT_TERMS, 1, 1, 1, -1)
+        pos, rate = (self.point_terms * basis).sum(0).unbind(0)
 
         # straight pieces (E1): the straight spans, then for each wrap span the direct segment
         # site0→site1 and its two tangent segments (tangent points are fixed in the geom frame, so
