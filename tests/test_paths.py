@@ -362,3 +362,28 @@ def test_cylinder_spans_with_and_without_side_sites(project_xml):
     assert paths.wrap_no_side is not None and 0 < int(paths.wrap_no_side.sum()) < paths.n_wrap
     switches = _check_model_parity(model)
     assert any("BRA_tendon" in s["tendons"] for s in switches)
+
+
+@pytest.mark.parametrize("which", [None, "cylinders_without_side_sites", "bra_on_humerus_sphere",
+                                   "bra_on_forearm_sphere", "mixed_side_sites"])
+def test_traced_component_form_equals_the_eager_form(project_xml, which):
+    """MusclePaths evaluates the spans stacked (eager: few large ops) or on components (under
+    torch.compile: one iteration space); both must give bitwise the same lengths and moments."""
+    from unittest import mock
+
+    text = project_xml.read_text()
+    if which == "mixed_side_sites":
+        text = text.replace('<geom geom="TRI_wrap" sidesite="TRI_site_BRA_side"></geom>', '<geom geom="TRI_wrap"></geom>')
+    elif which is not None:
+        text = _variant(project_xml, which)
+    model = torchelbow.load_model(xml=text)
+    switches = wrap_switch_angles(model, n_grid=201)
+    q = torch.as_tensor(np.concatenate([np.linspace(Q_MIN, Q_MAX, 2001)] +
+                                       [np.linspace(s["below"] - 1e-7, s["above"] + 1e-7, 101) for s in switches]))
+    for dtype in (torch.float64, torch.float32):
+        paths = MusclePaths(model, dtype=dtype)
+        with torch.no_grad():
+            eager = paths.forward_t(q.to(dtype))
+            with mock.patch("torch.compiler.is_compiling", return_value=True):
+                traced = paths.forward_t(q.to(dtype))
+        assert torch.equal(eager[0], traced[0]) and torch.equal(eager[1], traced[1]), (which, dtype)

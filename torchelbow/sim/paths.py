@@ -30,7 +30,8 @@ import numpy as np
 import torch
 
 from torchelbow.model.mjcf import ElbowModel, ModelError
-from torchelbow.sim.wrapping import WRAP_SCALAR_VALUES, MJ_MINVAL, WrapConstants, dot, norm, wrap_constants, wrap_local
+from torchelbow.sim.wrapping import (WRAP_SCALAR_VALUES, MJ_MINVAL, WrapConstants, _cdot, _cnorm, _csub, dot, norm,
+                                     wrap_constants, wrap_local, wrap_local_components)
 
 __all__ = ["MusclePaths", "check_paths_against_mujoco"]
 
@@ -237,6 +238,9 @@ class MusclePaths(torch.nn.Module):
         basis = torch.stack([torch.ones_like(cos), cos, sin] + [zero] * (POINT_TERMS - 3)).view(POINT_TERMS, 1, 1, 1, -1)
         pos, rate = (self.point_terms * basis).sum(0).unbind(0)
 
+        if torch.compiler.is_compiling():  # one (S, B) iteration space for Inductor (see wrapping.py)
+            length, moment = self._spans_components(pos, rate)
+            return self._tendons(length, moment, cos)
         # straight pieces (E1): the straight spans, then for each wrap span the direct segment
         # site0→site1 and its two tangent segments (tangent points are fixed in the geom frame, so
         # the relative velocity of a tangent segment's ends is minus that of its site)
@@ -272,17 +276,60 @@ class MusclePaths(torch.nn.Module):
                 moment = torch.cat([moment[:Sn], wrap_moment])
             else:
                 length, moment = wrap_length, wrap_moment
+        return self._tendons(length, moment, cos)
+
+    def _tendons(self, length: torch.Tensor, moment: torch.Tensor, like: torch.Tensor):
+        """Span lengths and moments (n_spans, B) → tendons (n_tendons, B) (``like``: a (B,) tensor)."""
         const = self.const_length.unsqueeze(-1)
         if self.spans_in_tendon_order:
             return const + length, moment
         if self.one_span_each:
             return const + length[self.span_index], moment[self.span_index]
-        zero = torch.zeros_like(cos).unsqueeze(0)
+        zero = torch.zeros_like(like).unsqueeze(0)
         span_len = torch.cat([length, zero], 0)  # (n_spans + 1, B)
         span_mom = torch.cat([moment, zero], 0)
         if self.slots.shape[1] == 1:
             return const + span_len[self.slots[:, 0]], span_mom[self.slots[:, 0]]
         return const + span_len[self.slots].sum(1), span_mom[self.slots].sum(1)
+
+    def _spans_components(self, pos: torch.Tensor, rate: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The spans' lengths and moments (n_spans, B) from the points (3, P, B), on component
+        tuples of (S, B) tensors, spheres and cylinders separately (the form traced code fuses
+        best; the same operations as :meth:`forward_t`'s stacked form, bitwise the same)."""
+        Sn, Sw, Ss = self.n_straight, self.n_wrap, self.n_sphere
+
+        def piece(delta: tuple, ddelta: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+            dist = _cnorm(delta)
+            return dist, _cdot(delta, ddelta) / torch.where(dist > 1e-15, dist, 1.0)
+
+        px, rx = pos.unbind(0), rate.unbind(0)
+        lengths, moments = [], []
+        if Sn:
+            span_len, span_mom = piece(tuple(c[:Sn] for c in px), tuple(c[:Sn] for c in rx))
+            lengths.append(span_len)
+            moments.append(span_mom)
+        for kind, lo, hi in (("sphere", 0, Ss), ("cylinder", Ss, Sw)):
+            if hi == lo:
+                continue
+            rel0 = tuple(c[Sn + lo:Sn + hi] for c in px)
+            rel1 = tuple(c[Sn + Sw + lo:Sn + Sw + hi] for c in px)
+            drel0 = tuple(c[Sn + lo:Sn + hi] for c in rx)
+            drel1 = tuple(c[Sn + Sw + lo:Sn + Sw + hi] for c in rx)
+            side = planar = no_side = None
+            if self.wrap_has_side:
+                side = tuple(c[lo:hi] for c in self.wrap_side.unbind(0))
+                if kind == "cylinder":
+                    planar = self.wrap_side_planar.unbind(0)
+                if self.wrap_no_side is not None:
+                    no_side = self.wrap_no_side[lo:hi]
+            arc, t0, t1, wrapped = wrap_local_components(rel0, rel1, self.wrap_radius[lo:hi], kind, side, planar,
+                                                         no_side)
+            direct_len, direct_mom = piece(_csub(rel1, rel0), _csub(drel1, drel0))
+            in_len, in_mom = piece(_csub(t0, rel0), tuple(-v for v in drel0))  # tangent points fixed in the geom frame
+            out_len, out_mom = piece(_csub(rel1, t1), drel1)
+            lengths.append(torch.where(wrapped, in_len + arc + out_len, direct_len))
+            moments.append(torch.where(wrapped, in_mom + out_mom, direct_mom))
+        return torch.cat(lengths), torch.cat(moments)
 
 
 def check_paths_against_mujoco(model: ElbowModel, n_grid: int = 1441, tol_length: float = 1e-8,

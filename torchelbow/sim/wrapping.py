@@ -341,3 +341,142 @@ def wrap(x0: torch.Tensor, x1: torch.Tensor, geom_pos: torch.Tensor, geom_mat: t
     point0 = torch.einsum("...ij,...j->...i", geom_mat, res0) + geom_pos
     point1 = torch.einsum("...ij,...j->...i", geom_mat, res1) + geom_pos
     return WrapResult(arc.reshape(shape), point0, point1, wrapped.reshape(shape))
+
+
+# ----------------------------------------------------------------------------- component form
+# The same algorithm on component tuples ``(x, y[, z])`` of (S, B) tensors, for traced code:
+# Inductor fuses a step whose every tensor has the shape (S, B) into a few loops over one
+# iteration space, while the stacked form's (component, sign, point, S, B) broadcasts split it into
+# ~3x more loops that re-evaluate their inlined inputs (the compiled step was ~1.5x slower). Eager,
+# the stacked form is ~2.4x fewer ops. The two forms run the same operations in the same order
+# (bitwise the same results, tests/test_paths.py); MusclePaths picks one.
+def _cdot(a: tuple, b: tuple) -> torch.Tensor:
+    out = a[0] * b[0]
+    for x, y in zip(a[1:], b[1:]):
+        out = out + x * y
+    return out
+
+
+def _cnorm(a: tuple) -> torch.Tensor:
+    return torch.sqrt(_cdot(a, a))
+
+
+def _csub(a: tuple, b: tuple) -> tuple:
+    return tuple(x - y for x, y in zip(a, b))
+
+
+def _cnormalize(v: tuple) -> tuple:
+    n = _cnorm(v)
+    ok = n >= MJ_MINVAL
+    ns = torch.where(ok, n, 1.0)
+    return tuple(torch.where(ok, c / ns, 1.0 if i == 0 else 0.0) for i, c in enumerate(v))
+
+
+def _csegments_intersect(p1: tuple, p2: tuple, p3: tuple, p4: tuple) -> torch.Tensor:
+    d21x, d21y = p2[0] - p1[0], p2[1] - p1[1]
+    d43x, d43y = p4[0] - p3[0], p4[1] - p3[1]
+    d13x, d13y = p1[0] - p3[0], p1[1] - p3[1]
+    det = d43y * d21x - d43x * d21y
+    scale = torch.sqrt(d21x * d21x + d21y * d21y) * torch.sqrt(d43x * d43x + d43y * d43y)
+    ok = (det.abs() >= MJ_MINVAL) & (det.abs() >= PARALLEL_SIN * scale)
+    det = torch.where(ok, det, 1.0)
+    a = (d43x * d13y - d43y * d13x) / det
+    b = (d21x * d13y - d21y * d13x) / det
+    return ok & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+
+
+def _cwrap_circle(d0: tuple, d1: tuple, side: tuple | None, radius: torch.Tensor, no_side: torch.Tensor | None):
+    """:func:`wrap_circle` on 2-D component vectors: returns (t0, t1, arc_length, wrapped)."""
+    sq0, sq1 = _cdot(d0, d0), _cdot(d1, d1)
+    sqr = radius * radius
+    dif = _csub(d1, d0)
+    dd = _cdot(dif, dif)
+    wrapped = (sq0 >= sqr) & (sq1 >= sqr) & (radius >= MJ_MINVAL) & (dd >= MJ_MINVAL)
+    a = (-_cdot(dif, d0) / torch.where(dd >= MJ_MINVAL, dd, 1.0)).clamp(0.0, 1.0)
+    nearest = (a * dif[0] + d0[0], a * dif[1] + d0[1])
+    misses = _cdot(nearest, nearest) > sqr
+    if side is not None:
+        toward_side = _cdot(side, nearest) >= 0
+        misses = misses & (toward_side if no_side is None else toward_side | no_side)
+    wrapped = wrapped & ~misses
+    root0 = torch.sqrt(torch.where(wrapped, sq0 - sqr, 1.0))
+    root1 = torch.sqrt(torch.where(wrapped, sq1 - sqr, 1.0))
+    sq0s, sq1s = torch.where(wrapped, sq0, 1.0), torch.where(wrapped, sq1, 1.0)
+    perp0 = (d0[1], -d0[0])
+    perp1 = (-d1[1], d1[0])
+    cands = []
+    for sgn in (1.0, -1.0):
+        s0 = tuple((d * sqr + sgn * radius * p * root0) / sq0s for d, p in zip(d0, perp0))
+        s1 = tuple((d * sqr + sgn * radius * p * root1) / sq1s for d, p in zip(d1, perp1))
+        good = None
+        if side is not None:
+            good = _cdot(_cnormalize((s0[0] + s1[0], s0[1] + s1[1])), side)
+        if side is None or no_side is not None:
+            diff = _csub(s0, s1)
+            shortest = -_cdot(diff, diff)
+            good = shortest if good is None else torch.where(no_side, shortest, good)
+        crossing = _csegments_intersect(d0, s0, d1, s1)
+        cands.append((s0, s1, torch.where(crossing, -10000.0, good), crossing))
+    first = cands[0][2] > cands[1][2]
+    t0 = tuple(torch.where(first, u, v) for u, v in zip(cands[0][0], cands[1][0]))
+    t1 = tuple(torch.where(first, u, v) for u, v in zip(cands[0][1], cands[1][1]))
+    wrapped = wrapped & ~torch.where(first, cands[0][3], cands[1][3])  # is_intersect of the chosen pair
+    cos_angle = _cdot(_cnormalize(t0), _cnormalize(t1)).clamp(-1.0, 1.0)
+    inside = cos_angle.abs() < 1.0
+    angle = torch.where(inside, torch.acos(torch.where(inside, cos_angle, 0.0)),
+                        torch.where(cos_angle >= 1.0, 0.0, math.pi))
+    turn = t0[1] * t1[0] - t0[0] * t1[1]
+    flip = torch.where(first, turn < 0, turn > 0)
+    angle = torch.where(flip, 2 * math.pi - angle, angle)
+    return t0, t1, radius * angle, wrapped
+
+
+def wrap_local_components(rel0: tuple, rel1: tuple, radius: torch.Tensor, geom_type: Literal["sphere", "cylinder"],
+                          side: tuple | None = None, side_planar: tuple | None = None,
+                          no_side: torch.Tensor | None = None):
+    """:func:`wrap_local` for spans of one geom type on component tuples ``(x, y, z)`` of (S, B)
+    tensors. Returns ``(length, point0, point1, wrapped)``, the tangent points as component tuples."""
+    ok = (_cnorm(rel0) >= MJ_MINVAL) & (_cnorm(rel1) >= MJ_MINVAL)
+    sd = None
+    if geom_type == "sphere":
+        axis0 = _cnormalize(rel0)
+        normal = _ccross(rel0, rel1)
+        parallel = _cnorm(normal) < MJ_MINVAL
+        ax, ay, az = (c.abs() for c in axis0)
+        is_x = (ax >= ay) & (ax >= az)
+        is_y = ~is_x & (ay >= az)
+        is_z = ~is_x & ~is_y
+        alt = tuple(torch.where(m, 0.0, 1.0).to(ax.dtype) for m in (is_x, is_y, is_z))
+        alt_normal = _ccross(axis0, alt)
+        normal = _cnormalize(tuple(torch.where(parallel, u, v) for u, v in zip(alt_normal, normal)))
+        axis1 = _cnormalize(_ccross(normal, axis0))
+        d0 = (_cdot(rel0, axis0), _cdot(rel0, axis1))
+        d1 = (_cdot(rel1, axis0), _cdot(rel1, axis1))
+        if side is not None:
+            sd = tuple(c * radius for c in _cnormalize((_cdot(side, axis0), _cdot(side, axis1))))
+    else:
+        d0, d1 = rel0[:2], rel1[:2]
+        if side_planar is not None:
+            sd = side_planar
+        elif side is not None:
+            sd = tuple(c * radius for c in _cnormalize(side[:2]))
+    t0, t1, arc, wrapped = _cwrap_circle(d0, d1, sd, radius, no_side)
+    wrapped = wrapped & ok
+    if geom_type == "cylinder":
+        len0 = _cnorm(_csub(d0, t0))
+        len1 = _cnorm(_csub(d1, t1))
+        to_t1 = len0 + arc
+        total = torch.where(wrapped, to_t1 + len1, 1.0)
+        dz = rel1[2] - rel0[2]
+        z0 = rel0[2] + dz * len0 / total
+        z1 = rel0[2] + dz * to_t1 / total
+        height = z1 - z0
+        arc = torch.sqrt(torch.where(wrapped, arc * arc + height * height, 1.0))
+        return arc, (t0[0], t0[1], z0), (t1[0], t1[1], z1), wrapped
+    res0 = tuple(u * t0[0] + v * t0[1] for u, v in zip(axis0, axis1))
+    res1 = tuple(u * t1[0] + v * t1[1] for u, v in zip(axis0, axis1))
+    return arc, res0, res1, wrapped
+
+
+def _ccross(a: tuple, b: tuple) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
