@@ -12,7 +12,9 @@ one formula evaluates all of them; all wrap spans (spheres and cylinders) go thr
 :func:`~torchelbow.sim.wrapping.wrap_local` call; all straight pieces (straight spans, and each
 wrap span's direct segment and two tangent segments) are measured by one norm and one dot. The
 eager step is overhead-bound (~2 µs per op at (S ≤ 6 spans, B) sizes), so this costs ~2.4× fewer
-ops than evaluating by kind and component (``python -m validate.eager_ops``), with bitwise the
+ops than evaluating by kind and component (``python -m validate.eager_ops``). Under
+``torch.compile`` the spans are evaluated by kind on component tuples of (S, B) tensors instead
+(:meth:`MusclePaths._spans_components`), the form Inductor fuses best; both forms give bitwise the
 same results.
 
 The moment arm is MuJoCo's tendon Jacobian: for each straight piece between points on

@@ -8,21 +8,26 @@ cylinder's helix is unrolled. Written by hand because no library implements MuJo
 side-site semantics; every discrete choice (wrap or not, which side) is a ``torch.where``
 so the result is piecewise smooth in the site positions and differentiable inside each piece.
 
-Representation: a vector is one tensor whose **first** dimension holds its components (3 in the
-geom frame, 2 in the wrap plane), ``(C, *lead, *batch)``; a dot product is ``(a * b).sum(0)``. The
+Representation (eager): a vector is one tensor whose **first** dimension holds its components (3
+in the geom frame, 2 in the wrap plane), ``(C, *lead, *batch)``; a dot product is ``(a * b).sum(0)``. The
 two sites of a span share a "point" dimension, and the two candidate tangent solutions a "sign"
 dimension, so that each step of the algorithm is one tensor op over all of them: e.g. the four
 tangent-point candidates of every span are ``(2 comp, 2 sign, 2 point, S, B)`` and built by five
 ops. Eager, an op costs ~2 µs of dispatch whatever its size at these sizes, so the count of ops
-is the cost; compiled, everything is elementwise and fuses along the batch (innermost).
+is the cost.
 
 The operations and their order are those of MuJoCo's C code term by term (the component sums run
-over the first dimension in order x, y, z), so the results are bitwise those of the earlier
-component-tuple version of this module.
+over the first dimension in order x, y, z).
 
 :func:`wrap_local` evaluates many spans at once, spheres and cylinders through one circle
 problem (:func:`wrap_circle`), with per-span side-site masks; :func:`wrap` is the tensor
 interface, ``(..., 3)`` / ``(...)`` tensors that broadcast together.
+
+:func:`wrap_local_components` is the same algorithm on component tuples ``(x, y, z)`` of
+(S, B) tensors, for traced code (``torch.compile``): Inductor fuses a step whose tensors all have
+one shape into a few loops, while the stacked form's broadcasts split it into ~3x more loops that
+re-evaluate their inlined inputs. Both forms run the same operations in the same order and give
+bitwise the same results (tests/test_paths.py).
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ import torch
 from torchelbow.conventions import MJ_MINVAL
 
 
-__all__ = ["WrapResult", "WrapConstants", "wrap_constants", "wrap", "wrap_local", "wrap_circle", "PARALLEL_SIN"]
+__all__ = ["WrapResult", "WrapConstants", "wrap_constants", "wrap", "wrap_local", "wrap_circle",
+           "wrap_local_components", "PARALLEL_SIN"]
 
 
 class WrapResult(NamedTuple):
