@@ -232,17 +232,20 @@ class MusclePaths(torch.nn.Module):
         Sn, Sw = self.n_straight, self.n_wrap
         theta = q - self.qpos0
         cos, sin = torch.cos(theta), torch.sin(theta)  # (B,)
-        # every point p(θ) = a + b cos θ + c sin θ and dp/dq = c cos θ - b sin θ at once: (3, P, B),
-        # as one sum over the basis (1, cos, sin, 0, ...), in this order (bitwise the two-term forms).
-        # A sum over more than 8 terms is not unrolled by Inductor: a compiled step stores the
-        # points once instead of re-evaluating cos/sin in every loop that broadcasts them (2x slower)
-        zero = torch.zeros_like(cos)
-        basis = torch.stack([torch.ones_like(cos), cos, sin] + [zero] * (POINT_TERMS - 3)).view(POINT_TERMS, 1, 1, 1, -1)
-        pos, rate = (self.point_terms * basis).sum(0).unbind(0)
-
-        if torch.compiler.is_compiling():  # one (S, B) iteration space for Inductor (see wrapping.py)
+        if torch.compiler.is_compiling():
+            # every point p(θ) = a + b cos θ + c sin θ and dp/dq = c cos θ - b sin θ at once, (3, P, B),
+            # as one sum over the basis (1, cos, sin, 0, ...) in this order (bitwise the two-term
+            # forms): a sum of more than 8 terms is not unrolled by Inductor, so a compiled step stores
+            # the points once instead of re-evaluating cos/sin in every loop that reads them; then
+            # the spans on components, one (S, B) iteration space (see wrapping.py)
+            zero = torch.zeros_like(cos)
+            basis = torch.stack([torch.ones_like(cos), cos, sin] + [zero] * (POINT_TERMS - 3))
+            pos, rate = (self.point_terms * basis.view(POINT_TERMS, 1, 1, 1, -1)).sum(0).unbind(0)
             length, moment = self._spans_components(pos, rate)
             return self._tendons(length, moment, cos)
+        # eager: the same points by the two-term formulas (fewer, smaller ops)
+        pos = self.point_a + self.point_b * cos + self.point_c * sin
+        rate = self.point_c * cos - self.point_b * sin
         # straight pieces (E1): the straight spans, then for each wrap span the direct segment
         # site0→site1 and its two tangent segments (tangent points are fixed in the geom frame, so
         # the relative velocity of a tangent segment's ends is minus that of its site)
