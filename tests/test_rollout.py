@@ -91,8 +91,10 @@ def test_only_float32_and_float64_plants(model, dtype):
 
 # ----------------------------------------------------------------------------- scoped switches
 def _switches():
+    from torch.fx.experimental import _config as fx_config
+
     return (torch.get_num_threads(), gc.isenabled(), torch._dynamo.config.capture_scalar_outputs,
-            torch._dynamo.config.recompile_limit)
+            torch._dynamo.config.recompile_limit, torch._dynamo.config.specialize_float, fx_config.use_duck_shape)
 
 
 def test_compiled_run_context_sets_and_restores_every_switch():
@@ -100,7 +102,7 @@ def test_compiled_run_context_sets_and_restores_every_switch():
     threads = 1 if before[0] > 1 else 2
     with sim_compiled.compiled_run_context(threads):
         inside = _switches()
-    assert inside == (threads, False, True, max(before[3], sim_compiled.MIN_RECOMPILE_LIMIT))
+    assert inside == (threads, False, True, max(before[3], sim_compiled.MIN_RECOMPILE_LIMIT), True, False)
     assert _switches() == before
 
 
@@ -151,3 +153,30 @@ def test_compiled_batch_of_one_with_gradients_stays_compiled_and_matches_eager()
     assert _switches() == switches_before
     assert dict(inductor_decomposition.decompositions) == table_before
     assert math.isfinite(float(loss_c))
+
+
+def test_one_compiled_build_serves_other_batch_sizes_and_lengths():
+    """Issue 13: the compiled scan is built once per dtype / grad mode / structure: later batch
+    sizes (≥ 2, sizes equal to a static dimension such as the 3 reflex muscles included) and other
+    lengths reuse it without compiling again, and each agrees with eager. Counted by dynamo's
+    own graph counter. (Python-float settings the step reads, e.g. ``hold_before_s``, stay
+    constants of the build: changing one builds again.)"""
+    from torch._dynamo.utils import counters
+
+    params = ReflexParams(gain_length=2.0, gain_velocity=2.0, threshold_length=0.1, threshold_velocity=0.1,
+                          model="hybrid")
+    runs = [(2, StretchProtocol(start_deg=80.0, end_deg=90.0, hold_before_s=0.02, hold_after_s=0.02)),
+            (3, StretchProtocol(start_deg=80.0, end_deg=95.0, hold_before_s=0.02, hold_after_s=0.04)),
+            (7, StretchProtocol(start_deg=80.0, end_deg=88.0, hold_before_s=0.02, hold_after_s=0.0))]
+    compiled_frames = []
+    with torch.no_grad():
+        for batch, protocol in runs:
+            trials = [Trial(params, 60.0 + 5.0 * i) for i in range(batch)]
+            with warnings.catch_warnings():
+                warnings.filterwarnings("error", message=".*could not be compiled.*")
+                res = run_stretch(trials, protocol, compile=True, record=("q", "motor_torque"))
+            compiled_frames.append(counters["stats"]["unique_graphs"])
+            ref = run_stretch(trials, protocol, record=("q", "motor_torque"))
+            assert res.record.q.shape == ref.record.q.shape
+            torch.testing.assert_close(res.record.motor_torque, ref.record.motor_torque, rtol=0, atol=1e-11)
+    assert compiled_frames[1] == compiled_frames[0] and compiled_frames[2] == compiled_frames[0], compiled_frames

@@ -5,9 +5,10 @@ decompositions the scan needs are handed to this module's own Inductor backend (
 Inductor's global table), and the thread count, cyclic GC and dynamo settings are set by
 :func:`compiled_run_context`, which restores them on exit (exceptions included).
 
-Compiled code is cached on disk by PyTorch's Inductor/AOTAutograd caches and reused by later
-processes; :func:`cache_dir` tells where (``TORCHINDUCTOR_CACHE_DIR`` relocates it; deleting the
-folder clears it).
+Inductor caches generated code on disk (:func:`cache_dir`; ``TORCHINDUCTOR_CACHE_DIR``
+relocates it, deleting the folder clears it). In torch 2.13 a compiled *scan* is not stored by the
+FX-graph or AOTAutograd caches, so each process traces and lowers it again, reusing only the
+compiled C++ of identical kernels.
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ __all__ = ["compiled_step", "compiled_scan", "compiled_run_context", "scan_threa
 
 log = logging.getLogger("torchelbow")
 
-#: Every (batch size, dtype, grad mode, recorded fields, chunk length) is a graph of its own:
-#: dynamo keeps at least this many per compiled function before it falls back to eager.
+#: Every (dtype, grad mode, recorded fields, controller structure) is a graph of its own (batch
+#: size and length are dynamic): dynamo keeps at least this many per compiled function.
 MIN_RECOMPILE_LIMIT = 64
 #: trials per thread below which a compiled rollout uses fewer threads (see :func:`scan_threads`)
 MIN_BATCH_PER_THREAD = 1024
@@ -98,10 +99,17 @@ def _scan_options(grad: bool) -> dict:
 
 
 def compiled_scan(fn: Callable, dtype: torch.dtype, grad: bool) -> Callable:
-    """``torch.compile`` of a scan over steps (``fn``), one wrapper per dtype and grad mode."""
+    """``torch.compile`` of a scan over steps (``fn``), one wrapper per dtype and grad mode.
+
+    Shapes are dynamic (batch size and number of steps are symbols of one build, with
+    :func:`compiled_run_context`'s settings: Python floats stay constants, no duck sizing), so one
+    build serves every batch size ≥ 2 and every rollout length; a batch of one (a size dynamo
+    always specialises) gets a build of its own. Measured (2-core CPU, batch 64, 901 steps, no grad):
+    the first build ~1.4× a static one, the same speed after, and a new batch size or length
+    costs nothing where a static build compiled again."""
     key = f"scan-{dtype}-{'grad' if grad else 'nograd'}"
     if key not in _COMPILED:
-        _COMPILED[key] = torch.compile(fn, dynamic=False, backend=_inductor_backend(_scan_options(grad), True))
+        _COMPILED[key] = torch.compile(fn, dynamic=True, backend=_inductor_backend(_scan_options(grad), True))
     return _COMPILED[key]
 
 
@@ -120,8 +128,11 @@ def scan_threads(batch: int) -> int:
 def compiled_run_context(threads: int) -> Iterator[None]:
     """Run compiled rollout code with ``threads`` torch threads, without cyclic GC (the generated
     loop allocates per step; GC passes cost ~10 % at large batch), with dynamo's
-    ``capture_scalar_outputs`` (the scan's length) and a recompile limit of at least
-    :data:`MIN_RECOMPILE_LIMIT`. Every setting is restored on exit, also after an exception."""
+    ``capture_scalar_outputs`` (the scan's length), ``specialize_float`` (a dynamic build would
+    otherwise turn Python float constants such as the timestep into float32 inputs: 1e-6 N·m off
+    eager in float64), no duck sizing (a batch equal to a static size, e.g. 3 reflex muscles,
+    would otherwise be specialised) and a recompile limit of at least :data:`MIN_RECOMPILE_LIMIT`.
+    Every setting is restored on exit, also after an exception."""
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
     before = torch.get_num_threads()
@@ -131,7 +142,10 @@ def compiled_run_context(threads: int) -> Iterator[None]:
     try:
         if threads != before:
             torch.set_num_threads(threads)
-        with torch._dynamo.config.patch(capture_scalar_outputs=True, recompile_limit=limit):
+        from torch.fx.experimental import _config as fx_config
+
+        with torch._dynamo.config.patch(capture_scalar_outputs=True, recompile_limit=limit, specialize_float=True), \
+                fx_config.patch(use_duck_shape=False):
             yield
     finally:
         if torch.get_num_threads() != before:
@@ -149,9 +163,9 @@ def _said_where_the_cache_is() -> bool:
 
 def announce_build(kind: str, batch: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
     """Log (``logging.getLogger("torchelbow")``, INFO) that a compiled rollout is being built: the
-    first call of a (batch, dtype, grad mode, length) in a process compiles, or loads the build
-    from the on-disk cache."""
+    first call of a (dtype, grad mode, recorded fields, structure) in a process compiles; the build
+    then serves every batch size ≥ 2 and every length of that process (a batch of one builds its own)."""
     _said_where_the_cache_is()
-    log.info("building the compiled rollout (%s, batch %d, %s, %s, %d steps): tens of seconds the first time, "
-             "seconds when cached", kind, batch, str(dtype).replace("torch.", ""), "with gradients" if grad
-             else "no gradients", steps)
+    log.info("building the compiled rollout (%s, batch %d, %s, %s, %d steps): tens of seconds, minutes on a busy "
+             "CPU; later rollouts of any batch size and length reuse it", kind, batch,
+             str(dtype).replace("torch.", ""), "with gradients" if grad else "no gradients", steps)

@@ -161,13 +161,13 @@ def scan_chunk(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, 
 
     def to_carry(state: PlantState, ctl_state, monitor) -> list[torch.Tensor]:
         flat = tree_flatten(ctl_state)[0]
-        return [state.q, state.qdot, state.act.T] + _encode([flat[i] for i in tensor_at], times.dtype) + list(monitor)
+        return [state.q, state.qdot, state.act] + _encode([flat[i] for i in tensor_at], times.dtype) + list(monitor)
 
     def from_carry(carry):
         full = dict(others)
         full.update(zip(tensor_at, _decode(list(carry[3:n_leaves]), dtypes)))
         ctl_state = tree_unflatten([full[i] for i in range(len(all_leaves))], spec)
-        return PlantState(carry[0], carry[1], carry[2].T), ctl_state, tuple(carry[n_leaves:])
+        return PlantState(carry[0], carry[1], carry[2]), ctl_state, tuple(carry[n_leaves:])
 
     def body(carry, xs):
         state, ctl_state, monitor = from_carry(carry)

@@ -101,9 +101,11 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         start_time: time of the first step, s; step ``k`` is at ``start_time + k × timestep``.
         compile: run the rollout through ``torch.compile`` as one ``scan`` over the steps (the step
             is compiled once, fused and vectorised along the batch; the loop runs in generated code;
-            forward and backward). The first call for a new batch size/dtype/structure/recorded
-            fields builds it (tens of seconds on CPU, about twice that with gradients; later
-            processes load it from the on-disk cache, see :func:`torchelbow.sim.compiled.cache_dir`).
+            forward and backward). The first call for a new dtype/grad mode/structure/recorded
+            fields builds it (tens of seconds on CPU, about twice that with gradients); the build
+            serves every batch size ≥ 2 and every length (a batch of one builds its own). A new
+            process builds again (torch 2.13 does not cache a compiled scan across processes;
+            only its generated C++ is reused, see :func:`torchelbow.sim.compiled.cache_dir`).
             It pays off for repeated rollouts (fitting, training, sweeps) and long ones, not for one
             short one. The controller must be traceable without side effects (a pure function of
             ``obs`` and its state); otherwise the rollout falls back to compiling each step separately.
@@ -194,7 +196,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     return record_
 
 
-_BUILT: set[tuple] = set()  # (batch, dtype, grad, steps, fields) built in this process (for the log line)
+_BUILT: set[tuple] = set()  # (batch of one, dtype, grad, fields, open loop) built in this process (the log line)
 
 
 def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress):
@@ -203,7 +205,7 @@ def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, ch
     fn = _compiled.compiled_scan(engine.scan_chunk, plant.dtype, grad)
     B, T = state.q.shape[0], times.shape[0]
     chunk = T if checkpoint_every is None else int(checkpoint_every)
-    key = (B, plant.dtype, grad, chunk, fields, ctl is None)
+    key = (B == 1, plant.dtype, grad, fields, ctl is None)  # batch size and length are dynamic (batch 1 apart)
     if key not in _BUILT:
         _compiled.announce_build("closed loop" if ctl is not None else "open loop", B, plant.dtype, grad, chunk)
         _BUILT.add(key)
