@@ -10,8 +10,8 @@
 
 Cost. Everything runs on a short protocol (80°→130°, 0.1 s holds; 518 steps at 60 °/s) with two
 velocities (60, 90 °/s) and one parameter set per evaluation, i.e. a batch of 2 trials. The
-rollouts are compiled (``compile=True``): one compilation per session for that batch size
-(≈ 40–60 s on a 2-core CPU, shared with the end-to-end CLI test, which uses the same batch size),
+rollouts are compiled (``compile=True``): one compilation per session (≈ 40–60 s on a 2-core CPU,
+shared with the end-to-end CLI test; batch sizes are dynamic),
 after which a loss + gradient evaluation takes ≈ 0.5–0.9 s instead of ≈ 7.5 s eagerly. A fit of
 one example needs ≈ 15–25 evaluations, so compiling is ≈ 4× cheaper overall already for the
 handful of examples here (measured: 4 examples ≈ 60 s + 4 × 12 s compiled, ≈ 4 × 150 s eager).

@@ -47,9 +47,10 @@ restarts × curves, the summed loss has independent gradients per restart, and t
 (Adam, elementwise; a batched L-BFGS with a line search per restart, see :func:`fit_reflex`) keep
 the restarts independent. The result is the best point of any restart over all evaluations.
 
-Compiled rollouts (``compile=True``) compile once per batch size and trajectory (start/end angle,
-holds and velocities are constants of the compiled step); with a fitted delay, every change of
-the delay's whole number of plant steps (2 ms) changes the delay line's length and recompiles.
+Compiled rollouts (``compile=True``) build once per process and structure: batch sizes ≥ 2 and
+rollout lengths are dynamic; Python-float settings of the trajectory (e.g. ``hold_before_s``) are
+constants of the build; with a fitted delay, every change of the delay's whole number of plant
+steps (2 ms) changes the delay line's length and builds again.
 """
 
 from __future__ import annotations
