@@ -107,3 +107,23 @@ def test_all_paths_run_the_same_stretch(quick):
     assert c["compiled_float64_vs_eager_float64_max_abs_nm"] <= 1e-9
     # float32: round-off of a 30 N·m torque through a closed loop (measured 6.5e-4 N·m)
     assert c["eager_float32_vs_eager_float64_max_abs_nm"] <= 1e-2
+
+
+def test_throughput_runs_past_the_trials_end_on_both_sides():
+    """The throughput section gives both simulators the same number of steps, also more than the
+    trial's own length (the reference then holds its last value on both sides; the MuJoCo path's
+    reference was once sampled only up to the trial's end and failed with an IndexError)."""
+    from dataclasses import replace
+
+    from torchelbow.sim.plant import ElbowPlant
+    from validate.bench import BENCH_PROTOCOL, QUICK, _batch_trials, bench_throughput, throughput_steps
+    from torchelbow.conventions import n_steps
+
+    trial_steps = n_steps(float(BENCH_PROTOCOL.hold_before_s + 80.0 / _batch_trials(1)[0].velocity_deg_s
+                                + BENCH_PROTOCOL.hold_after_s), 0.002)
+    cfg = replace(QUICK, throughput_batches=(1,), throughput_steps=trial_steps + 50, throughput_sim_steps=10 ** 6)
+    assert throughput_steps(cfg, 1) > trial_steps
+    plants = {dt: ElbowPlant(gravity=BENCH_PROTOCOL.gravity, dtype=dt) for dt in (torch.float32, torch.float64)}
+    row = bench_throughput(cfg, plants)["rows"][0]
+    assert row["torch_steps"] == row["mujoco_steps"] == trial_steps + 50
+    assert row["torch_steps_per_s"] > 0 and row["mujoco_steps_per_s"] > 0

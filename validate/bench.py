@@ -138,12 +138,14 @@ def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
 # ----------------------------------------------------------------------------- controllers (numpy)
 # The hand-written controllers of the MuJoCo paths live in torchelbow.control.baselines (tested
 # against the torch controllers in tests/test_baselines.py).
-def _setup(trials: Sequence[Trial], plant: ElbowPlant, protocol: StretchProtocol | None = None) -> _Setup:
-    """The baselines' numbers for the ramp-and-hold stretches of ``trials`` under ``protocol``."""
+def _setup(trials: Sequence[Trial], plant: ElbowPlant, protocol: StretchProtocol | None = None,
+           steps: int | None = None) -> _Setup:
+    """The baselines' numbers for the ramp-and-hold stretches of ``trials`` under ``protocol``
+    (the reference sampled for ``steps`` steps, default the longest trial's)."""
     protocol = protocol or BENCH_PROTOCOL
     traj = protocol_trajectory(protocol, tuple(t.velocity_deg_s for t in trials))
     norms = derive_normalizers(plant, protocol.reflex.muscles, protocol.start_deg, protocol.end_deg)
-    return baseline_setup(plant, traj, trials, norms, protocol.reflex, protocol.robot)
+    return baseline_setup(plant, traj, trials, norms, protocol.reflex, protocol.robot, steps=steps)
 
 
 # ----------------------------------------------------------------------------- MuJoCo paths
@@ -484,7 +486,7 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
 
         _log(f"throughput: batch {B} ({T} steps on both simulators)")
         compile_s[B], _ = _timed(torch_run)
-        s = _setup(trials, plants[torch.float64], protocol)
+        s = _setup(trials, plants[torch.float64], protocol, steps=T)  # both sides run T steps
         batch_threads = sorted({cfg.threads, 1}, reverse=True)
         tt, tm, setup = [], {n: [] for n in batch_threads}, {n: [] for n in batch_threads}
         for _ in range(cfg.repeats):
