@@ -267,8 +267,16 @@ def test_a_folder_that_is_not_a_run_is_never_replaced(tmp_path):
     assert [p.name for p in mine.iterdir()] == ["fit.json"]
 
 
+def _default_sigint() -> None:
+    """In the child, before exec: SIGINT back to its default. A process started in the background
+    of a non-interactive shell (e.g. `bash .ci/run &`) inherits SIGINT ignored, and Python then
+    never raises KeyboardInterrupt: the Ctrl-C tests would test nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(*argv: str):
-    proc = subprocess.Popen([*_entry_point(), *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([*_entry_point(), *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=_default_sigint)
     err = bytearray()
 
     def pump():

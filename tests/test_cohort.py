@@ -451,9 +451,12 @@ def test_ctrl_c_keeps_finished_shards(small_config, tmp_path):
     import time
 
     out = tmp_path / "I"
+    shards = N  # one patient per shard: after the first, three are left when the signal comes
+    # SIGINT back to its default in the child (a shell's background job inherits it ignored)
     p = subprocess.Popen([sys.executable, "-m", "torchelbow.app.cli", "cohort", "--config", str(small_config),
-                          "--n", str(N), "--shards", str(SHARDS), "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--n", str(N), "--shards", str(shards), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while not (out / "shards" / "shard-00000.json").exists() and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -461,11 +464,13 @@ def test_ctrl_c_keeps_finished_shards(small_config, tmp_path):
     _, err = p.communicate(timeout=300)
     if p.returncode == 0:  # the second shard finished before the signal arrived: nothing to check
         pytest.skip("the run finished before Ctrl-C")
-    assert p.returncode == 130
-    line = [x for x in err.splitlines() if "interrupted" in x]
-    assert line and "1 complete shard(s) kept" in line[0] and "Traceback" not in err
+    assert p.returncode == 130, err[-2000:]
     m = json.loads((out / "manifest.json").read_text())
-    assert [s["status"] for s in m["shards"]] == ["done", "pending"]
+    status = [s["status"] for s in m["shards"]]
+    done = status.count("done")
+    assert status == ["done"] * done + ["pending"] * (shards - done) and 1 <= done < shards, status
+    line = [x for x in err.splitlines() if "interrupted" in x]
+    assert line and f"{done} complete shard(s) kept" in line[0] and "Traceback" not in err
     assert not [q for q in out.rglob(".*tmp*")]
 
 
