@@ -26,41 +26,6 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, k
 
 
-class _PatientBar:
-    """Patients done of this run as a bar on stderr (``generate``'s ``progress``), the per-shard lines
-    printed above it (``log``)."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self._bar = None
-
-    def __call__(self, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        if self._bar is None:
-            from tqdm import tqdm
-
-            self._bar = tqdm(total=total, desc="cohort", unit="patient", file=sys.stderr, leave=False,
-                             dynamic_ncols=True)
-        self._bar.n = done
-        self._bar.refresh()
-
-    def write(self, line: str) -> None:
-        text = f"torchelbow cohort: {line}"
-        if self._bar is not None:
-            self._bar.write(text, file=sys.stderr)
-        else:
-            print(text, file=sys.stderr, flush=True)
-
-    def __enter__(self) -> _PatientBar:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser("cohort", help="a virtual-patient dataset (sharded Parquet; resumable; local or Ray)",
                               description=__doc__.split("\n\n")[0].split(": ", 1)[1])
@@ -97,12 +62,18 @@ def run(args: argparse.Namespace) -> int:
         shards = k
     config = load_config(args.config)
     done_before = []
-    bar = _PatientBar(enabled=not args.no_progress)
+    from torchelbow.app.progress import StepBar
+
+    # patients done of this run, the per-shard lines printed above the bar
+    # (opened by generate's first progress call, after its checks: a refused run shows no bar)
+    bar = StepBar("cohort", enabled=not args.no_progress, unit="patient")
     try:
-        with bar:
+        try:
             report = generate(config, args.n, args.out, shards=shards, shard=shard, timeseries=args.timeseries,
                               backend=args.backend, address=args.address, device=args.device,
-                              log=bar.write, progress=bar)
+                              log=lambda line: bar.write(f"torchelbow cohort: {line}"), progress=bar)
+        finally:
+            bar.close()
     except KeyboardInterrupt:
         from torchelbow.cohort.reader import read_manifest
 

@@ -14,17 +14,19 @@ __all__ = ["StepBar", "PhaseBar"]
 
 
 class StepBar:
-    """``progress(steps_done, n_steps)`` callback drawing a step bar; use as a context manager."""
+    """``progress(done, total)`` callback drawing a bar (of rollout steps, or any ``unit``); use as a
+    context manager."""
 
-    def __init__(self, desc: str, *, enabled: bool = True):
+    def __init__(self, desc: str, *, enabled: bool = True, unit: str = "step"):
         self.desc = desc
         self.enabled = enabled
+        self.unit = unit
         self._bar = None
 
     def _open(self, total: int | None) -> None:
         from tqdm import tqdm
 
-        self._bar = tqdm(total=total, desc=self.desc, unit="step", file=sys.stderr, mininterval=0.5,
+        self._bar = tqdm(total=total, desc=self.desc, unit=self.unit, file=sys.stderr, mininterval=0.5,
                          leave=False, dynamic_ncols=True)
 
     def __call__(self, steps_done: int, n_steps: int) -> None:
@@ -36,6 +38,13 @@ class StepBar:
             self._bar.total = int(n_steps)
         self._bar.n = int(steps_done)
         self._bar.refresh()
+
+    def write(self, line: str) -> None:
+        """Print ``line`` on stderr above the bar (or plainly without one)."""
+        if self._bar is not None:
+            self._bar.write(line, file=sys.stderr)
+        else:
+            print(line, file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:

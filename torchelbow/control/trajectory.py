@@ -466,7 +466,8 @@ class RecordedTrajectories:
         return [self.recordings[g].source for g in self.assignment]
 
     def peak_speed_deg_s(self) -> np.ndarray:
-        return np.array([float(self.recordings[g].peak_speed_deg_s()[0]) for g in self.assignment])
+        per_recording = np.array([float(r.peak_speed_deg_s()[0]) for r in self.recordings])
+        return per_recording[list(self.assignment)]
 
     def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         return self._trial[1].to(dtype=dtype, device=device)

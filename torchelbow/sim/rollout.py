@@ -196,7 +196,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     return record_
 
 
-_BUILT: set[tuple] = set()  # (batch of one, dtype, grad, fields, open loop) built in this process (the log line)
+_BUILT: set[tuple] = set()  # (batch of one, threads, dtype, grad, fields, open loop) built here (the log line)
 
 
 def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress):
@@ -205,11 +205,12 @@ def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, ch
     fn = _compiled.compiled_scan(engine.scan_chunk, plant.dtype, grad)
     B, T = state.q.shape[0], times.shape[0]
     chunk = T if checkpoint_every is None else int(checkpoint_every)
-    key = (B == 1, plant.dtype, grad, fields, ctl is None)  # batch size and length are dynamic (batch 1 apart)
+    threads = _compiled.scan_threads(B)
+    # batch size and length are dynamic; a batch of one and each thread count build their own
+    key = (B == 1, threads, plant.dtype, grad, fields, ctl is None)
     if key not in _BUILT:
         _compiled.announce_build("closed loop" if ctl is not None else "open loop", B, plant.dtype, grad, chunk)
         _BUILT.add(key)
-    threads = _compiled.scan_threads(B)
     context = lambda: _compiled.compiled_run_context(threads)  # noqa: E731
     with context():
         return engine.run_chunks(fn, plant, ctl, state, ctl_state, monitor, times, controls, fields, chunk,
