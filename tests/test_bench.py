@@ -105,7 +105,8 @@ def test_all_paths_run_the_same_stretch(quick):
     assert c["mujoco_vs_torch_all_in_range_max_abs_nm"] <= 1e-9
     assert c["mujoco_batch_vs_torch_all_in_range_max_abs_nm"] <= 1e-9
     assert c["compiled_float64_vs_eager_float64_max_abs_nm"] <= 1e-9
-    # float32: round-off of a 30 N·m torque through a closed loop (measured 6.5e-4 N·m)
+    # float32: round-off of a 30 N·m torque through a closed loop; the 50 °/s ramp ends on the step
+    # grid (5.06 N·m apart there with a float32 clock; tests/test_protocol.py measures the rest)
     assert c["eager_float32_vs_eager_float64_max_abs_nm"] <= 1e-2
 
 

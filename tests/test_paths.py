@@ -350,6 +350,32 @@ def test_float32_paths_close_to_float64(model, paths):
     np.testing.assert_allclose(J32.double().numpy(), J64.numpy(), rtol=0, atol=1e-6)
 
 
+def test_float32_paths_have_no_jump_next_to_a_wrap_switch(model, wrap_switches):
+    """Every float32 joint angle within 3e-4 rad of each wrap switch, in both forms (eager stacked
+    and traced components): lengths within float32 round-off of float64. The crossing test of the
+    tangent segments once rejected the right solution in float32 at 13 of 140 angles up to 1.8e-4
+    rad below BRA's switch (a 2.7 cm length jump, 67 N of BRA force in a closed-loop stretch)."""
+    from unittest import mock
+
+    p32, p64 = MusclePaths(model, dtype=torch.float32), MusclePaths(model)
+    for s in wrap_switches:
+        mid = torch.tensor(0.5 * (s["below"] + s["above"]), dtype=torch.float32)
+        lo, hi = float(mid - 3e-4), float(mid + 3e-4)
+        # every float32 value in [lo, hi]: consecutive bit patterns of positive floats
+        bits = torch.arange(torch.tensor(lo).view(torch.int32), torch.tensor(hi).view(torch.int32) + 1, dtype=torch.int32)
+        q = bits.view(torch.float32)
+        assert q.numel() > 5000
+        with torch.no_grad():
+            L64, J64 = p64.forward_t(q.double())
+            eager = p32.forward_t(q)
+            with mock.patch("torch.compiler.is_compiling", return_value=True):
+                traced = p32.forward_t(q)
+        for L32, J32 in (eager, traced):
+            err = (L32.double() - L64).abs()
+            assert float(err.max()) <= 2e-5, (s["tendons"], float(q[err.amax(0).argmax()]), float(err.max()))
+            assert float((J32.double() - J64).abs().max()) <= 1e-4, s["tendons"]
+
+
 def test_cylinder_spans_with_and_without_side_sites(project_xml):
     """One geom type, some spans with a side site and some without (BRA's taken away): the wrap
     evaluates them in one call with a per-span mask (this combination was refused before) and

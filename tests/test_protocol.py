@@ -395,3 +395,23 @@ def test_simulator_contract_and_progress(plant):
         run_stretch(trials, proto, plant=plant, simulator="torch", backend="mujoco")
     with pytest.raises(TypeError, match=r"simulator must be 'torch', 'mujoco' or a Simulator"):
         run_stretch(trials, proto, plant=plant, simulator=object())
+
+
+@pytest.mark.parametrize("profile", ["step", "published", "physiological"])
+def test_float32_follows_float64_through_whole_trials(profile):
+    """float32 vs float64 robot torque over whole closed-loop trials (holds included) at 40, 50, 80
+    and 90 °/s (the step ramp ends on the 2 ms grid at 40, 50, 80). Once 5.06 N·m apart at one step
+    (step ramp, 50 °/s): the float32 clock k·h put the ramp's end a step early; with a float64 clock,
+    1.57 N·m (physiological, 10 °/s): a float32 wrap of BRA jumped 2.7 cm next to its switch
+    (tests/test_paths.py). What is left is float32 round-off of the state through the PID: measured
+    max 1.3e-4 N·m (published), 3.7e-3 (step; velocity model at 80-90 °/s, where it reaches the
+    robot's 30 N·m), 1.7e-2 (physiological, hybrid 90 °/s; q within 4e-5 rad)."""
+    protocol = StretchProtocol(ramp="step") if profile == "step" else protocol_profile(profile)
+    trials = grid_trials([spasticity_preset("hybrid", 2.0), spasticity_preset("velocity", 2.0)], (40.0, 50.0, 80.0, 90.0))
+    r64 = run_stretch(trials, protocol, dtype=torch.float64, record=("motor_torque",))
+    r32 = run_stretch(trials, protocol, dtype=torch.float32, record=("motor_torque",))
+    assert r32.record.motor_torque.dtype == torch.float32 and r32.record.time.dtype == torch.float32
+    assert torch.equal(r32.record.time, r64.record.time.float())  # one clock, stored in the plant's dtype
+    diff = (r64.record.motor_torque - r32.record.motor_torque.double()).abs()
+    print(profile, "float32 vs float64 robot torque, max per trial (N·m):", diff.amax(1).tolist())
+    assert float(diff.max()) <= {"step": 1e-2, "published": 1e-3, "physiological": 5e-2}[profile], diff.amax(1).tolist()

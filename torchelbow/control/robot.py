@@ -174,7 +174,8 @@ class PositionController:
 
     def __call__(self, obs: Observation, state: PositionControllerState) -> tuple[torch.Tensor, PositionControllerState]:
         g, h = self.gains, self.timestep
-        q_ref, qdot_ref = self.reference_q(obs.time)
+        # the reference is evaluated on the float64 clock, then used in the plant's dtype
+        q_ref, qdot_ref = (x.to(obs.q.dtype) for x in self.reference_q(obs.time))
         alpha = h / (g.derivative_filter_s + h)  # first-order low-pass of the derivative
 
         e_q = q_ref - obs.q
@@ -217,7 +218,7 @@ class TorqueProfile:
         return None
 
     def __call__(self, obs: Observation, state: None) -> tuple[torch.Tensor, None]:
-        torque = self.torque_nm(obs.time)
+        torque = self.torque_nm(obs.time).to(obs.q.dtype)  # float64 clock, plant dtype torque
         return torch.clamp(torque, -self.torque_limit_nm, self.torque_limit_nm), None
 
 

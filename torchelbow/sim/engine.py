@@ -55,7 +55,7 @@ def step_body(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t
     bad_time, left = monitor
     if ctl is not None:
         finite = torch.isfinite(res.ctrl).all(dim=-1)
-        bad_time = torch.where(finite | torch.isfinite(bad_time), bad_time, t.expand_as(bad_time))
+        bad_time = torch.where(finite | torch.isfinite(bad_time), bad_time, t.to(bad_time.dtype).expand_as(bad_time))
     if plant.joint_limited:
         lo, hi = plant.q_range
         q = res.next_state.q
@@ -161,7 +161,7 @@ def scan_chunk(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, 
 
     def to_carry(state: PlantState, ctl_state, monitor) -> list[torch.Tensor]:
         flat = tree_flatten(ctl_state)[0]
-        return [state.q, state.qdot, state.act] + _encode([flat[i] for i in tensor_at], times.dtype) + list(monitor)
+        return [state.q, state.qdot, state.act] + _encode([flat[i] for i in tensor_at], state.q.dtype) + list(monitor)
 
     def from_carry(carry):
         full = dict(others)

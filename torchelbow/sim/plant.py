@@ -423,7 +423,8 @@ class ElbowPlant(torch.nn.Module):
         passive = self._gravity_torque(q)
         if self.stiffness != 0:
             passive = passive - self.stiffness * (q - self.spring_ref)
-        time = torch.as_tensor(time, dtype=self.dtype, device=self.device).expand(q.shape[0])
+        # float64 clock in every dtype: float32 k·h rounds a reference's switch time to either side
+        time = torch.as_tensor(time, dtype=torch.float64, device=self.device).expand(q.shape[0])
         return Observation(time, q, qdot, act, length.T, velocity.T, moment.T, force.T, (moment * force).T, passive)
 
     def _gravity_torque(self, q: torch.Tensor) -> torch.Tensor:

@@ -154,7 +154,8 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     ctl = as_controller(controller) if controller is not None else None
     ctl_state = ctl.initial_state(B, plant.dtype, plant.device) if ctl is not None else None
     h = plant.timestep
-    times = start_time + h * torch.arange(n_steps, dtype=plant.dtype, device=plant.device)
+    # the clock is float64 in every dtype (Observation.time); the record keeps the plant's dtype
+    times = start_time + float(h) * torch.arange(n_steps, dtype=torch.float64, device=plant.device)
     monitor = engine.initial_monitor(plant, initial_state)
     ckpt = checkpoint_every is not None
     run = None
@@ -183,7 +184,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     for name, y in zip(fields, ys):
         series[name] = y.movedim(0, 1).contiguous()  # (T, B, ...) -> (B, T, ...)
     if record is None or "time" in record:
-        series["time"] = times.unsqueeze(0).expand(B, -1).contiguous()
+        series["time"] = times.to(plant.dtype).unsqueeze(0).expand(B, -1).contiguous()
     record_ = Record(**series, final_state=PlantState(final.q, final.qdot, final.act.contiguous()),
                      left_joint_range=left > 0.5)
     if bool(record_.left_joint_range.any()):

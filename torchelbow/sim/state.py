@@ -31,7 +31,8 @@ class Observation(NamedTuple):
     """Everything the plant computes at a state before a control is applied (MuJoCo's ``mj_forward``
     quantities that do not depend on the control), plus the time.
 
-    time: (B,) s.
+    time: (B,) s, float64 whatever the plant's dtype (one clock, step × timestep, for every run:
+    a float32 clock puts a ramp's end that falls on the step grid one step off).
     q, qdot: (B,). act: (B, M).
     muscle_length: (B, M) actuator (= gear × tendon) length, m.
     muscle_velocity: (B, M) lengthening velocity, m/s (positive = lengthening).

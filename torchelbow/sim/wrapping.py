@@ -40,7 +40,7 @@ from torchelbow.conventions import MJ_MINVAL
 
 
 __all__ = ["WrapResult", "WrapConstants", "wrap_constants", "wrap", "wrap_local", "wrap_circle",
-           "wrap_local_components", "PARALLEL_SIN"]
+           "wrap_local_components", "PARALLEL_SIN", "TIP_MARGIN_EPS", "TURN_EPS"]
 
 
 class WrapResult(NamedTuple):
@@ -60,6 +60,20 @@ class WrapResult(NamedTuple):
 # evaluation does not show (tests/test_paths.py). Nearly parallel tangent segments can only be the
 # near-tangent case, where "not crossing" is the right answer.
 PARALLEL_SIN = 1e-6
+
+# The same round-off at a finite angle: the crossing parameters carry a relative error of about
+# eps / sin (float32: 1e-4 at sin 2e-4, BRA 0.0001 rad below its switch), so a right solution with
+# a, b = 1.00001 computed as 0.99993 was rejected and the path jumped 2.7 cm (float32 only). A pair
+# counts as crossing only where a and b lie below 1 by more than TIP_MARGIN_EPS x eps / sin: a
+# crossing within round-off of both tangent points is the near-tangent case again (float64: a
+# margin of ~1e-11 at that angle, far below any parity test's resolution).
+TIP_MARGIN_EPS = 8.0
+
+# And where the chosen tangent points coincide to round-off (the path grazes the geom: wrapped or
+# not is decided by round-off there, the arc is ~0), the sign of their turn is noise too, and
+# MuJoCo's "go the long way" (2 pi - angle) made a full 2 pi r loop (float32: 10 cm at 4e-8 rad
+# from BRA's switch). A turn counts only above TURN_EPS x eps x r^2 (|t0| = |t1| = r).
+TURN_EPS = 8.0
 
 #: the values of :class:`WrapConstants`' scalars, in field order, then ``unit`` (for a module buffer)
 WRAP_SCALAR_VALUES = (0.0, 1.0, MJ_MINVAL, PARALLEL_SIN, -10000.0, math.pi, 2 * math.pi, 1.0, 0.0, 0.0)
@@ -129,8 +143,9 @@ def normalize(v: torch.Tensor, c: WrapConstants) -> torch.Tensor:
 
 
 def _segments_intersect(base: torch.Tensor, tip: torch.Tensor, c: WrapConstants) -> torch.Tensor:
-    """MuJoCo's ``is_intersect(p1, p2, p3, p4)`` (nearly parallel segments excepted, see
-    :data:`PARALLEL_SIN`) for many segment pairs at once.
+    """MuJoCo's ``is_intersect(p1, p2, p3, p4)`` (nearly parallel segments and crossings within
+    round-off of the tips excepted, see :data:`PARALLEL_SIN`, :data:`TIP_MARGIN_EPS`) for many
+    segment pairs at once.
 
     ``base`` (2, ..., 2, *rest): p1 and p3 along the point dimension (-3 from the batch: dim 2
     here), ``tip`` the same shape (or broadcasting): p2 and p4. Returns (..., *rest) bool.
@@ -145,9 +160,10 @@ def _segments_intersect(base: torch.Tensor, tip: torch.Tensor, c: WrapConstants)
     adet = det.abs()
     ok = (adet >= c.minval) & (adet >= c.parallel_sin * scale)
     det = torch.where(ok, det, c.one)
+    top = c.one - TIP_MARGIN_EPS * torch.finfo(det.dtype).eps * scale / torch.where(ok, adet, c.one)
     m0, m1 = (e * d13.flip(0).unsqueeze(2)).unbind(0)  # point 1: d43x d13y, d43y d13x; point 0: with d21
     ab = (m0 - m1) / det.unsqueeze(1)  # (b, a): MuJoCo's a on d43, b on d21
-    return ok & ((ab >= c.zero) & (ab <= c.one)).all(1)
+    return ok & ((ab >= c.zero) & (ab <= top.unsqueeze(1))).all(1)
 
 
 def wrap_circle(d: torch.Tensor, side: torch.Tensor | None, radius: torch.Tensor, c: WrapConstants,
@@ -220,7 +236,8 @@ def wrap_circle(d: torch.Tensor, side: torch.Tensor | None, radius: torch.Tensor
     t0, t1 = t.unbind(1)
     p0, p1 = (t0 * t1.flip(0)).unbind(0)  # t0x t1y, t0y t1x
     turn = p1 - p0
-    flip = torch.where(first, turn < c.zero, turn > c.zero)
+    turns = turn.abs() > TURN_EPS * torch.finfo(turn.dtype).eps * sqr  # not a graze (see TURN_EPS)
+    flip = torch.where(first, turn < c.zero, turn > c.zero) & turns
     angle = torch.where(flip, c.two_pi - angle, angle)
     return t, radius * angle, wrapped
 
@@ -385,10 +402,11 @@ def _csegments_intersect(p1: tuple, p2: tuple, p3: tuple, p4: tuple) -> torch.Te
     det = d43y * d21x - d43x * d21y
     scale = torch.sqrt(d21x * d21x + d21y * d21y) * torch.sqrt(d43x * d43x + d43y * d43y)
     ok = (det.abs() >= MJ_MINVAL) & (det.abs() >= PARALLEL_SIN * scale)
+    top = 1.0 - TIP_MARGIN_EPS * torch.finfo(det.dtype).eps * scale / torch.where(ok, det.abs(), 1.0)
     det = torch.where(ok, det, 1.0)
     a = (d43x * d13y - d43y * d13x) / det
     b = (d21x * d13y - d21y * d13x) / det
-    return ok & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+    return ok & (a >= 0) & (a <= top) & (b >= 0) & (b <= top)
 
 
 def _cwrap_circle(d0: tuple, d1: tuple, side: tuple | None, radius: torch.Tensor, no_side: torch.Tensor | None):
@@ -432,7 +450,8 @@ def _cwrap_circle(d0: tuple, d1: tuple, side: tuple | None, radius: torch.Tensor
     angle = torch.where(inside, torch.acos(torch.where(inside, cos_angle, 0.0)),
                         torch.where(cos_angle >= 1.0, 0.0, math.pi))
     turn = t0[1] * t1[0] - t0[0] * t1[1]
-    flip = torch.where(first, turn < 0, turn > 0)
+    turns = turn.abs() > TURN_EPS * torch.finfo(turn.dtype).eps * sqr  # not a graze (see TURN_EPS)
+    flip = torch.where(first, turn < 0, turn > 0) & turns
     angle = torch.where(flip, 2 * math.pi - angle, angle)
     return t0, t1, radius * angle, wrapped
 
