@@ -61,7 +61,9 @@ __all__ = ["PATIENTS", "FAMILIES", "N_ANGLES", "torque_protocol", "patient_curve
 
 #: the virtual patients, one per spasticity model: (G, λ). Chosen to have a clear reflex (peak
 #: ≥ 0.5 N·m at most velocities) without the robot saturating; the hybrid is the paper's Fig. 5 case.
-PATIENTS: dict[str, tuple[float, float]] = {"length": (2.0, 0.1), "velocity": (1.5, 0.1), "force": (2.0, 0.1),
+#: The force patient's λ = 0.05: at λ = 0.1 its tension never crosses the threshold on these
+#: stretches (peak T_s ≤ 0.001 N·m at 10–90 °/s, G = 2 or 3); at 0.05, 1.0–1.2 N·m (G = 2).
+PATIENTS: dict[str, tuple[float, float]] = {"length": (2.0, 0.1), "velocity": (1.5, 0.1), "force": (2.0, 0.05),
                                             "hybrid": (2.0, 0.35)}
 FAMILIES: tuple[str, ...] = ("length", "velocity", "force", "hybrid")
 N_ANGLES = 60  # angles of a curve, evenly spaced over the stretch (1° inside each end)
