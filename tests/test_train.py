@@ -511,6 +511,30 @@ def test_neural_torque_loss_of_a_silent_network_is_the_reflexes_off_error(plant,
     assert float(value) == pytest.approx(per["p"], rel=1e-12)
 
 
+@pytest.mark.parametrize("arch", ["mlp", "gru"])
+def test_a_fresh_torque_network_gets_a_gradient_through_the_plant(plant, norms, torque_setup, arch):
+    """The plant clamps the muscles' excitation to ctrlrange [0.001, 1], which passes no gradient
+    below 0.001: a network started at zero output (head bias 0) had a gradient of exactly 0 (the GRUs
+    of the length and hybrid patients, seeds 1 and 7, for all 60 iterations of the full run). Started
+    at INITIAL_EXCITATION, every excitation it sends is inside the range and the gradient is not 0."""
+    from torchelbow.sim.plant import ElbowPlant
+    from train.from_torque import INITIAL_EXCITATION, NeuralTorqueLoss, make_torque_net
+
+    protocol, curves, _, passive = torque_setup
+    low = float(ElbowPlant(gravity=False).model.mj_model.actuator_ctrlrange[1:, 0].max())
+    for seed in (1, 7):
+        net = make_torque_net(arch, norms, seed=seed)
+        loss = NeuralTorqueLoss({"p": [curves["length"][90.0]]}, protocol, plant, passive)
+        res = run_stretch(loss.trials, protocol, plant=plant, law=loss.law({"p": net}), record=("ctrl",))
+        reflex = res.record.ctrl[..., 1 + 3:]  # BIClong, BICshort, BRA (after Exo and the triceps)
+        assert float(reflex.min()) > low, (arch, seed)
+        value, _ = loss({"p": net})
+        value.backward()
+        norm = torch.sqrt(sum((q.grad ** 2).sum() for q in net.parameters() if q.grad is not None))
+        assert float(norm) > 0, (arch, seed)
+    assert low == 0.001 and INITIAL_EXCITATION > 10 * low
+
+
 def test_train_reflex_writes_the_issue_schema(tmp_path):
     """A tiny end-to-end run of ``python -m train.reflex``: metrics.json in issue 15's schema, figures."""
     from train.reflex import main

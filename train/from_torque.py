@@ -254,16 +254,24 @@ class NeuralTorqueLoss:
         return total, per
 
 
+#: the excitation a from-torque network starts with (its head's bias; weights scaled by 0.1): inside
+#: the muscles' ctrlrange [0.001, 1], whose clamp in the plant passes no gradient below 0.001. Started
+#: at 0 (bias 0), the GRUs of the length and hybrid patients had every output below 0.001 and a
+#: gradient of exactly 0 for all 60 iterations (the network clip's leak cannot get past the plant's
+#: clamp); the MLPs only learned through the few outputs above it.
+INITIAL_EXCITATION = 0.05
+
+
 def make_torque_net(arch: str, norms: ReflexNormalizers, dtype=torch.float64, seed: int = 0) -> NeuralReflex:
     """A small unconditioned network: the condition is a patient's, all zeros, so FiLM's gate is
-    the constant ``1 + b`` (``"gain"`` conditioning would multiply the output by the zero gains). The
-    output clip's straight-through leak lets a network that starts with no reflex receive a gradient."""
+    the constant ``1 + b`` (``"gain"`` conditioning would multiply the output by the zero gains). It
+    starts at about :data:`INITIAL_EXCITATION` on every input, where every output has a gradient."""
     torch.manual_seed(seed)
     net = NeuralReflex(NeuralReflexConfig(arch=arch, hidden=32, layers=2, gru_hidden=16, leak=0.1, conditioning="film"),
                        norms, dtype=dtype)
     with torch.no_grad():
         net.head.weight.mul_(0.1)
-        net.head.bias.fill_(0.0)
+        net.head.bias.fill_(INITIAL_EXCITATION)
     return net
 
 
