@@ -347,6 +347,15 @@ def test_bad_module_configs_are_rejected(norms):
         NeuralReflexConfig(conditioning="mul")
     with pytest.raises(ValueError, match="hidden must be an integer"):
         NeuralReflexConfig(hidden=0)
+    with pytest.raises(ValueError, match=r"floor must lie in \[0, 1\), got 1.5"):
+        NeuralReflexConfig(floor=1.5)
+    net = NeuralReflex(NeuralReflexConfig(floor=0.001, leak=0.1), norms)
+    assert NeuralReflexConfig.from_dict(net.config.to_dict()) == net.config  # saved with a checkpoint
+    with torch.no_grad():
+        net.head.bias.fill_(-5.0)
+    x = torch.full((2, 3), 0.3, dtype=torch.float64)
+    out, _ = net(x, x, 100 * x, stack_condition([spasticity_preset("length", 1.0)] * 2, 3))
+    assert torch.equal(out, torch.full_like(out, 0.001))  # clipped at the floor, not at 0
     with pytest.raises(ValueError, match="per-trial normalisers"):
         from torchelbow.control.reflex import ReflexNormalizers
         NeuralReflex(NeuralReflexConfig(), ReflexNormalizers(norms.muscles, *(torch.ones(2, 3) for _ in range(4))))
@@ -512,27 +521,28 @@ def test_neural_torque_loss_of_a_silent_network_is_the_reflexes_off_error(plant,
 
 
 @pytest.mark.parametrize("arch", ["mlp", "gru"])
-def test_a_fresh_torque_network_gets_a_gradient_through_the_plant(plant, norms, torque_setup, arch):
+def test_a_torque_network_below_the_ctrlrange_still_gets_a_gradient(plant, norms, torque_setup, arch):
     """The plant clamps the muscles' excitation to ctrlrange [0.001, 1], which passes no gradient
-    below 0.001: a network started at zero output (head bias 0) had a gradient of exactly 0 (the GRUs
-    of the length and hybrid patients, seeds 1 and 7, for all 60 iterations of the full run). Started
-    at INITIAL_EXCITATION, every excitation it sends is inside the range and the gradient is not 0."""
-    from torchelbow.sim.plant import ElbowPlant
-    from train.from_torque import INITIAL_EXCITATION, NeuralTorqueLoss, make_torque_net
+    below 0.001: networks clipped at 0 whose outputs all fell below it had a gradient of exactly 0
+    and stopped learning (the GRUs of the length and hybrid patients for all 60 iterations of the
+    full run). Clipped at the ctrlrange low instead, the clip's leak reaches the network."""
+    from train.from_torque import INITIAL_EXCITATION, NeuralTorqueLoss, ctrl_floor, make_torque_net
 
     protocol, curves, _, passive = torque_setup
-    low = float(ElbowPlant(gravity=False).model.mj_model.actuator_ctrlrange[1:, 0].max())
-    for seed in (1, 7):
-        net = make_torque_net(arch, norms, seed=seed)
+    floor = ctrl_floor(plant, protocol.reflex.muscles)
+    assert floor == 0.001 and INITIAL_EXCITATION > 10 * floor
+    norms_of = {}
+    for f in (0.0, floor):
+        net = make_torque_net(arch, norms, seed=1, floor=f)
+        with torch.no_grad():
+            net.head.bias.fill_(-1.0)  # every output below the ctrlrange
         loss = NeuralTorqueLoss({"p": [curves["length"][90.0]]}, protocol, plant, passive)
         res = run_stretch(loss.trials, protocol, plant=plant, law=loss.law({"p": net}), record=("ctrl",))
-        reflex = res.record.ctrl[..., 1 + 3:]  # BIClong, BICshort, BRA (after Exo and the triceps)
-        assert float(reflex.min()) > low, (arch, seed)
+        assert float(res.record.ctrl[..., 4:].max()) == floor or f == 0.0  # BIClong, BICshort, BRA at the floor
         value, _ = loss({"p": net})
         value.backward()
-        norm = torch.sqrt(sum((q.grad ** 2).sum() for q in net.parameters() if q.grad is not None))
-        assert float(norm) > 0, (arch, seed)
-    assert low == 0.001 and INITIAL_EXCITATION > 10 * low
+        norms_of[f] = float(torch.sqrt(sum((q.grad ** 2).sum() for q in net.parameters() if q.grad is not None)))
+    assert norms_of[0.0] == 0.0 and norms_of[floor] > 0, norms_of
 
 
 def test_train_reflex_writes_the_issue_schema(tmp_path):

@@ -254,21 +254,29 @@ class NeuralTorqueLoss:
         return total, per
 
 
-#: the excitation a from-torque network starts with (its head's bias; weights scaled by 0.1): inside
-#: the muscles' ctrlrange [0.001, 1], whose clamp in the plant passes no gradient below 0.001. Started
-#: at 0 (bias 0), the GRUs of the length and hybrid patients had every output below 0.001 and a
-#: gradient of exactly 0 for all 60 iterations (the network clip's leak cannot get past the plant's
-#: clamp); the MLPs only learned through the few outputs above it.
-INITIAL_EXCITATION = 0.05
+#: the excitation a from-torque network starts with (its head's bias; weights scaled by 0.1).
+INITIAL_EXCITATION = 0.02
 
 
-def make_torque_net(arch: str, norms: ReflexNormalizers, dtype=torch.float64, seed: int = 0) -> NeuralReflex:
+def ctrl_floor(plant: ElbowPlant, muscles: Sequence[str]) -> float:
+    """The highest ctrlrange low of ``muscles`` (this model: 0.001), from the plant's MJCF."""
+    low = plant.ctrl_low.detach().reshape(-1).cpu().tolist()
+    return max(float(low[plant.actuator_names.index(m)]) for m in muscles)
+
+
+def make_torque_net(arch: str, norms: ReflexNormalizers, dtype=torch.float64, seed: int = 0,
+                    floor: float = 0.0) -> NeuralReflex:
     """A small unconditioned network: the condition is a patient's, all zeros, so FiLM's gate is
     the constant ``1 + b`` (``"gain"`` conditioning would multiply the output by the zero gains). It
-    starts at about :data:`INITIAL_EXCITATION` on every input, where every output has a gradient."""
+    starts at about :data:`INITIAL_EXCITATION`. Its output is clipped at ``floor`` (give the
+    muscles' ctrlrange low, :func:`ctrl_floor`), with the clip's 0.1 leak: the plant clamps the excitation to [0.001, 1], which passes no
+    gradient below 0.001, so a network clipped at 0 whose outputs all fell below 0.001 stopped
+    learning for good (measured: the GRUs of the length and hybrid patients, started at 0, had a
+    gradient of exactly 0 for all 60 iterations; started at 0.05 the force networks and the hybrid
+    GRU fell below it within 5 iterations and stayed there)."""
     torch.manual_seed(seed)
-    net = NeuralReflex(NeuralReflexConfig(arch=arch, hidden=32, layers=2, gru_hidden=16, leak=0.1, conditioning="film"),
-                       norms, dtype=dtype)
+    net = NeuralReflex(NeuralReflexConfig(arch=arch, hidden=32, layers=2, gru_hidden=16, leak=0.1, floor=floor,
+                                          conditioning="film"), norms, dtype=dtype)
     with torch.no_grad():
         net.head.weight.mul_(0.1)
         net.head.bias.fill_(INITIAL_EXCITATION)
@@ -393,7 +401,8 @@ def run_from_torque(cfg, plant: ElbowPlant, out: Path, log=print) -> tuple[dict[
         f"{timer.sections['equation_fits_s']:.0f} s", flush=True)
 
     # 2. neural reflexes through the plant
-    nets = {f"{key}|{arch}": make_torque_net(arch, norms, plant.dtype, cfg.seed + i)
+    floor = ctrl_floor(plant, protocol.reflex.muscles)
+    nets = {f"{key}|{arch}": make_torque_net(arch, norms, plant.dtype, cfg.seed + i, floor)
             for i, (key, arch) in enumerate((k, a) for k in targets for a in cfg.archs)}
     nloss = NeuralTorqueLoss({k: targets[k.split("|")[0]] for k in nets}, protocol, plant, passive,
                              compile=cfg.compile)

@@ -161,8 +161,11 @@ class NeuralReflexConfig:
     piecewise linear), ``tanh``, ``silu``, ``elu``. leak: gradient slope of the output clip outside
     [0, 1] (value unaffected; default 0. Imitation trains on the pre-clip output with a loss that
     keeps gradients, and in closed loop the ReflexLoop and the plant's ctrlrange clamp again, so a
-    leak only matters for custom losses on the module's own output). muscles: the reflex muscles,
-    in the law's column order.
+    leak only matters for custom losses on the module's own output). floor: the lowest output value
+    (default 0): trained through the plant with a leak, set it to the muscles' ctrlrange low (0.001
+    in this model), whose clamp in the plant passes no gradient below it — a network whose outputs
+    all fall below it otherwise gets a gradient of exactly 0 (at the floor the clamp passes half).
+    muscles: the reflex muscles, in the law's column order.
     model: label of the spasticity model it stands in for (``"custom"`` if none).
     """
 
@@ -173,6 +176,7 @@ class NeuralReflexConfig:
     activation: str = "relu"
     conditioning: str = "gain"
     leak: float = 0.0
+    floor: float = 0.0
     muscles: tuple[str, ...] = field(default=DEFAULT_REFLEX_MUSCLES)
     model: str = "custom"
 
@@ -191,6 +195,8 @@ class NeuralReflexConfig:
                              f"got {self.activation!r}")
         if not (isinstance(self.leak, (int, float)) and math.isfinite(self.leak) and 0 <= self.leak < 1):
             raise ValueError(f"NeuralReflexConfig.leak must lie in [0, 1), got {self.leak!r}")
+        if not (isinstance(self.floor, (int, float)) and math.isfinite(self.floor) and 0 <= self.floor < 1):
+            raise ValueError(f"NeuralReflexConfig.floor must lie in [0, 1), got {self.floor!r}")
         if not self.muscles or not all(isinstance(m, str) for m in self.muscles):
             raise ValueError(f"NeuralReflexConfig.muscles must be a non-empty tuple of names, got {self.muscles!r}")
 
@@ -295,7 +301,7 @@ class NeuralReflex(nn.Module):
             raw = (self.head(h) * gains).sum(-1)
         else:
             raw = self.head(h).squeeze(-1)
-        return leaky_clip(raw, self.config.leak) if clip else raw
+        return leaky_clip(raw, self.config.leak, low=self.config.floor) if clip else raw
 
     # ---------------------------------------------------------------- helpers
     @property
