@@ -545,6 +545,27 @@ def test_a_torque_network_below_the_ctrlrange_still_gets_a_gradient(plant, norms
     assert norms_of[0.0] == 0.0 and norms_of[floor] > 0, norms_of
 
 
+def test_the_force_family_fit_starts_where_its_gradient_is_not_zero(plant, norms):
+    """On the from-torque stretches (80 -> 150 deg) the relaxed flexors' normalised tension stays
+    near 0.10, so a force fit started at λ = 0.2 never fires: its gradient is exactly zero and the
+    fit never leaves its start (every force fit of the full run ended at G = 1, λ = 0.2). From
+    :func:`fit_start` it fires and both parameters get a gradient."""
+    from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
+    from train.from_torque import PATIENTS, fit_start, patient_curves, torque_protocol
+
+    protocol = torque_protocol(ReflexTrainConfig(), norms)
+    curves, bad, passive = patient_curves(plant, protocol, None, [90.0], {"force": PATIENTS["force"]})
+    assert not bad["force"][90.0] and curves["force"][90.0].torque_nm.max() > 0.5
+    grads = {}
+    for lam in (0.2, fit_start("force")):
+        loss = StretchLoss([curves["force"][90.0]], default_fit_parameters("force", initial_threshold=lam),
+                           spasticity_preset("force", 1.0, lam), protocol, plant=plant, passive=passive)
+        values = torch.tensor([[1.0, lam]], dtype=torch.float64, requires_grad=True)
+        (grads[lam],) = torch.autograd.grad(loss(values), values)
+    assert torch.equal(grads[0.2], torch.zeros_like(grads[0.2])), grads
+    assert bool((grads[fit_start("force")].abs() > 1e-3).all()), grads
+
+
 def test_train_reflex_writes_the_issue_schema(tmp_path):
     """A tiny end-to-end run of ``python -m train.reflex``: metrics.json in issue 15's schema, figures."""
     from train.reflex import main
