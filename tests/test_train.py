@@ -566,6 +566,18 @@ def test_the_force_family_fit_starts_where_its_gradient_is_not_zero(plant, norms
     assert bool((grads[fit_start("force")].abs() > 1e-3).all()), grads
 
 
+def test_a_network_starts_from_the_same_seed_in_a_run_of_some_patients():
+    """Seeds were ``seed + i`` over the run's own targets: a run of the force patient alone started
+    its networks where a full run starts the length patient's."""
+    from train.from_torque import MCPHERSON, PATIENTS, net_seed
+
+    archs = ("mlp", "gru")
+    full = [net_seed(0, k, a, archs) for k in [*PATIENTS, MCPHERSON] for a in archs]
+    assert full == list(range(2 * (len(PATIENTS) + 1)))  # every network its own seed
+    assert net_seed(0, "force", "gru", archs) == full[2 * list(PATIENTS).index("force") + 1]
+    assert net_seed(7, MCPHERSON, "mlp", ("mlp",)) == 7 + len(PATIENTS)
+
+
 def test_train_reflex_writes_the_issue_schema(tmp_path):
     """A tiny end-to-end run of ``python -m train.reflex``: metrics.json in issue 15's schema, figures."""
     from train.reflex import main

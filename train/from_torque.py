@@ -57,7 +57,7 @@ from torchelbow.sim.rollout import LimitWarning
 from .evaluate import SMALL_REFLEX_NM
 
 __all__ = ["PATIENTS", "FAMILIES", "FIT_START_THRESHOLD", "fit_start", "N_ANGLES", "torque_protocol", "patient_curves", "JointStretchLoss",
-           "NeuralTorqueLoss", "train_from_torque", "curve_errors", "run_from_torque"]
+           "NeuralTorqueLoss", "net_seed", "train_from_torque", "curve_errors", "run_from_torque"]
 
 #: the virtual patients, one per spasticity model: (G, λ). Chosen to have a clear reflex (peak
 #: ≥ 0.5 N·m at most velocities) without the robot saturating; the hybrid is the paper's Fig. 5 case.
@@ -295,12 +295,23 @@ def make_torque_net(arch: str, norms: ReflexNormalizers, dtype=torch.float64, se
     return net
 
 
+def net_seed(seed: int, key: str, arch: str, archs: Sequence[str]) -> int:
+    """The seed of the (target, architecture) network: ``seed`` + its place among every target
+    (:data:`PATIENTS`, then McPherson) × ``archs``, so a run of some patients starts each network where
+    the full run does."""
+    keys = [*PATIENTS, MCPHERSON]
+    return seed + keys.index(key) * len(archs) + list(archs).index(arch)
+
+
 def train_from_torque(nets: dict[str, NeuralReflex], loss: NeuralTorqueLoss, *, iters: int, lr: float = 1e-2,
                       grad_clip: float = 1.0, progress: bool = False, log=None) -> dict[str, list[float]]:
-    """Adam through the plant; every network keeps its own best iterate. Returns each loss history."""
+    """Adam through the plant, its step decayed from ``lr`` to 0 on a cosine over ``iters`` (at a
+    constant 2e-2 the force patient's MLP loss oscillated between 2e-3 and 7e-2 for its last 80 of 150
+    iterations); every network keeps its own best iterate. Returns each loss history."""
     from tqdm.auto import tqdm
 
     opts = {k: torch.optim.Adam(n.parameters(), lr=lr) for k, n in nets.items()}
+    scheds = {k: torch.optim.lr_scheduler.CosineAnnealingLR(o, T_max=max(iters, 1)) for k, o in opts.items()}
     history: dict[str, list[float]] = {k: [] for k in nets}
     best = {k: (math.inf, None) for k in nets}
     for it in tqdm(range(iters + 1), desc="from torque", disable=not progress, leave=False):
@@ -321,6 +332,7 @@ def train_from_torque(nets: dict[str, NeuralReflex], loss: NeuralTorqueLoss, *, 
         for k, n in nets.items():
             torch.nn.utils.clip_grad_norm_(n.parameters(), grad_clip)
             opts[k].step()
+            scheds[k].step()
     for k, (_, state) in best.items():
         if state is not None:
             nets[k].load_state_dict(state)
@@ -415,8 +427,8 @@ def run_from_torque(cfg, plant: ElbowPlant, out: Path, log=print) -> tuple[dict[
 
     # 2. neural reflexes through the plant
     floor = ctrl_floor(plant, protocol.reflex.muscles)
-    nets = {f"{key}|{arch}": make_torque_net(arch, norms, plant.dtype, cfg.seed + i, floor)
-            for i, (key, arch) in enumerate((k, a) for k in targets for a in cfg.archs)}
+    nets = {f"{key}|{arch}": make_torque_net(arch, norms, plant.dtype, net_seed(cfg.seed, key, arch, cfg.archs), floor)
+            for key in targets for arch in cfg.archs}
     nloss = NeuralTorqueLoss({k: targets[k.split("|")[0]] for k in nets}, protocol, plant, passive,
                              compile=cfg.compile)
     with timer("neural_s"):
