@@ -538,7 +538,7 @@ def test_a_torque_network_below_the_ctrlrange_still_gets_a_gradient(plant, norms
             net.head.bias.fill_(-1.0)  # every output below the ctrlrange
         loss = NeuralTorqueLoss({"p": [curves["length"][90.0]]}, protocol, plant, passive)
         res = run_stretch(loss.trials, protocol, plant=plant, law=loss.law({"p": net}), record=("ctrl",))
-        assert float(res.record.ctrl[..., 4:].max()) == floor or f == 0.0  # BIClong, BICshort, BRA at the floor
+        assert float(res.record.ctrl[..., 4:].detach().max()) == floor or f == 0.0  # BIClong, BICshort, BRA at the floor
         value, _ = loss({"p": net})
         value.backward()
         norms_of[f] = float(torch.sqrt(sum((q.grad ** 2).sum() for q in net.parameters() if q.grad is not None)))
