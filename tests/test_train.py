@@ -538,7 +538,8 @@ def test_a_torque_network_below_the_ctrlrange_still_gets_a_gradient(plant, norms
             net.head.bias.fill_(-1.0)  # every output below the ctrlrange
         loss = NeuralTorqueLoss({"p": [curves["length"][90.0]]}, protocol, plant, passive)
         res = run_stretch(loss.trials, protocol, plant=plant, law=loss.law({"p": net}), record=("ctrl",))
-        assert float(res.record.ctrl[..., 4:].detach().max()) == floor or f == 0.0  # BIClong, BICshort, BRA at the floor
+        # BIClong, BICshort, BRA at the floor
+        assert float(res.record.ctrl[..., 4:].detach().max()) == floor or f == 0.0
         value, _ = loss({"p": net})
         value.backward()
         norms_of[f] = float(torch.sqrt(sum((q.grad ** 2).sum() for q in net.parameters() if q.grad is not None)))
@@ -549,21 +550,21 @@ def test_the_force_family_fit_starts_where_its_gradient_is_not_zero(plant, norms
     """On the from-torque stretches (80 -> 150 deg) the relaxed flexors' normalised tension stays
     near 0.10, so a force fit started at λ = 0.2 never fires: its gradient is exactly zero and the
     fit never leaves its start (every force fit of the full run ended at G = 1, λ = 0.2). From
-    :func:`fit_start` it fires and both parameters get a gradient."""
+    :data:`FIT_START_THRESHOLD` it fires and both parameters get a gradient."""
     from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
-    from train.from_torque import PATIENTS, fit_start, patient_curves, torque_protocol
+    from train.from_torque import FIT_START_THRESHOLD, PATIENTS, patient_curves, torque_protocol
 
     protocol = torque_protocol(ReflexTrainConfig(), norms)
     curves, bad, passive = patient_curves(plant, protocol, None, [90.0], {"force": PATIENTS["force"]})
     assert not bad["force"][90.0] and curves["force"][90.0].torque_nm.max() > 0.5
     grads = {}
-    for lam in (0.2, fit_start("force")):
+    for lam in (0.2, FIT_START_THRESHOLD["force"]):
         loss = StretchLoss([curves["force"][90.0]], default_fit_parameters("force", initial_threshold=lam),
                            spasticity_preset("force", 1.0, lam), protocol, plant=plant, passive=passive)
         values = torch.tensor([[1.0, lam]], dtype=torch.float64, requires_grad=True)
         (grads[lam],) = torch.autograd.grad(loss(values), values)
     assert torch.equal(grads[0.2], torch.zeros_like(grads[0.2])), grads
-    assert bool((grads[fit_start("force")].abs() > 1e-3).all()), grads
+    assert bool((grads[FIT_START_THRESHOLD["force"]].abs() > 1e-3).all()), grads
 
 
 def test_a_network_starts_from_the_same_seed_in_a_run_of_some_patients():

@@ -56,8 +56,8 @@ from torchelbow.sim.rollout import LimitWarning
 
 from .evaluate import SMALL_REFLEX_NM
 
-__all__ = ["PATIENTS", "FAMILIES", "FIT_START_THRESHOLD", "fit_start", "N_ANGLES", "torque_protocol", "patient_curves", "JointStretchLoss",
-           "NeuralTorqueLoss", "net_seed", "train_from_torque", "curve_errors", "run_from_torque"]
+__all__ = ["PATIENTS", "FAMILIES", "FIT_START_THRESHOLD", "N_ANGLES", "torque_protocol", "patient_curves",
+           "JointStretchLoss", "NeuralTorqueLoss", "net_seed", "train_from_torque", "curve_errors", "run_from_torque"]
 
 #: the virtual patients, one per spasticity model: (G, λ). Chosen to have a clear reflex (peak
 #: ≥ 0.5 N·m at most velocities) without the robot saturating; the hybrid is the paper's Fig. 5 case.
@@ -76,11 +76,6 @@ MCPHERSON_VELOCITY = 90.0
 #: its reflex never fires, the fit's gradient is exactly zero and it stays at its start (measured: every
 #: force fit ended at G = 1, λ = 0.2).
 FIT_START_THRESHOLD: dict[str, float] = {"length": 0.2, "velocity": 0.2, "force": 0.02, "hybrid": 0.2}
-
-
-def fit_start(family: str) -> float:
-    """The threshold λ a family's fit starts from (:data:`FIT_START_THRESHOLD`)."""
-    return FIT_START_THRESHOLD[family]
 
 
 def torque_protocol(cfg, norms: ReflexNormalizers) -> StretchProtocol:
@@ -410,8 +405,8 @@ def run_from_torque(cfg, plant: ElbowPlant, out: Path, log=print) -> tuple[dict[
         f"{' + McPherson (90 deg/s)' if cfg.torque_mcpherson else ''}; held out {v_eval} deg/s", flush=True)
 
     # 1. equation fits, every (target, family) in one joint loss
-    losses = {f"{key}|{fam}": StretchLoss(cs, default_fit_parameters(fam, initial_threshold=fit_start(fam)),
-                                          spasticity_preset(fam, 1.0, fit_start(fam)), protocol,
+    losses = {f"{key}|{fam}": StretchLoss(cs, default_fit_parameters(fam, initial_threshold=FIT_START_THRESHOLD[fam]),
+                                          spasticity_preset(fam, 1.0, FIT_START_THRESHOLD[fam]), protocol,
                                           plant=plant, passive=passive)
               for key, cs in targets.items() for fam in FAMILIES}
     joint = JointStretchLoss(losses, compile=cfg.compile)

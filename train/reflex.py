@@ -137,7 +137,7 @@ class ReflexTrainConfig:
     from_torque: bool = True
     torque_velocities: tuple[float, ...] = (30.0, 60.0, 90.0)
     torque_eval_velocities: tuple[float, ...] = (10.0, 45.0, 75.0)
-    torque_iters: int = 150  # the force patient's GRU needed more than 60 (held out 0.115 at 60, 0.045 at 150)
+    torque_iters: int = 150  # the force patient's GRU needed more than 60 (held out 0.115 at 60, 0.045 at 150, constant step)
     torque_lr: float = 2e-2  # Adam, the from-torque networks
     torque_fit_iters: int = 40
     torque_end_deg: float = 150.0
