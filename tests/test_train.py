@@ -493,8 +493,9 @@ def test_patient_curves_are_the_fitting_loss_definition(plant, torque_setup):
 
 
 def test_neural_torque_loss_of_a_silent_network_is_the_reflexes_off_error(plant, norms, torque_setup):
-    """A network with no output is a reflexes-off arm: its loss is the fitting loss at G = 0,
-    squared and over the curve's squared peak."""
+    """A network with no output is a reflexes-off arm: its loss is the mean over its curves of the
+    fitting loss at G = 0, squared and over that curve's squared peak (per curve: a small reflex
+    weighs as much as a large one)."""
     from torchelbow.experiment.fitting import StretchLoss, default_fit_parameters
     from train.from_torque import NeuralTorqueLoss, make_torque_net
 
@@ -508,15 +509,18 @@ def test_neural_torque_loss_of_a_silent_network_is_the_reflexes_off_error(plant,
     net = make_torque_net("mlp", norms)
     with torch.no_grad():
         net.head.bias.fill_(-10.0)
-    target = [curves["length"][90.0]]
+    target = [curves["length"][90.0], curves["velocity"][90.0]]  # two curves, peaks 2.5x apart
+    peaks = [float(c.torque_nm.max()) for c in target]
+    assert max(peaks) > 2 * min(peaks) >= 1.0, peaks
     loss = NeuralTorqueLoss({"p": target}, protocol, plant, passive)
     with torch.no_grad():
         value, per = loss({"p": net})
-    ref = StretchLoss(target, default_fit_parameters("length"), spasticity_preset("length", 1.0), protocol,
-                      plant=plant, passive=passive)
-    off = float(ref(torch.tensor([[0.0, 0.1]], dtype=torch.float64)))
-    peak = float(curves["length"][90.0].torque_nm.max())
-    assert per["p"] == pytest.approx(off ** 2 / peak ** 2, rel=1e-9)
+    rel2 = []
+    for c, peak in zip(target, peaks):
+        ref = StretchLoss([c], default_fit_parameters("length"), spasticity_preset("length", 1.0), protocol,
+                          plant=plant, passive=passive)
+        rel2.append(float(ref(torch.tensor([[0.0, 0.1]], dtype=torch.float64))) ** 2 / peak ** 2)
+    assert per["p"] == pytest.approx(sum(rel2) / 2, rel=1e-9)
     assert float(value) == pytest.approx(per["p"], rel=1e-12)
 
 

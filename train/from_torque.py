@@ -212,9 +212,11 @@ class NeuralTorqueLoss:
     """Per-network ``T_s`` error on the curves it is trained on, all networks in one rollout.
 
     ``targets``: ``{key: [ReferenceCurve, ...]}`` and ``nets``: ``{key: NeuralReflex}``. The loss of
-    network ``key`` is the mean squared ``T_s`` error over its curves' angles divided by its
-    curves' squared peak (each network weighs the same); the sum over networks is returned with
-    the per-network values (networks share no weight: each gets its own gradient)."""
+    network ``key`` is the mean over its curves of each curve's mean squared ``T_s`` error divided
+    by that curve's squared peak (at least ``SMALL_REFLEX_NM``), the metric's normalisation: with one
+    peak per network the 1.1 N·m reflex at 30 °/s weighed 1/125 of the 12.3 N·m one at 90 °/s and was
+    learned worst (velocity patient's GRU, held out 0.10 at 45 °/s). The sum over networks is
+    returned with the per-network values (networks share no weight: each gets its own gradient)."""
 
     def __init__(self, targets: dict[str, list[ReferenceCurve]], protocol: StretchProtocol, plant: ElbowPlant,
                  passive: PassiveTerms, compile: bool = False):
@@ -232,8 +234,8 @@ class NeuralTorqueLoss:
         self.ref = torch.as_tensor(np.stack([np.pad(c.torque_nm, (0, J - c.torque_nm.size), mode="edge")
                                              for c in flat]), dtype=dt)
         self.weights = torch.as_tensor(np.stack([np.arange(J) < c.angle_deg.size for c in flat]), dtype=dt)
-        self.scale = {k: max(float(max(np.abs(c.torque_nm).max() for c in cs)), SMALL_REFLEX_NM)
-                      for k, cs in targets.items()}
+        # (B,) each curve's scale: its peak |T_s|, at least SMALL_REFLEX_NM
+        self.scale = torch.as_tensor([max(float(np.abs(c.torque_nm).max()), SMALL_REFLEX_NM) for c in flat], dtype=dt)
 
     def law(self, nets: dict[str, NeuralReflex]) -> ConcatLaw:
         laws = [nets[k].bind(self.trials[a:b]) for k, (a, b) in self.spans.items()]
@@ -252,10 +254,11 @@ class NeuralTorqueLoss:
         a = torch.as_tensor(self.angles, dtype=dt, device=dev)
         pred = interpolate_on_ramp(res, a, reflex_torque(res, self.passive.terms))
         w = self.weights.to(dev)
-        err2 = (pred - self.ref.to(dev)) ** 2 * w
+        # (B,) each curve's mean squared error over its angles, over its squared scale
+        curve_mse = ((pred - self.ref.to(dev)) ** 2 * w).sum(dim=1) / w.sum(dim=1) / self.scale.to(dev) ** 2
         total, per = 0.0, {}
         for k, (lo, hi) in self.spans.items():
-            lk = err2[lo:hi].sum() / w[lo:hi].sum() / self.scale[k] ** 2
+            lk = curve_mse[lo:hi].mean()
             per[k] = float(lk.detach())
             total = total + lk
         return total, per
