@@ -56,6 +56,7 @@ def test_markdown_tables_render_from_the_json(quick):
     from validate.bench import markdown_tables
 
     md = markdown_tables(quick)
+    assert md.startswith("Measured by `python -m validate bench --quick --json "), md[:120]  # the run's own command
     assert "| paper sweep (2 stretches" in md and "| batch | steps (both) |" in md
     assert "forward+backward / forward" in md and "Targets:" in md
 

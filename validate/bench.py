@@ -45,6 +45,7 @@ import json
 import math
 import os
 import platform
+import shlex
 import subprocess
 import sys
 import time
@@ -864,7 +865,8 @@ def format_table(r: dict) -> str:
 def markdown_tables(r: dict) -> str:
     """The README's benchmark tables (markdown) from one result of :func:`run_bench`."""
     env = r["environment"]
-    out = [f"Measured by `python -m validate bench --json validate/bench_baseline.json --markdown -` on {env['cpu']} "
+    command = r.get("command", "python -m validate bench")  # the run's own command line (recorded by the CLI)
+    out = [f"Measured by `{command}` on {env['cpu']} "
            f"({env['cpu_count']} cores, {env['threads']} threads), torch {env['torch']}, mujoco {env['mujoco']}; "
            f"load {r['load_start'].get('load_1m', float('nan')):.1f} → {r['load_end'].get('load_1m', float('nan')):.1f}.", ""]
     ps = r.get("paper_sweep")
@@ -971,7 +973,8 @@ def _cli(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     partial = (lambda r: write_json(args.json, {**r, "partial": True})) if args.json else None
-    result = run_bench(cfg, sections, on_section=partial)
+    result = {**run_bench(cfg, sections, on_section=partial),
+              "command": "python -m validate " + shlex.join(getattr(args, "argv", ["bench"]))}
     print(format_table(result))
     if args.json:
         print(f"wrote {write_json(args.json, result)}")
