@@ -972,9 +972,9 @@ def _cli(args: argparse.Namespace) -> int:
         print(f"validate bench: error: --only: unknown section(s) {unknown}; choose from {','.join(SECTIONS)}",
               file=sys.stderr)
         return 2
-    partial = (lambda r: write_json(args.json, {**r, "partial": True})) if args.json else None
-    result = {**run_bench(cfg, sections, on_section=partial),
-              "command": "python -m validate " + shlex.join(getattr(args, "argv", ["bench"]))}
+    command = "python -m validate " + shlex.join(getattr(args, "argv", ["bench"]))
+    partial = (lambda r: write_json(args.json, {**r, "command": command, "partial": True})) if args.json else None
+    result = {**run_bench(cfg, sections, on_section=partial), "command": command}
     print(format_table(result))
     if args.json:
         print(f"wrote {write_json(args.json, result)}")
