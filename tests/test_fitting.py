@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, Phase, assume, given, settings
+from hypothesis import HealthCheck, Phase, assume, example, given, settings
 from hypothesis import strategies as st
 
 from torchelbow.experiment import fitting
@@ -115,12 +115,13 @@ def _generate(generator: StretchLoss, values: list[float]) -> np.ndarray:
 # of identifiability. The length model is smooth in its parameters.
 #
 # Tolerance (measured with these settings — short protocol, 60/90 °/s, 20 L-BFGS iterations, one
-# restart — on 20 random truth/start pairs from these ranges and the 6 worst corners, e.g. truth
-# G=1, lambda=0.45 (the weakest, latest reflex, peak 2.9 N·m) from G=3, lambda=0.05): every fit
-# reached the truth to |dG| ≤ 2e-11, |dlambda| ≤ 6e-12 except that corner (|dG| = 1.1e-4,
-# |dlambda| = 3.9e-5, RMSE 1e-4 N·m, still converging at iteration 20); the optimiser minimises the
-# MSE, so on exactly fittable curves L-BFGS converges superlinearly. The test allows |dG| ≤ 0.01,
-# |dlambda| ≤ 0.005 and RMSE ≤ 0.01 N·m: ≈ 100× the worst measured error (room for other CPUs'
+# restart, the Wolfe line search — on 8 corners of the ranges (e.g. truth G=1, lambda=0.45, the
+# weakest, latest reflex, peak 2.9 N·m, from G=3, lambda=0.05), the example below and 20 random
+# truth/start pairs): every fit reached the truth to |dG| ≤ 2e-11,
+# |dlambda| ≤ 6e-12 in 11–20 iterations except that corner (|dG| = 3.1e-4, |dlambda| = 1.4e-4,
+# RMSE 3.8e-4 N·m, still converging at iteration 20); the optimiser minimises the MSE, so on
+# exactly fittable curves L-BFGS converges superlinearly. The test allows |dG| ≤ 0.01,
+# |dlambda| ≤ 0.005 and RMSE ≤ 0.01 N·m: ≈ 30× the worst measured error (room for other CPUs'
 # round-off, which changes the path of a 20-iteration fit), yet 100× below the spacing of the
 # Table I grid (dG = 1, dlambda = 0.1), so a wrong minimum or a broken gradient cannot pass.
 GAIN_TOL, THRESHOLD_TOL, RMSE_TOL = 0.01, 0.005, 0.01
@@ -130,6 +131,12 @@ GAIN_TOL, THRESHOLD_TOL, RMSE_TOL = 0.01, 0.005, 0.01
           suppress_health_check=[HealthCheck.too_slow])
 @given(gain=st.floats(1.0, 3.0), threshold=st.floats(0.05, 0.45),
        start_gain=st.floats(1.0, 3.0), start_threshold=st.floats(0.05, 0.45))
+# found by this test in CI: a strong late reflex from a weak early start. The path runs along the
+# gain–threshold valley, where the loss has negative curvature; with Armijo backtracking alone
+# L-BFGS crept along it (RMSE 1.44 N·m after 20 iterations, converged only after ≈ 58); the
+# Wolfe line search (torchelbow/experiment/lbfgs.py) reaches the truth in 15 iterations
+@example(gain=2.9795915590839384, threshold=0.31951230262223773, start_gain=1.1621064070345595,
+         start_threshold=0.0672554732586515)
 def test_fit_recovers_known_parameters(generator, gain, threshold, start_gain, start_threshold):
     # (no shrinking phase: each example costs ≈ 10–15 s; a failure is reported with its example as is)
     assume(abs(gain - start_gain) >= 0.3 or abs(threshold - start_threshold) >= 0.1)  # a *different* start

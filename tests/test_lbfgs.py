@@ -5,8 +5,10 @@
   reaches its own minimum; a restart's iterates do not depend on the others in the batch.
 * Ill-conditioned quadratics (condition number 1e4) in 6 dimensions: the minimum to 1e-8.
 * The line search: every accepted point satisfies the Armijo condition (recomputed here from the
-  recorded evaluations), ``max_step`` bounds the first trial step, a step that overshoots is
-  shortened; a flat restart is frozen at once while the others go on; bad arguments are refused.
+  recorded evaluations), ``max_step`` bounds every trial step, a step that overshoots is
+  shortened, a step along which the function still falls steeply is lengthened (the curvature
+  condition), also in a valley of negative curvature where backtracking alone creeps; a flat
+  restart is frozen at once while the others go on; bad arguments are refused.
 """
 
 from __future__ import annotations
@@ -86,8 +88,8 @@ def test_ill_conditioned_quadratic():
 
 def test_line_search_armijo_and_max_step():
     """Each iteration's accepted point satisfies f(x + t d) ≤ f(x) + c1 t gᵀd, which is checked
-    here from the recorded trial points (d = trial - x over t); the first trial step of every line
-    search moves no coordinate by more than max_step."""
+    here from the recorded trial points (d = trial - x over t); no trial step of any line search
+    moves a coordinate by more than max_step."""
     c1, max_step = 1e-4, 0.25
     fn = rosenbrock(A, B)
     obj = Recorder(fn)
@@ -102,7 +104,6 @@ def test_line_search_armijo_and_max_step():
         f_prev, g_prev = fn(prev)
         first = obj.xs[k]
         moving = (first - prev).abs().amax(1) > 0
-        assert bool(((first - prev).abs().amax(1) <= max_step * (1 + 1e-12)).all())
         step = new - prev
         moved = step.abs().amax(1) > 0
         # Armijo along the search direction: step = t d with gᵀd = gᵀstep / t, so the condition is
@@ -111,8 +112,44 @@ def test_line_search_armijo_and_max_step():
         assert bool((f_new[moved] <= f_prev[moved] + c1 * (g_prev * step).sum(1)[moved] + 1e-15).all())
         assert bool(((f_new <= f_prev) | ~moving).all())  # never an increase
         while k < n_calls and not torch.equal(obj.xs[k], new):
+            assert bool(((obj.xs[k] - prev).abs().amax(1) <= max_step * (1 + 1e-12)).all())
             k += 1
         k += 1
+
+
+def test_steep_step_is_lengthened_to_the_curvature_condition():
+    """f = (x - 50)²/2 from 0: the first direction is the unit step, along which f still falls
+    steeply (f'(1) = -49 < 0.9 f'(0) = -45); the line search lengthens it ×4 until the curvature
+    condition holds, at t = 16 (f'(16) = -34), in 3 evaluations; with max_step = 6 it stops at the
+    bound (4, then 6)."""
+    def evaluate(x):
+        return 0.5 * ((x - 50) ** 2).sum(1), x - 50
+
+    obj = Recorder(evaluate)
+    x0 = torch.zeros(1, 1, dtype=torch.float64)
+    res = batched_lbfgs(obj, x0, max_iterations=1)
+    assert res.x.item() == 16.0 and [x.item() for x in obj.xs] == [0.0, 1.0, 4.0, 16.0]
+    obj = Recorder(evaluate)
+    res = batched_lbfgs(obj, x0, max_iterations=1, max_step=6.0)
+    assert res.x.item() == 6.0 and [x.item() for x in obj.xs] == [0.0, 1.0, 4.0, 6.0]
+
+
+def test_negative_curvature_valley():
+    """f(u, v) = 100 (v - u/20)² + 1 - exp(-((u - 20)/10)²): a straight valley whose floor is a
+    Gaussian well, concave for |u - 20| > 7.1 where the three starts lie. A curvature pair taken
+    there has sᵀy < 0 and is rejected, so backtracking alone keeps the steep walls' curvature and
+    creeps along the floor (measured: u = 0 → 0.0223 after 200 iterations). The Wolfe steps reach
+    the minimum (20, 1) within 40 iterations."""
+    def evaluate(x):
+        u, v = x[:, 0], x[:, 1]
+        w, r = (u - 20) / 10, v - u / 20
+        bump = torch.exp(-w**2)
+        return 100 * r**2 + 1 - bump, torch.stack([-10 * r + bump * w / 5, 200 * r], 1)
+
+    x0 = torch.tensor([[0.0, 0.3], [-5.0, 0.0], [45.0, 3.0]], dtype=torch.float64)
+    res = batched_lbfgs(evaluate, x0, max_iterations=40)
+    expected = torch.tensor([[20.0, 1.0]] * 3, dtype=torch.float64)
+    assert torch.allclose(res.x, expected, atol=1e-6, rtol=0), res.x
 
 
 def test_overshooting_step_is_shortened():
@@ -155,6 +192,7 @@ def test_callback_stops_and_given_f0_saves_an_evaluation():
 @pytest.mark.parametrize("kwargs, message", [
     (dict(max_iterations=-1), "max_iterations"), (dict(history_size=0), "history_size"),
     (dict(max_line_search=0), "max_line_search"), (dict(c1=1.0), "c1"), (dict(max_step=0.0), "max_step"),
+    (dict(c1=0.5, c2=0.4), "c2"), (dict(c2=1.0), "c2"),
 ])
 def test_bad_arguments(kwargs, message):
     with pytest.raises(ValueError, match=message):

@@ -687,8 +687,8 @@ def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict
     ``initial`` (by parameter name) is checked before anything is simulated. The optimiser works on
     the unconstrained raw values (see the module docstring); every loss evaluation runs all
     restarts as one batch (a fixed batch size, so a compiled rollout compiles once). *L-BFGS* is
-    :func:`~torchelbow.experiment.lbfgs.batched_lbfgs` (a curvature history and a line search per
-    restart, the first trial step moving no raw value by more than 2, i.e. 0.12 → 0.88 of a
+    :func:`~torchelbow.experiment.lbfgs.batched_lbfgs` (a curvature history and a Wolfe line search
+    per restart, no trial step moving a raw value by more than 2, i.e. 0.12 → 0.88 of a
     parameter's range: a quasi-Newton step can otherwise throw a parameter deep into the sigmoid's
     flat tails); *Adam* takes one evaluation per iteration. The result is the best point of any
     restart over all evaluations.

@@ -4,15 +4,26 @@ Made for fits whose evaluations are batched simulations (all restarts of a refle
 batch of rollouts, :func:`torchelbow.experiment.fitting.fit_reflex`): the objective is called with
 all S points at once, ``evaluate(x (S, P)) -> (f (S,), g (S, P))``, and the S problems never mix.
 Each restart keeps its own curvature history (``history_size`` pairs) and its own step length,
-found by a backtracking Armijo line search (Nocedal & Wright, *Numerical Optimization*, 2nd ed.,
-Alg. 7.4 two-loop recursion, Alg. 3.1 with quadratic interpolation, §3.5) whose trial points of all
-restarts are evaluated together: one evaluation per iteration when every full step is accepted,
-at most ``max_line_search``.
+found by a bracketing line search for the weak Wolfe conditions (Nocedal & Wright, *Numerical
+Optimization*, 2nd ed., Alg. 7.4 two-loop recursion, §3.1 conditions (3.6), bracketing as in §3.5)
+whose trial points of all restarts are evaluated together: one evaluation per iteration when every
+full step is accepted, at most ``max_line_search``.
+
+* A trial that fails sufficient decrease (Armijo, ``c1``) is shortened: by quadratic interpolation
+  while nothing has been accepted, by bisection once a shorter acceptable step is known.
+* A trial that decreases enough but along which the loss still falls steeply (``gᵀd < c2 g₀ᵀd``,
+  the curvature condition) is kept as the fallback and *lengthened* ×4 (bisected once a too-long
+  step is known). Why: with Armijo backtracking alone, a quasi-Newton step in a valley of
+  negative curvature (the gain–threshold valley of a reflex fit) is always accepted at its full,
+  too short length, its curvature pair has ``sᵀy < 0`` and is rejected, and the old pairs keep the
+  steps short: measured, a length-model fit crept ≈ 0.007 N·m RMSE per iteration for 50
+  iterations. A step that meets the curvature condition has ``sᵀy > 0``, so its pair is kept.
+* When the budget ends, the last step that decreased enough is taken.
 
 * The first step of a restart without curvature information is steepest descent scaled to unit
   ℓ1 length (as ``torch.optim.LBFGS``); later ones are scaled by ``γ = sᵀy / yᵀy``.
-* ``max_step`` bounds the first trial step of every line search in the ∞-norm (useful for
-  reparameterised variables, whose flat tails a quasi-Newton step can otherwise reach).
+* ``max_step`` bounds every trial step in the ∞-norm (useful for reparameterised variables, whose
+  flat tails a quasi-Newton step can otherwise reach); a step lengthened to that bound is taken.
 * A curvature pair with ``sᵀy ≤ 1e-10 |s||y|`` is not stored (the update would not stay
   positive definite).
 * A restart whose line search fails restarts its history from steepest descent; if that fails too,
@@ -26,6 +37,7 @@ the other restarts in the batch (tests/test_lbfgs.py checks it).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -77,7 +89,7 @@ def _direction(g: torch.Tensor, pairs: list, gamma: torch.Tensor) -> tuple[torch
 def batched_lbfgs(evaluate: Objective, x0: torch.Tensor, *, f0: torch.Tensor | None = None,
                   g0: torch.Tensor | None = None, max_iterations: int = 100, history_size: int = 10,
                   max_line_search: int = 8, max_step: float | None = None, c1: float = 1e-4,
-                  callback: Callable[[int, torch.Tensor, torch.Tensor], bool] | None = None) -> LBFGSResult:
+                  c2: float = 0.9, callback: Callable[[int, torch.Tensor, torch.Tensor], bool] | None = None) -> LBFGSResult:
     """Minimise S independent objectives from ``x0`` (S, P) (see the module docstring).
 
     Args:
@@ -86,8 +98,9 @@ def batched_lbfgs(evaluate: Objective, x0: torch.Tensor, *, f0: torch.Tensor | N
         max_iterations: iterations at most (≥ 0).
         history_size: curvature pairs kept per restart (≥ 1).
         max_line_search: evaluations per line search at most (≥ 1).
-        max_step: bound on the first trial step's largest component (``None``: no bound).
+        max_step: bound on every trial step's largest component (``None``: no bound).
         c1: Armijo constant, in (0, 1).
+        c2: curvature constant, in (c1, 1) (0.9, the usual value for quasi-Newton methods).
         callback: ``callback(iteration, x, f)`` after each iteration (1, 2, ...) with the accepted
             points; returning True stops the run.
     """
@@ -98,6 +111,8 @@ def batched_lbfgs(evaluate: Objective, x0: torch.Tensor, *, f0: torch.Tensor | N
                          f"{max_iterations}, {history_size}, {max_line_search}")
     if not 0 < c1 < 1:
         raise ValueError(f"c1 must lie in (0, 1), got {c1}")
+    if not c1 < c2 < 1:
+        raise ValueError(f"c2 must lie in (c1, 1) = ({c1}, 1), got {c2}")
     if max_step is not None and not max_step > 0:
         raise ValueError(f"max_step must be > 0 or None, got {max_step}")
     evaluations = 0
@@ -119,27 +134,42 @@ def batched_lbfgs(evaluate: Objective, x0: torch.Tensor, *, f0: torch.Tensor | N
         if bool(frozen.all()):
             break
         t = torch.ones_like(f)
+        t_max = torch.full_like(f, math.inf)  # the longest step max_step allows
         if max_step is not None:
-            t = (max_step / d.abs().amax(1).clamp(min=1e-300)).clamp(max=1.0)
+            t_max = max_step / d.abs().amax(1).clamp(min=1e-300)
+            t = t.minimum(t_max)
+        lo, hi = torch.zeros_like(f), torch.full_like(f, math.inf)  # bracket of the Wolfe step
         done = frozen.clone()
+        found = torch.zeros_like(done)  # an Armijo step is known (x_new holds it)
         x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
         for _ in range(max_line_search):
             trial = torch.where(done.unsqueeze(1), x_new, x + t.unsqueeze(1) * d)
             f_t, g_t = evaluate(trial)
             evaluations += 1
             f_t, g_t = f_t.detach(), g_t.detach()
-            ok = ~done & (f_t <= f + c1 * t * slope)  # Armijo: sufficient decrease
-            x_new = torch.where(ok.unsqueeze(1), trial, x_new)
-            f_new = torch.where(ok, f_t, f_new)
-            g_new = torch.where(ok.unsqueeze(1), g_t, g_new)
-            done = done | ok
+            armijo = ~done & (f_t <= f + c1 * t * slope)  # sufficient decrease (3.6a)
+            steep = armijo & ((g_t * d).sum(1) < c2 * slope)  # curvature condition (3.6b) not met
+            x_new = torch.where(armijo.unsqueeze(1), trial, x_new)
+            f_new = torch.where(armijo, f_t, f_new)
+            g_new = torch.where(armijo.unsqueeze(1), g_t, g_new)
+            found = found | armijo
+            at_bound = t >= t_max * (1 - 1e-12)
+            done = done | (armijo & ~steep) | (steep & at_bound & hi.isinf())
             if bool(done.all()):
                 break
-            # minimiser of the quadratic through f, slope and f_t, kept within [0.1, 0.5] of the last step
+            too_long = ~done & ~armijo
+            lo = torch.where(steep, t, lo)
+            hi = torch.where(too_long, t, hi)
+            # too long, nothing accepted yet: minimiser of the quadratic through f, slope and f_t,
+            # kept within [0.1, 0.5] of the step
             denom = 2 * (f_t - f - t * slope)
             t_q = -slope * t * t / torch.where(denom > 0, denom, torch.ones_like(denom))
             t_q = torch.where(torch.isfinite(t_q), t_q, 0.1 * t)
-            t = torch.where(done, t, torch.minimum(torch.maximum(t_q, 0.1 * t), 0.5 * t))
+            t_back = torch.minimum(torch.maximum(t_q, 0.1 * t), 0.5 * t)
+            t_next = torch.where(hi.isinf(), torch.minimum(4 * t, t_max),  # still steep: lengthen
+                                 torch.where(lo > 0, 0.5 * (lo + hi), t_back))
+            t = torch.where(done, t, t_next)
+        done = done | found  # budget spent: the last step that decreased enough
         moved = done & ~frozen
         failed = ~done
         iterations += 1
