@@ -86,6 +86,55 @@ def _direction(g: torch.Tensor, pairs: list, gamma: torch.Tensor) -> tuple[torch
     return d, fresh | bad
 
 
+def _wolfe_line_search(evaluate: Objective, x: torch.Tensor, f: torch.Tensor, g: torch.Tensor, d: torch.Tensor,
+                       slope: torch.Tensor, frozen: torch.Tensor, max_step: float | None, max_line_search: int,
+                       c1: float, c2: float
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """One line search per row along ``d`` (S, P) from ``x`` (S, P) (see the module docstring).
+
+    Returns the accepted points, values and gradients (rows that found no acceptable step, and
+    ``frozen`` rows, keep ``x``), which rows found a step (S,), and the evaluations spent."""
+    evaluations = 0
+    t = torch.ones_like(f)
+    t_max = torch.full_like(f, math.inf)  # the longest step max_step allows
+    if max_step is not None:
+        t_max = max_step / d.abs().amax(1).clamp(min=1e-300)
+        t = t.minimum(t_max)
+    lo, hi = torch.zeros_like(f), torch.full_like(f, math.inf)  # bracket of the Wolfe step
+    done = frozen.clone()
+    found = torch.zeros_like(done)  # an Armijo step is known (x_new holds it)
+    x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
+    for _ in range(max_line_search):
+        trial = torch.where(done.unsqueeze(1), x_new, x + t.unsqueeze(1) * d)
+        f_t, g_t = evaluate(trial)
+        evaluations += 1
+        f_t, g_t = f_t.detach(), g_t.detach()
+        armijo = ~done & (f_t <= f + c1 * t * slope)  # sufficient decrease (3.6a)
+        steep = armijo & ((g_t * d).sum(1) < c2 * slope)  # curvature condition (3.6b) not met
+        x_new = torch.where(armijo.unsqueeze(1), trial, x_new)
+        f_new = torch.where(armijo, f_t, f_new)
+        g_new = torch.where(armijo.unsqueeze(1), g_t, g_new)
+        found = found | armijo
+        at_bound = t >= t_max * (1 - 1e-12)
+        done = done | (armijo & ~steep) | (steep & at_bound & hi.isinf())
+        if bool(done.all()):
+            break
+        too_long = ~done & ~armijo
+        lo = torch.where(steep, t, lo)
+        hi = torch.where(too_long, t, hi)
+        # too long, nothing accepted yet: minimiser of the quadratic through f, slope and f_t,
+        # kept within [0.1, 0.5] of the step
+        denom = 2 * (f_t - f - t * slope)
+        t_q = -slope * t * t / torch.where(denom > 0, denom, torch.ones_like(denom))
+        t_q = torch.where(torch.isfinite(t_q), t_q, 0.1 * t)
+        t_back = torch.minimum(torch.maximum(t_q, 0.1 * t), 0.5 * t)
+        t_next = torch.where(hi.isinf(), torch.minimum(4 * t, t_max),  # still steep: lengthen
+                             torch.where(lo > 0, 0.5 * (lo + hi), t_back))
+        t = torch.where(done, t, t_next)
+    done = done | found  # budget spent: the last step that decreased enough
+    return x_new, f_new, g_new, done, evaluations
+
+
 def batched_lbfgs(evaluate: Objective, x0: torch.Tensor, *, f0: torch.Tensor | None = None,
                   g0: torch.Tensor | None = None, max_iterations: int = 100, history_size: int = 10,
                   max_line_search: int = 8, max_step: float | None = None, c1: float = 1e-4,
@@ -133,43 +182,9 @@ def batched_lbfgs(evaluate: Objective, x0: torch.Tensor, *, f0: torch.Tensor | N
         frozen = frozen | ~(-slope > 1e-12 * f.abs().clamp(min=1e-12))
         if bool(frozen.all()):
             break
-        t = torch.ones_like(f)
-        t_max = torch.full_like(f, math.inf)  # the longest step max_step allows
-        if max_step is not None:
-            t_max = max_step / d.abs().amax(1).clamp(min=1e-300)
-            t = t.minimum(t_max)
-        lo, hi = torch.zeros_like(f), torch.full_like(f, math.inf)  # bracket of the Wolfe step
-        done = frozen.clone()
-        found = torch.zeros_like(done)  # an Armijo step is known (x_new holds it)
-        x_new, f_new, g_new = x.clone(), f.clone(), g.clone()
-        for _ in range(max_line_search):
-            trial = torch.where(done.unsqueeze(1), x_new, x + t.unsqueeze(1) * d)
-            f_t, g_t = evaluate(trial)
-            evaluations += 1
-            f_t, g_t = f_t.detach(), g_t.detach()
-            armijo = ~done & (f_t <= f + c1 * t * slope)  # sufficient decrease (3.6a)
-            steep = armijo & ((g_t * d).sum(1) < c2 * slope)  # curvature condition (3.6b) not met
-            x_new = torch.where(armijo.unsqueeze(1), trial, x_new)
-            f_new = torch.where(armijo, f_t, f_new)
-            g_new = torch.where(armijo.unsqueeze(1), g_t, g_new)
-            found = found | armijo
-            at_bound = t >= t_max * (1 - 1e-12)
-            done = done | (armijo & ~steep) | (steep & at_bound & hi.isinf())
-            if bool(done.all()):
-                break
-            too_long = ~done & ~armijo
-            lo = torch.where(steep, t, lo)
-            hi = torch.where(too_long, t, hi)
-            # too long, nothing accepted yet: minimiser of the quadratic through f, slope and f_t,
-            # kept within [0.1, 0.5] of the step
-            denom = 2 * (f_t - f - t * slope)
-            t_q = -slope * t * t / torch.where(denom > 0, denom, torch.ones_like(denom))
-            t_q = torch.where(torch.isfinite(t_q), t_q, 0.1 * t)
-            t_back = torch.minimum(torch.maximum(t_q, 0.1 * t), 0.5 * t)
-            t_next = torch.where(hi.isinf(), torch.minimum(4 * t, t_max),  # still steep: lengthen
-                                 torch.where(lo > 0, 0.5 * (lo + hi), t_back))
-            t = torch.where(done, t, t_next)
-        done = done | found  # budget spent: the last step that decreased enough
+        x_new, f_new, g_new, done, n_eval = _wolfe_line_search(evaluate, x, f, g, d, slope, frozen, max_step,
+                                                               max_line_search, c1, c2)
+        evaluations += n_eval
         moved = done & ~frozen
         failed = ~done
         iterations += 1
