@@ -129,3 +129,20 @@ def test_throughput_runs_past_the_trials_end_on_both_sides():
     row = bench_throughput(cfg, plants)["rows"][0]
     assert row["torch_steps"] == row["mujoco_steps"] == trial_steps + 50
     assert row["torch_steps_per_s"] > 0 and row["mujoco_steps_per_s"] > 0
+
+
+def test_the_five_times_cma_goal_is_decided_per_seed_or_undecided():
+    """≥ 5× less wall than CMA-ES: met when every seed's CMA-ES reached the gradient fit's RMSE no
+    sooner than 5× its time, or never within a budget of ≥ 5×; not met when one seed's did sooner;
+    undecided when CMA-ES's budget was shorter than 5× and it did not reach that RMSE."""
+    from validate.bench import _five_times_less_than_cma
+
+    def fit(factor, *to_same):
+        return {"cma_time_factor": factor,
+                "many_runs": [{"gradient_wall_s": 100.0, "cma_s_to_same_rmse": t} for t in to_same]}
+
+    assert _five_times_less_than_cma(fit(5.0, None, None, 510.0)) is True
+    assert _five_times_less_than_cma(fit(5.0, None, 499.0)) is False
+    assert _five_times_less_than_cma(fit(1.0, None, None)) is None
+    assert _five_times_less_than_cma(fit(1.0, None, 90.0)) is False
+    assert _five_times_less_than_cma({"many_runs": [{"gradient_wall_s": 1.0, "cma_s_to_same_rmse": None}]}) is None

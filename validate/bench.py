@@ -119,6 +119,7 @@ class BenchConfig:
     memory_mode: str = "compiled"  # or "eager"
     end_to_end_velocities: tuple[float, ...] = PAPER_VELOCITIES_DEG_S  # torchelbow paper --velocities
     fit_seeds: tuple[int, ...] = (0, 1, 2)  # seeds of the 18-parameter fit vs CMA-ES
+    cma_time_factor: float = 5.0  # CMA-ES's time budget over the gradient fit's: decides the ≥ 5× goal
     quick: bool = False
 
 
@@ -128,7 +129,7 @@ QUICK = BenchConfig(velocities=(90.0, 60.0), models=("hybrid",), gains=(2.0,), r
                     throughput_batches=(1, 4), throughput_steps=60, throughput_sim_steps=200, throughput_min_steps=10,
                     backward_batch=2, backward_steps=60, backward_variants=("eager_float64",), backward_hold_before_s=0.0,
                     memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager",
-                    end_to_end_velocities=(90.0,), fit_seeds=(0,), quick=True)
+                    end_to_end_velocities=(90.0,), fit_seeds=(0,), cma_time_factor=1.0, quick=True)
 
 
 def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
@@ -650,7 +651,7 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
         path = work / f"many_{seed}.json"
         env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(cache), PYTHONWARNINGS="ignore")
         cmd = [sys.executable, "-m", "validate.fit_bench", "--cases", "many", "--seed", str(seed),
-               "--budget", "time", "--json", str(path)]
+               "--budget", "time", "--cma-time-factor", repr(cfg.cma_time_factor), "--json", str(path)]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(Path(__file__).resolve().parents[1]))
         if proc.returncode != 0:
@@ -661,7 +662,8 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
         if "history_wall_s" in c:  # the time CMA-ES first reached the gradient fit's RMSE
             to_same = next((t for f, t in zip(c["history"], c["history_wall_s"]) if f <= g["rmse_nm"]), None)
         runs.append({"seed": seed, "process_wall_s": time.perf_counter() - t0, "gradient_wall_s": g["wall_s"],
-                     "gradient_rmse_nm": g["rmse_nm"], "cma_wall_s": c["wall_s"], "cma_rmse_nm": c["rmse_nm"],
+                     "gradient_rmse_nm": g["rmse_nm"], "cma_wall_s": c["wall_s"],
+                     "cma_rmse_nm": c["rmse_at_gradient_wall_nm"], "cma_final_rmse_nm": c["rmse_nm"],
                      "cma_s_to_same_rmse": to_same})
     if runs:
         def stat(key):
@@ -672,8 +674,11 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
                     "many_spread": {k: stat(k) for k in ("gradient_wall_s", "gradient_rmse_nm", "cma_rmse_nm",
                                                          "cma_s_to_same_rmse")},
                     "many_runs": runs,
-                    "cma_budget": "CMA-ES gets the gradient fit's wall time; cma_s_to_same_rmse is None when it "
-                                  "does not reach the gradient fit's RMSE within it"})
+                    "cma_time_factor": cfg.cma_time_factor,
+                    "cma_budget": f"CMA-ES gets {cfg.cma_time_factor:g} x the gradient fit's wall time; cma_rmse_nm "
+                                  "is its RMSE at the gradient fit's wall time, cma_final_rmse_nm at the end of its "
+                                  "budget; cma_s_to_same_rmse is None when it does not reach the gradient fit's RMSE "
+                                  "within its budget"})
     return out
 
 
@@ -762,9 +767,27 @@ def _targets(r: dict) -> dict:
         out["McPherson fit warm <= 10 s"] = fit["mcpherson_warm_s"] <= TARGETS["mcpherson_warm_s"]
         if fit.get("many_s") is not None:
             out["18-parameter fit <= 60 s"] = fit["many_s"] <= TARGETS["many_s"]
-            cma = fit.get("cma_many_s_to_same_rmse")
-            out["18-parameter fit >= 5x less wall than CMA-ES"] = cma is not None and cma >= 5 * fit["many_s"]
+            out["18-parameter fit >= 5x less wall than CMA-ES"] = _five_times_less_than_cma(fit)
     return out
+
+
+def _five_times_less_than_cma(fit: dict) -> bool | None:
+    """Per seed: CMA-ES first reached the gradient fit's RMSE no sooner than 5x the gradient fit's
+    wall time, or never within a budget of ≥ 5x. ``None`` (undecided) when CMA-ES's budget was
+    shorter than 5x and it did not reach that RMSE within it."""
+    factor = fit.get("cma_time_factor", 1.0)
+    decisions = []
+    for run in fit["many_runs"]:
+        to_same = run["cma_s_to_same_rmse"]
+        if to_same is not None:
+            decisions.append(to_same >= 5 * run["gradient_wall_s"])
+        else:
+            decisions.append(True if factor >= 5 else None)
+    return False if False in decisions else (None if None in decisions else True)
+
+
+def _verdict(value: bool | None, met: str, not_met: str) -> str:
+    return met if value else ("undecided" if value is None else not_met)
 
 
 def _fmt(x, unit="", digits=3) -> str:
@@ -858,7 +881,7 @@ def format_table(r: dict) -> str:
                      f"checkpoint_every={mem['checkpoint_every']} ({mem['ratio']:.1f}x less)")
     if r.get("targets"):
         lines.append("")
-        lines.append("targets: " + "; ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in r["targets"].items()))
+        lines.append("targets: " + "; ".join(f"{k}: {_verdict(v, 'met', 'NOT met')}" for k, v in r["targets"].items()))
     return "\n".join(lines)
 
 
@@ -930,14 +953,16 @@ def markdown_tables(r: dict) -> str:
             if fit.get("many_s") is not None:
                 sp = fit["many_spread"]
                 cma = sp.get("cma_s_to_same_rmse")
-                cma_text = f"{cma['median']:.0f} s" if cma else "not reached"
+                factor = fit.get("cma_time_factor", 1.0)
+                cma_text = f"{cma['median']:.0f} s" if cma else f"not reached in {factor:g}× the time"
                 out.append(f"| 18-parameter fit (`fit_bench --cases many`), seeds {[x['seed'] for x in fit['many_runs']]} | "
                            f"{sp['gradient_wall_s']['median']:.0f} [{sp['gradient_wall_s']['min']:.0f}, "
                            f"{sp['gradient_wall_s']['max']:.0f}], RMSE {sp['gradient_rmse_nm']['median']:.3g} N·m; CMA-ES "
                            f"same time: {sp['cma_rmse_nm']['median']:.3g} N·m, to same RMSE: "
                            f"{cma_text} | – | ≤ 60, ≥ 5× less than CMA-ES |")
     if r.get("targets"):
-        out += ["", "Targets: " + "; ".join(f"{k}: {'met' if v else '**not met**'}" for k, v in r["targets"].items()) + "."]
+        out += ["", "Targets: " + "; ".join(f"{k}: {_verdict(v, 'met', '**not met**')}" for k, v in r["targets"].items())
+                + "."]
     return "\n".join(out)
 
 
@@ -960,6 +985,10 @@ def _config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["memory_mode"] = args.memory_mode
     if args.fit_seeds:
         changes["fit_seeds"] = tuple(int(x) for x in args.fit_seeds.split(","))
+    if args.cma_time_factor is not None:
+        if not args.cma_time_factor > 0:
+            raise SystemExit(f"--cma-time-factor must be > 0, got {args.cma_time_factor}")
+        changes["cma_time_factor"] = args.cma_time_factor
     return replace(cfg, **changes)
 
 
@@ -1001,6 +1030,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-mujoco-sequential", action="store_true", help="skip MuJoCo path (a) (the slowest)")
     p.add_argument("--memory-mode", choices=("compiled", "eager"), help="rollout mode of the memory measurement")
     p.add_argument("--only", help=f"comma-separated sections to run (default all): {','.join(SECTIONS)}")
+    p.add_argument("--cma-time-factor", type=float, default=None,
+                   help="fit: CMA-ES's time budget over the gradient fit's wall time (default 5: decides the 5x goal)")
     p.add_argument("--fit-seeds", help="seeds of the 18-parameter fit comparison, comma-separated (default 0,1,2)")
     p.set_defaults(func=_cli)
 

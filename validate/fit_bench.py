@@ -17,7 +17,10 @@ run, the wall time, the number of simulated parameter sets and the final RMSE of
 Budget: **the same wall time**. The gradient fit runs first (L-BFGS, ``--restarts`` as one batch,
 ``--iterations``); CMA-ES (``cma`` package, on the parameters normalised to ``[0, 1]`` with the
 same bounds, ``sigma0 = 0.2``, from the same start) then gets as many seconds as the gradient
-fit took, each generation's population evaluated as one batch through the loss (no gradient).
+fit took (``--cma-time-factor F``: F times as many, so that a goal such as "the gradient fit
+reaches its RMSE in a fifth of CMA-ES's time" can be decided; its RMSE at the gradient fit's wall
+time is reported too, ``rmse_at_gradient_wall_nm``), each generation's population evaluated as one
+batch through the loss (no gradient).
 Both include their own ``torch.compile`` (``--no-compile`` for eager; the compiled gradient
 rollout is ≈ 10× faster after ≈ 1 min). ``--budget evals`` instead gives CMA-ES as many
 simulated parameter sets as the gradient fit used (each gradient evaluation of ``R`` restarts
@@ -181,11 +184,16 @@ def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, tr
     grad_sets = grad.n_evaluations * cfg.restarts
     log(f"   gradient: RMSE {grad.rmse_nm:.4f} N·m (start {grad.initial_rmse_nm:.4f}) in {grad_wall:.1f} s, "
         f"{grad.iterations} iterations, {grad.n_evaluations} evaluations × {cfg.restarts} = {grad_sets} parameter sets")
-    budget = dict(time_budget_s=grad_wall) if args.budget == "time" else dict(eval_budget=grad_sets)
+    factor = getattr(args, "cma_time_factor", 1.0)
+    budget = dict(time_budget_s=factor * grad_wall) if args.budget == "time" else dict(eval_budget=grad_sets)
     cma_res = run_cma(loss, initial, popsize=args.popsize, seed=cfg.seed, **budget)
+    # its best RMSE by the time the gradient fit had finished (the history is per generation)
+    at_grad = [f for f, t in zip(cma_res["history"], cma_res["history_wall_s"]) if t <= grad_wall]
+    cma_res["rmse_at_gradient_wall_nm"] = at_grad[-1] if at_grad else math.inf
     log(f"   CMA-ES:   RMSE {cma_res['rmse_nm']:.4f} N·m in {cma_res['wall_s']:.1f} s, {cma_res['generations']} "
         f"generations × {cma_res['popsize']} = {cma_res['parameter_sets']} parameter sets")
     row = dict(case=name, seed=cfg.seed, n_parameters=len(loss.parameters), budget=args.budget,
+               cma_time_factor=factor if args.budget == "time" else None,
                gradient=dict(rmse_nm=grad.rmse_nm, initial_rmse_nm=grad.initial_rmse_nm, wall_s=grad_wall,
                              rmse_grid_nm=grad.rmse_grid_nm, hand_picked_rmse_grid_nm=grad.hand_picked_rmse_grid_nm,
                              iterations=grad.iterations, evaluations=grad.n_evaluations, parameter_sets=grad_sets,
@@ -255,6 +263,8 @@ def main(argv=None) -> int:
                    help="McPherson: the protocol profile (default custom: StretchProtocol(ramp='step'), the step ramp)")
     p.add_argument("--budget", choices=("time", "evals"), default="time",
                    help="CMA-ES budget: the gradient fit's wall time (default) or its number of parameter sets")
+    p.add_argument("--cma-time-factor", type=float, default=1.0,
+                   help="with --budget time: CMA-ES gets this many times the gradient fit's wall time (default 1)")
     p.add_argument("--popsize", type=int, default=None, help="CMA-ES population (default 4 + 3 ln P)")
     p.add_argument("--seed", type=int, default=0, help="seed of the restarts and of CMA-ES (default 0)")
     p.add_argument("--seeds", default=None,
@@ -265,6 +275,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-landscape", action="store_true", help="skip the McPherson (G, λ) grid")
     p.add_argument("--json", default=None, help="write the results to this file")
     args = p.parse_args(argv)
+    if not args.cma_time_factor > 0:
+        p.error(f"--cma-time-factor must be > 0, got {args.cma_time_factor}")
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = set(cases) - {"mcpherson", "many"}
     if unknown:
