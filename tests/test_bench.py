@@ -146,3 +146,30 @@ def test_the_five_times_cma_goal_is_decided_per_seed_or_undecided():
     assert _five_times_less_than_cma(fit(1.0, None, None)) is None
     assert _five_times_less_than_cma(fit(1.0, None, 90.0)) is False
     assert _five_times_less_than_cma({"many_runs": [{"gradient_wall_s": 1.0, "cma_s_to_same_rmse": None}]}) is None
+
+
+def test_cma_baseline_restarts_until_its_budget_is_spent():
+    """CMA-ES (the gradient-free baseline of validate.fit_bench) on a cheap stand-in loss whose minimum
+    it finds long before the budget ends: it restarts with twice the population (IPOP) instead of
+    stopping early, records why each search stopped, reaches the minimum and keeps to the budget."""
+    import types
+
+    from validate.fit_bench import run_cma
+
+    params = [types.SimpleNamespace(name=f"p{i}", lower=0.0, upper=2.0, initial=1.0) for i in range(3)]
+
+    class Distance:  # RMSE-like: the distance to (0.6, 0.6, 0.6) in parameter units
+        parameters = params
+        plant = types.SimpleNamespace(dtype=torch.float64, device="cpu")
+
+        def __call__(self, values):
+            return ((values - 0.6) ** 2).sum(1).sqrt()
+
+    res = run_cma(Distance(), {}, eval_budget=3000, seed=0)
+    assert res["restarts"] >= 1 and len(res["stops"]) == res["restarts"]
+    assert [s["popsize"] for s in res["stops"]] == [res["popsize"] * 2**k for k in range(res["restarts"])]
+    assert all(s["reasons"] for s in res["stops"])
+    assert res["rmse_nm"] < 1e-6 and res["parameter_sets"] <= 3000
+    assert res["history"] == sorted(res["history"], reverse=True)
+    with pytest.raises(ValueError, match="budget"):
+        run_cma(Distance(), {})

@@ -17,7 +17,8 @@ run, the wall time, the number of simulated parameter sets and the final RMSE of
 Budget: **the same wall time**. The gradient fit runs first (L-BFGS, ``--restarts`` as one batch,
 ``--iterations``); CMA-ES (``cma`` package, on the parameters normalised to ``[0, 1]`` with the
 same bounds, ``sigma0 = 0.2``, from the same start) then gets as many seconds as the gradient
-fit took (``--cma-time-factor F``: F times as many, so that a goal such as "the gradient fit
+fit took (restarting with a doubled population, IPOP, whenever it stops by itself with budget
+left; ``--cma-time-factor F``: F times as many, so that a goal such as "the gradient fit
 reaches its RMSE in a fifth of CMA-ES's time" can be decided; its RMSE at the gradient fit's wall
 time is reported too, ``rmse_at_gradient_wall_nm``), each generation's population evaluated as one
 batch through the loss (no gradient).
@@ -131,23 +132,34 @@ def _print_landscape(g, t, r, log=print) -> None:
 def run_cma(loss: StretchLoss, initial: dict[str, float], *, time_budget_s: float | None = None,
             eval_budget: int | None = None, popsize: int | None = None, sigma0: float = 0.2, seed: int = 0) -> dict:
     """CMA-ES on ``loss`` in normalised coordinates (bounds = the parameters' ranges); each
-    population is one batch. Stops at the time or evaluation budget (whichever is given)."""
+    population is one batch. Runs until the time or evaluation budget (whichever is given) is
+    spent. When CMA-ES stops by its own criteria (e.g. ``tolfun``, a converged local search) with
+    budget left, it restarts from the same start with twice the population (IPOP-CMA-ES, Auger &
+    Hansen 2005), as ``cma.fmin(..., restarts=, incpopsize=2)`` would: a budget is then a budget,
+    not the first search's end. The result lists each search's stop reasons (``stops``)."""
     try:
         import cma
     except ImportError as exc:  # a test extra, not a dependency of the package
         raise SystemExit("python -m validate.fit_bench needs the 'cma' package: pip install -e '.[test]'") from exc
+    if time_budget_s is None and eval_budget is None:
+        raise ValueError("run_cma needs time_budget_s or eval_budget")
 
     params = loss.parameters
     lo = np.array([p.lower for p in params])
     hi = np.array([p.upper for p in params])
     x0 = np.array([(initial.get(p.name, p.initial) - p.lower) / (p.upper - p.lower) for p in params])
-    opts = {"bounds": [0.0, 1.0], "seed": seed + 1, "verbose": -9, "tolfun": 1e-12, "tolx": 1e-12,
-            "tolstagnation": 10**9, "tolflatfitness": 10**9}
-    if popsize:
-        opts["popsize"] = popsize
-    es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
+
+    def search(size: int | None, k: int):
+        opts = {"bounds": [0.0, 1.0], "seed": seed + 1 + 1000 * k, "verbose": -9, "tolfun": 1e-12, "tolx": 1e-12,
+                "tolstagnation": 10**9, "tolflatfitness": 10**9}
+        if size:
+            opts["popsize"] = size
+        return cma.CMAEvolutionStrategy(x0, sigma0, opts)
+
+    es = search(popsize, 0)
+    first_popsize = es.popsize
     t0 = time.perf_counter()
-    best, best_x, n_sets, gens, hist, hist_t = math.inf, x0, 0, 0, [], []
+    best, best_x, n_sets, gens, hist, hist_t, stops = math.inf, x0, 0, 0, [], [], []
     while True:
         elapsed = time.perf_counter() - t0
         if time_budget_s is not None and elapsed >= time_budget_s:
@@ -155,7 +167,9 @@ def run_cma(loss: StretchLoss, initial: dict[str, float], *, time_budget_s: floa
         if eval_budget is not None and n_sets + es.popsize > eval_budget:
             break
         if es.stop():
-            break
+            stops.append({"after_s": elapsed, "popsize": es.popsize, "reasons": sorted(str(k) for k in es.stop())})
+            es = search(2 * es.popsize, len(stops))
+            continue
         X = es.ask()
         vals = torch.tensor(lo + (hi - lo) * np.asarray(X), dtype=loss.plant.dtype, device=loss.plant.device)
         with torch.no_grad():
@@ -171,7 +185,8 @@ def run_cma(loss: StretchLoss, initial: dict[str, float], *, time_budget_s: floa
         hist_t.append(time.perf_counter() - t0)
     values = lo + (hi - lo) * best_x
     return dict(rmse_nm=best, params={p.name: float(v) for p, v in zip(params, values)}, wall_s=time.perf_counter() - t0,
-                parameter_sets=n_sets, generations=gens, popsize=es.popsize, history=hist, history_wall_s=hist_t)
+                parameter_sets=n_sets, generations=gens, popsize=first_popsize, restarts=len(stops), stops=stops,
+                history=hist, history_wall_s=hist_t)
 
 
 def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, truth: dict | None = None,
@@ -191,7 +206,8 @@ def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, tr
     at_grad = [f for f, t in zip(cma_res["history"], cma_res["history_wall_s"]) if t <= grad_wall]
     cma_res["rmse_at_gradient_wall_nm"] = at_grad[-1] if at_grad else math.inf
     log(f"   CMA-ES:   RMSE {cma_res['rmse_nm']:.4f} N·m in {cma_res['wall_s']:.1f} s, {cma_res['generations']} "
-        f"generations × {cma_res['popsize']} = {cma_res['parameter_sets']} parameter sets")
+        f"generations (population {cma_res['popsize']}, {cma_res['restarts']} IPOP restarts) = "
+        f"{cma_res['parameter_sets']} parameter sets")
     row = dict(case=name, seed=cfg.seed, n_parameters=len(loss.parameters), budget=args.budget,
                cma_time_factor=factor if args.budget == "time" else None,
                gradient=dict(rmse_nm=grad.rmse_nm, initial_rmse_nm=grad.initial_rmse_nm, wall_s=grad_wall,
