@@ -335,7 +335,9 @@ def main(argv=None) -> int:
             cfg = FitConfig(optimizer=args.optimizer, iterations=args.many_iterations, restarts=args.many_restarts,
                             seed=seed, progress=args.progress, report_grid=False)
             rows.append(_bench("many", loss, initial, cfg, args, truth))
-    print(f"\nbudget: CMA-ES gets {'the gradient fit' + chr(39) + 's wall time' if args.budget == 'time' else 'as many parameter sets as the gradient fit'}"
+    budget_text = (f"{args.cma_time_factor:g} x the gradient fit's wall time" if args.budget == "time"
+                   else "as many parameter sets as the gradient fit")
+    print(f"\nbudget: CMA-ES gets {budget_text}"
           f"; total {time.perf_counter() - t_all:.0f} s\n")
     print(_table(rows))
     if len(seeds) > 1:
