@@ -94,6 +94,12 @@ PAPER_GAINS = (1.0, 2.0, 3.0)
 TORCH_VARIANTS = ("eager_float64", "eager_float32", "compiled_float64", "compiled_float32")
 
 
+#: the issue's goals
+TARGETS = {"speedup": 20.0, "speedup_vs_batch": 10.0, "steps_per_s": 1e7, "throughput_vs_batch": 50.0,
+           "backward_ratio": 3.0, "paper_cold_s": 10.0, "paper_warm_s": 5.0, "mcpherson_cold_s": 20.0,
+           "mcpherson_warm_s": 10.0, "many_s": 60.0, "cma_time_ratio": 5.0}
+
+
 @dataclass(frozen=True)
 class BenchConfig:
     """Sizes of one benchmark run (see ``--help`` for the flags that set them)."""
@@ -119,7 +125,7 @@ class BenchConfig:
     memory_mode: str = "compiled"  # or "eager"
     end_to_end_velocities: tuple[float, ...] = PAPER_VELOCITIES_DEG_S  # torchelbow paper --velocities
     fit_seeds: tuple[int, ...] = (0, 1, 2)  # seeds of the 18-parameter fit vs CMA-ES
-    cma_time_factor: float = 5.0  # CMA-ES's time budget over the gradient fit's: decides the ≥ 5× goal
+    cma_time_factor: float = TARGETS["cma_time_ratio"]  # CMA-ES's time over the gradient fit's: decides that goal
     quick: bool = False
 
 
@@ -658,13 +664,10 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
             raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
         row = json.loads(path.read_text())[0]
         g, c = row["gradient"], row["cma"]
-        to_same = None
-        if "history_wall_s" in c:  # the time CMA-ES first reached the gradient fit's RMSE
-            to_same = next((t for f, t in zip(c["history"], c["history_wall_s"]) if f <= g["rmse_nm"]), None)
         runs.append({"seed": seed, "process_wall_s": time.perf_counter() - t0, "gradient_wall_s": g["wall_s"],
                      "gradient_rmse_nm": g["rmse_nm"], "cma_wall_s": c["wall_s"],
                      "cma_rmse_nm": c["rmse_at_gradient_wall_nm"], "cma_final_rmse_nm": c["rmse_nm"],
-                     "cma_s_to_same_rmse": to_same})
+                     "cma_s_to_same_rmse": c["s_to_gradient_rmse"]})
     if runs:
         def stat(key):
             xs = [r[key] for r in runs if r[key] is not None]
@@ -683,11 +686,6 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
 
 
 # ----------------------------------------------------------------------------- driver
-TARGETS = {"speedup": 20.0, "speedup_vs_batch": 10.0, "steps_per_s": 1e7, "throughput_vs_batch": 50.0,
-           "backward_ratio": 3.0, "paper_cold_s": 10.0, "paper_warm_s": 5.0, "mcpherson_cold_s": 20.0,
-           "mcpherson_warm_s": 10.0, "many_s": 60.0}
-
-
 #: the parts of the benchmark, in the order they run (``--only`` picks some)
 SECTIONS = ("paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end", "fit")
 #: ``--quick`` runs these unless ``--only`` says otherwise (``fit`` runs full CLI fits: not a smoke test)
@@ -772,17 +770,17 @@ def _targets(r: dict) -> dict:
 
 
 def _five_times_less_than_cma(fit: dict) -> bool | None:
-    """Per seed: CMA-ES first reached the gradient fit's RMSE no sooner than 5x the gradient fit's
-    wall time, or never within a budget of ≥ 5x. ``None`` (undecided) when CMA-ES's budget was
-    shorter than 5x and it did not reach that RMSE within it."""
-    factor = fit.get("cma_time_factor", 1.0)
+    """Per seed: CMA-ES first reached the gradient fit's RMSE no sooner than 5x (the goal's ratio)
+    the gradient fit's wall time, or never within a budget of ≥ 5x. ``None`` (undecided) when
+    CMA-ES's budget was shorter than 5x and it did not reach that RMSE within it."""
+    ratio, factor = TARGETS["cma_time_ratio"], fit.get("cma_time_factor", 1.0)  # (older JSON: 1x)
     decisions = []
     for run in fit["many_runs"]:
         to_same = run["cma_s_to_same_rmse"]
         if to_same is not None:
-            decisions.append(to_same >= 5 * run["gradient_wall_s"])
+            decisions.append(to_same >= ratio * run["gradient_wall_s"])
         else:
-            decisions.append(True if factor >= 5 else None)
+            decisions.append(True if factor >= ratio else None)
     return False if False in decisions else (None if None in decisions else True)
 
 

@@ -20,7 +20,8 @@ same bounds, ``sigma0 = 0.2``, from the same start) then gets as many seconds as
 fit took (restarting with a doubled population, IPOP, whenever it stops by itself with budget
 left; ``--cma-time-factor F``: F times as many, so that a goal such as "the gradient fit
 reaches its RMSE in a fifth of CMA-ES's time" can be decided; its RMSE at the gradient fit's wall
-time is reported too, ``rmse_at_gradient_wall_nm``), each generation's population evaluated as one
+time is reported too, ``rmse_at_gradient_wall_nm``, and when it first reached the gradient fit's RMSE,
+``s_to_gradient_rmse``), each generation's population evaluated as one
 batch through the loss (no gradient).
 Both include their own ``torch.compile`` (``--no-compile`` for eager; the compiled gradient
 rollout is ≈ 10× faster after ≈ 1 min). ``--budget evals`` instead gives CMA-ES as many
@@ -199,12 +200,15 @@ def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, tr
     grad_sets = grad.n_evaluations * cfg.restarts
     log(f"   gradient: RMSE {grad.rmse_nm:.4f} N·m (start {grad.initial_rmse_nm:.4f}) in {grad_wall:.1f} s, "
         f"{grad.iterations} iterations, {grad.n_evaluations} evaluations × {cfg.restarts} = {grad_sets} parameter sets")
-    factor = getattr(args, "cma_time_factor", 1.0)
+    factor = args.cma_time_factor
     budget = dict(time_budget_s=factor * grad_wall) if args.budget == "time" else dict(eval_budget=grad_sets)
     cma_res = run_cma(loss, initial, popsize=args.popsize, seed=cfg.seed, **budget)
-    # its best RMSE by the time the gradient fit had finished (the history is per generation)
-    at_grad = [f for f, t in zip(cma_res["history"], cma_res["history_wall_s"]) if t <= grad_wall]
+    # read from its per-generation history: its best RMSE by the time the gradient fit had
+    # finished, and when it first reached the gradient fit's RMSE (None: never within its budget)
+    history = list(zip(cma_res["history"], cma_res["history_wall_s"]))
+    at_grad = [f for f, t in history if t <= grad_wall]
     cma_res["rmse_at_gradient_wall_nm"] = at_grad[-1] if at_grad else math.inf
+    cma_res["s_to_gradient_rmse"] = next((t for f, t in history if f <= grad.rmse_nm), None)
     log(f"   CMA-ES:   RMSE {cma_res['rmse_nm']:.4f} N·m in {cma_res['wall_s']:.1f} s, {cma_res['generations']} "
         f"generations (population {cma_res['popsize']}, {cma_res['restarts']} IPOP restarts) = "
         f"{cma_res['parameter_sets']} parameter sets")
