@@ -45,7 +45,8 @@ def test_json_has_the_documented_keys(quick):
     assert quick["sections"] == ["paper_sweep", "throughput", "backward_ratio", "memory", "end_to_end"]
     e2e = quick["end_to_end"]
     assert e2e["velocities"] == [90.0]
-    assert all(e2e[k] > 0 for k in ("paper_cold_s", "paper_warm_s", "mujoco_sequential_s"))
+    assert all(e2e[k] > 0 for k in ("paper_cold_s", "paper_warm_s", "paper_step_cold_s", "paper_step_warm_s",
+                                     "mujoco_sequential_s"))
     assert e2e["runs"]["mujoco"]["argv"][-3:-1] == ["mujoco", "--out"]
     # both simulators run the same steps in the throughput rows
     assert all(r["torch_steps"] == r["mujoco_steps"] for r in rows)

@@ -125,7 +125,7 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
 
 # ----------------------------------------------------------------------------- compiled batch of one
 def test_compiled_batch_of_one_with_gradients_stays_compiled_and_matches_eager():
-    """run_stretch([one trial], compile=True) + backward: no fallback warning, the eager
+    """run_stretch([one trial], compile="scan") + backward: no fallback warning, the eager
     gradient, no process-wide switch left changed, Inductor's global decomposition table untouched."""
     from torch._inductor import decomposition as inductor_decomposition
 
@@ -133,7 +133,7 @@ def test_compiled_batch_of_one_with_gradients_stays_compiled_and_matches_eager()
     table_before = dict(inductor_decomposition.decompositions)
     switches_before = _switches()
 
-    def grad(compile: bool):
+    def grad(compile: bool | str):
         gains = [torch.tensor([2.0, 2.0, 2.0], dtype=F64, requires_grad=True) for _ in range(2)]
         params = ReflexParams(gain_length=gains[0], gain_velocity=gains[1], threshold_length=0.1,
                               threshold_velocity=0.1, model="hybrid")
@@ -144,7 +144,7 @@ def test_compiled_batch_of_one_with_gradients_stays_compiled_and_matches_eager()
     loss_eager, grad_eager = grad(False)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        loss_c, grad_c = grad(True)
+        loss_c, grad_c = grad("scan")
     fallback = [str(w.message) for w in caught if "could not be compiled" in str(w.message)]
     assert not fallback, fallback
     assert float(grad_eager.abs().min()) > 0
@@ -174,9 +174,88 @@ def test_one_compiled_build_serves_other_batch_sizes_and_lengths():
             trials = [Trial(params, 60.0 + 5.0 * i) for i in range(batch)]
             with warnings.catch_warnings():
                 warnings.filterwarnings("error", message=".*could not be compiled.*")
-                res = run_stretch(trials, protocol, compile=True, record=("q", "motor_torque"))
+                res = run_stretch(trials, protocol, compile="scan", record=("q", "motor_torque"))
             compiled_frames.append(counters["stats"]["unique_graphs"])
             ref = run_stretch(trials, protocol, record=("q", "motor_torque"))
             assert res.record.q.shape == ref.record.q.shape
             torch.testing.assert_close(res.record.motor_torque, ref.record.motor_torque, rtol=0, atol=1e-11)
     assert compiled_frames[1] == compiled_frames[0] and compiled_frames[2] == compiled_frames[0], compiled_frames
+
+
+# ----------------------------------------------------------------------------- the "step" engine
+def test_compile_takes_false_true_or_an_engine_name(plant):
+    state, controls = _open_loop(plant, 2, 3)
+    for bad in ("fast", "Step", 1, 0.0):
+        with pytest.raises(ValueError, match=r"compile must be False, True \(= 'step'\) or one of \('step', 'scan'\)"):
+            rollout(plant, state, controls, compile=bad)
+    from torchelbow.backends.simulator import TorchSimulator
+
+    with pytest.raises(ValueError, match="compile must be"):
+        TorchSimulator(plant, compile="fused")
+    assert sim_compiled.compile_mode(True) == "step" and sim_compiled.compile_mode(False) is None
+
+
+def test_step_engine_matches_eager_with_one_graph_per_grad_mode():
+    """compile=True (the "step" engine): loss and gradient equal eager's to round-off, and the run
+    builds exactly one forward graph — none at step 1 (the robot controller's initial state holds
+    one zero tensor in six fields; a compiled step guards on its inputs' aliasing, so before
+    ``engine.unaliased`` step 1 built a second graph), and a second run of the same structure
+    builds none."""
+    from torch._dynamo.utils import counters
+
+    protocol = StretchProtocol(start_deg=80.0, end_deg=90.0, hold_before_s=0.02, hold_after_s=0.02)
+
+    def grad(compile):
+        gains = [torch.tensor([2.0, 2.0, 2.0], dtype=F64, requires_grad=True) for _ in range(2)]
+        params = ReflexParams(gain_length=gains[0], gain_velocity=gains[1], threshold_length=0.1,
+                              threshold_velocity=0.1, model="hybrid")
+        res = run_stretch([Trial(params, 90.0), Trial(params, 60.0)], protocol, compile=compile,
+                          record=("q", "motor_torque"))
+        loss = (res.record.motor_torque ** 2).mean()
+        return loss.detach(), torch.cat(torch.autograd.grad(loss, gains))
+
+    loss_eager, grad_eager = grad(False)
+    before = counters["stats"]["unique_graphs"]
+    loss_c, grad_c = grad(True)
+    built = counters["stats"]["unique_graphs"] - before
+    loss_again, _ = grad("step")
+    assert built == 1, f"{built} graphs built for one rollout"
+    assert counters["stats"]["unique_graphs"] - before == 1, "a second rollout of the same structure built again"
+    assert float(grad_eager.abs().min()) > 0
+    torch.testing.assert_close(loss_c, loss_eager, rtol=1e-12, atol=0)
+    torch.testing.assert_close(grad_c, grad_eager, rtol=1e-9, atol=0)
+    assert torch.equal(loss_again, loss_c)
+
+
+_STEP_CHILD = """
+import json, torch
+from torch._dynamo.utils import counters
+from torchelbow.control.reflex import ReflexParams
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+p = ReflexParams(gain_length=2.0, gain_velocity=2.0, threshold_length=0.1, threshold_velocity=0.1, model="hybrid")
+with torch.no_grad():
+    res = run_stretch([Trial(p, 90.0), Trial(p, 60.0)], StretchProtocol(start_deg=80.0, end_deg=85.0, hold_before_s=0.01,
+                      hold_after_s=0.0), compile="step", record=("motor_torque",))
+print("RESULT " + json.dumps({"hit": counters["inductor"]["fxgraph_cache_hit"],
+                             "miss": counters["inductor"]["fxgraph_cache_miss"],
+                             "torque": res.record.motor_torque.tolist()}))
+"""
+
+
+def test_step_engine_is_loaded_from_the_disk_cache_by_a_new_process(tmp_path):
+    """The point of the "step" engine: a second process with the same cache folder compiles
+    nothing (Inductor's FX-graph cache: a hit, no miss) and gets the same torques bit for bit."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"), PYTHONWARNINGS="ignore")
+    runs = []
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, "-c", _STEP_CHILD], capture_output=True, text=True, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        runs.append(json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))[7:]))
+    assert runs[0]["miss"] >= 1 and runs[0]["hit"] == 0, runs[0]
+    assert runs[1]["miss"] == 0 and runs[1]["hit"] >= 1, runs[1]
+    assert runs[1]["torque"] == runs[0]["torque"]

@@ -13,12 +13,13 @@ their ratios see the same machine load):
       step in plain Python (written here, checked against the torch controller's torque trace);
   (b) ``mujoco_batch_s``: MuJoCo's fastest CPU path: all trials advanced together by
       ``mujoco.batch.Batch`` on ``--threads`` threads, the controllers vectorised in numpy;
-  (c) torch: eager and compiled (``rollout(compile=True)``), float64 and float32; ``torch_s`` is the
-      fastest, ``speedup`` = (a) / torch, ``speedup_vs_batch`` = (b) / torch;
+  (c) torch: eager, ``step`` (``rollout(compile="step")``, each step a compiled graph, cached on
+      disk) and ``compiled`` (``rollout(compile="scan")``, the whole rollout one compiled scan),
+      float64 and float32; ``torch_s`` is the fastest, ``speedup`` = (a) / torch, ``speedup_vs_batch`` = (b) / torch;
 
   every path records the joint angle and the robot torque per step, nothing else;
 * ``throughput``: rollout-steps per second (batch x steps / s) of the 90 deg/s stretch versus batch
-  size, torch (compiled float32, recording the motor torque only) and MuJoCo path (b), both running
+  size, torch (compiled scan float32, recording the motor torque only) and MuJoCo path (b), both running
   the same number of steps, the ``mujoco.batch.Batch`` built outside the timed run (its setup is
   reported as ``mujoco_setup_s``, as ``mujoco_batch_setup_s`` in the sweep);
 * ``backward_ratio``: forward+backward time over forward time of a 90 deg/s stretch batch (loss on
@@ -27,7 +28,8 @@ their ratios see the same machine load):
   checkpointing (``checkpoint_every``), each measured in its own subprocess (Linux ``VmHWM``,
   reset after the warm-up);
 * ``end_to_end``: ``torchelbow paper`` in fresh subprocesses: with an empty compile cache
-  (``paper_cold_s``), again (``paper_warm_s``), and on the MuJoCo backend (``mujoco_sequential_s``);
+  (``paper_cold_s``), again (``paper_warm_s``), the same with ``--compile step`` (``paper_step_cold_s``,
+  ``paper_step_warm_s``), and on the MuJoCo backend (``mujoco_sequential_s``);
 * ``fit``: ``torchelbow fit`` on the McPherson curve, cold and warm cache (``mcpherson_cold_s``,
   ``mcpherson_warm_s``), and ``validate.fit_bench --cases many`` (18 parameters, 9 velocities)
   against CMA-ES over several seeds (``many_s``, ``many_rmse_nm``, ``cma_many_s_to_same_rmse``,
@@ -91,7 +93,8 @@ PAPER_MODELS = ("length", "velocity", "force", "hybrid")
 #: what every path of the paper sweep keeps per step (the MuJoCo paths keep the same two series)
 SWEEP_RECORD = ("q", "motor_torque")
 PAPER_GAINS = (1.0, 2.0, 3.0)
-TORCH_VARIANTS = ("eager_float64", "eager_float32", "compiled_float64", "compiled_float32")
+TORCH_VARIANTS = ("eager_float64", "eager_float32", "step_float64", "step_float32", "compiled_float64",
+                  "compiled_float32")
 
 
 #: the issue's goals
@@ -118,11 +121,11 @@ class BenchConfig:
     backward_batch: int = 12  # the 12 parameter sets of the sweep at 90 deg/s
     backward_steps: int = 1100  # 2.2 s: the 90 deg/s stretch with its holds
     backward_hold_before_s: float = StretchProtocol.hold_before_s
-    backward_variants: tuple[str, ...] = ("compiled_float64", "compiled_float32", "eager_float64")
+    backward_variants: tuple[str, ...] = ("compiled_float64", "compiled_float32", "step_float64", "eager_float64")
     memory_batch: int = 108
     memory_steps: int = 1100
     checkpoint_every: int = 100
-    memory_mode: str = "compiled"  # or "eager"
+    memory_mode: str = "compiled"  # (the scan) or "eager"
     end_to_end_velocities: tuple[float, ...] = PAPER_VELOCITIES_DEG_S  # torchelbow paper --velocities
     fit_seeds: tuple[int, ...] = (0, 1, 2)  # seeds of the 18-parameter fit vs CMA-ES
     cma_time_factor: float = TARGETS["cma_time_ratio"]  # CMA-ES's time over the gradient fit's: decides that goal
@@ -342,6 +345,17 @@ def _dtype(variant: str) -> torch.dtype:
     return torch.float64 if variant.endswith("float64") else torch.float32
 
 
+def _label(variant: str) -> str:
+    """A torch variant as the tables name it: "eager float64", "compiled step float32", "compiled scan float64"."""
+    kind, dtype = variant.split("_", 1)
+    return {"eager": "eager", "step": "compiled step", "compiled": "compiled scan"}[kind] + f" {dtype}"
+
+
+def _compile(variant: str) -> bool | str:
+    """``rollout``'s ``compile`` of a torch variant: ``eager_*`` False, ``step_*`` "step", ``compiled_*`` "scan"."""
+    return {"eager": False, "step": "step", "compiled": "scan"}[variant.split("_")[0]]
+
+
 def _timed(fn: Callable[[], object]) -> tuple[float, object]:
     gc.collect()
     t0 = time.perf_counter()
@@ -363,12 +377,12 @@ def bench_paper_sweep(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -
     def torch_run(variant: str):
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", LimitWarning)
-            return run_stretch(trials, protocol, plant=plants[_dtype(variant)], compile=variant.startswith("compiled"),
+            return run_stretch(trials, protocol, plant=plants[_dtype(variant)], compile=_compile(variant),
                                record=SWEEP_RECORD)
 
     first: dict[str, float] = {}
     for v in cfg.variants:  # first calls: compile (reported, not timed)
-        if v.startswith("compiled"):
+        if _compile(v):
             _log(f"paper sweep: compiling {v}")
             first[v], _ = _timed(lambda: torch_run(v))
     batch_threads = sorted({cfg.threads, 1}, reverse=True)  # all cores, and 1 (faster on a loaded machine)
@@ -489,7 +503,7 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
         def torch_run():
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore", LimitWarning)
-                return rollout(plant, state0, controller=ctl, n_steps=T, compile=not cfg.quick,
+                return rollout(plant, state0, controller=ctl, n_steps=T, compile="scan" if not cfg.quick else False,
                                record=("motor_torque",))
 
         _log(f"throughput: batch {B} ({T} steps on both simulators)")
@@ -516,7 +530,7 @@ def bench_throughput(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) ->
 
 
 # ----------------------------------------------------------------------------- gradients
-def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoint_every: int | None,
+def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool | str, checkpoint_every: int | None,
                       hold_before_s: float = StretchProtocol.hold_before_s):
     """``forward(grad)``: the loss (mean squared robot torque over ``T`` steps of ``B`` 90 deg/s
     stretches, reflex gains 2) or, with ``grad``, its gradient w.r.t. the (B, R) length+velocity gains."""
@@ -544,7 +558,7 @@ def _backward_problem(plant: ElbowPlant, B: int, T: int, compile: bool, checkpoi
 def bench_backward(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> dict:
     out: dict[str, dict] = {}
     for v in cfg.backward_variants:
-        compiled = v.startswith("compiled") and not cfg.quick
+        compiled = _compile(v) if not cfg.quick else False
         fn = _backward_problem(plants[_dtype(v)], cfg.backward_batch, cfg.backward_steps, compiled, None,
                                cfg.backward_hold_before_s)
         _log(f"backward: first calls {v}")
@@ -585,7 +599,7 @@ def bench_memory(cfg: BenchConfig) -> dict:
     res = {}
     for key, ck in (("no_checkpoint", None), ("checkpoint", cfg.checkpoint_every)):
         spec = {"threads": cfg.threads, "dtype": "float64", "batch": cfg.memory_batch, "steps": cfg.memory_steps,
-                "compile": cfg.memory_mode == "compiled", "checkpoint_every": ck}
+                "compile": "scan" if cfg.memory_mode == "compiled" else False, "checkpoint_every": ck}
         _log(f"memory: {key} ({cfg.memory_mode})")
         code = ("import json, sys; from validate.bench import _peak_rss_child; "
                 f"print('RESULT ' + json.dumps(_peak_rss_child(json.loads({json.dumps(json.dumps(spec))}))))")
@@ -628,12 +642,18 @@ def bench_end_to_end(cfg: BenchConfig, work: Path) -> dict:
     cold = _cli_run([*base, "--out", str(work / "paper_cold")], cache, cfg.threads)
     _log("end to end: torchelbow paper, warm cache")
     warm = _cli_run([*base, "--out", str(work / "paper_warm")], cache, cfg.threads)
+    _log("end to end: torchelbow paper --compile step, empty cache")
+    step_cache = work / "compile_cache_step"
+    step_cold = _cli_run([*base, "--compile", "step", "--out", str(work / "paper_step_cold")], step_cache, cfg.threads)
+    _log("end to end: torchelbow paper --compile step, warm cache")
+    step_warm = _cli_run([*base, "--compile", "step", "--out", str(work / "paper_step_warm")], step_cache, cfg.threads)
     _log("end to end: torchelbow paper --backend mujoco")
     mj = _cli_run([*base, "--backend", "mujoco", "--out", str(work / "paper_mujoco")], work / "cache_mujoco",
                   cfg.threads)
     return {"paper_cold_s": cold["wall_s"], "paper_warm_s": warm["wall_s"], "mujoco_sequential_s": mj["wall_s"],
+            "paper_step_cold_s": step_cold["wall_s"], "paper_step_warm_s": step_warm["wall_s"],
             "velocities": list(cfg.end_to_end_velocities),
-            "runs": {"cold": cold, "warm": warm, "mujoco": mj},
+            "runs": {"cold": cold, "warm": warm, "step_cold": step_cold, "step_warm": step_warm, "mujoco": mj},
             "note": "wall time of the CLI in a fresh subprocess (imports, simulation, analysis, outputs); cold = "
                     "an empty TORCHINDUCTOR_CACHE_DIR, warm = the cache the cold run left"}
 
@@ -812,7 +832,7 @@ def format_table(r: dict) -> str:
         a, b = ps.get("mujoco_s"), ps["mujoco_batch_s"]
         rows = [("(a) MuJoCo sequential + Python ctl", a)]
         rows += [(f"(b) MuJoCo batch + numpy ctl, {n} thr", t) for n, t in ps["mujoco_batch_s_by_threads"].items()]
-        rows += [(f"torch {v.replace('_', ' ')}", t) for v, t in ps["torch_variants_s"].items()]
+        rows += [(f"torch {_label(v)}", t) for v, t in ps["torch_variants_s"].items()]
         for name, t in rows:
             lines.append(f"  {name:34s} {_fmt(t, '', 4):>9s} {_fmt(a / t if a else None, 'x'):>8s} {_fmt(b / t, 'x'):>8s}")
         lines.append(f"  best torch: {ps['torch_variant']} -> speedup {_fmt(ps['speedup'], 'x')} vs (a), "
@@ -850,7 +870,7 @@ def format_table(r: dict) -> str:
         lines.append(f"forward+backward / forward (batch {bw['batch']}, {bw['steps']} steps, {bw['loss']}, "
                      f"grad to {bw['wrt']})")
         for v, x in bw["variants"].items():
-            lines.append(f"  {v:18s} forward {x['forward_s']:.3g} s, forward+backward {x['forward_backward_s']:.3g} s,"
+            lines.append(f"  {_label(v):22s} forward {x['forward_s']:.3g} s, forward+backward {x['forward_backward_s']:.3g} s,"
                          f" ratio {x['ratio']:.2f} (first calls {x['first_call_forward_s']:.0f} s / "
                          f"{x['first_call_backward_s']:.0f} s)")
     e2e = r.get("end_to_end")
@@ -858,6 +878,7 @@ def format_table(r: dict) -> str:
         lines.append("")
         lines.append(f"end to end (torchelbow paper, {len(e2e['velocities'])} velocities, fresh processes): "
                      f"cold (empty cache) {e2e['paper_cold_s']:.1f} s, warm {e2e['paper_warm_s']:.1f} s, "
+                     f"--compile step cold {e2e['paper_step_cold_s']:.1f} s, warm {e2e['paper_step_warm_s']:.1f} s, "
                      f"--backend mujoco {e2e['mujoco_sequential_s']:.1f} s")
     fit = r.get("fit")
     if fit:
@@ -900,7 +921,7 @@ def markdown_tables(r: dict) -> str:
         out.append(f"| (b) `mujoco.batch.Batch`, {ps['mujoco_batch_threads']} thread(s), numpy controllers | {b:.3g} | "
                    f"{_fmt(a / b if a else None, '×')} | 1× | setup {ps.get('mujoco_batch_setup_s', float('nan')):.2g} (not timed) |")
         for v, t in ps["torch_variants_s"].items():
-            name = f"torch {v.replace('_', ' ')}"
+            name = f"torch {_label(v)}"
             if v == ps["torch_variant"]:
                 name = f"**{name}**"
             first = ps["compile_s"].get(v)
@@ -932,7 +953,7 @@ def markdown_tables(r: dict) -> str:
         out += ["", f"| forward+backward / forward (batch {bw['batch']}, {bw['steps']} steps) | forward s | fwd+bwd s | "
                 "ratio | first calls s (fwd / fwd+bwd) |", "|---|---|---|---|---|"]
         for v, x in bw["variants"].items():
-            out.append(f"| {v.replace('_', ' ')} | {x['forward_s']:.3g} | {x['forward_backward_s']:.3g} | {x['ratio']:.2f} | "
+            out.append(f"| {_label(v)} | {x['forward_s']:.3g} | {x['forward_backward_s']:.3g} | {x['ratio']:.2f} | "
                        f"{x['first_call_forward_s']:.0f} / {x['first_call_backward_s']:.0f} |")
     mem = r.get("memory")
     if mem:
@@ -944,6 +965,8 @@ def markdown_tables(r: dict) -> str:
         out += ["", "| job (fresh process) | first run (empty cache) s | again s | goal |", "|---|---|---|---|"]
         if e2e:
             out.append(f"| `torchelbow paper` | {e2e['paper_cold_s']:.1f} | {e2e['paper_warm_s']:.1f} | ≤ 10 / ≤ 5 |")
+            out.append(f"| `torchelbow paper --compile step` | {e2e['paper_step_cold_s']:.1f} | "
+                       f"{e2e['paper_step_warm_s']:.1f} | ≤ 10 / ≤ 5 |")
             out.append(f"| `torchelbow paper --backend mujoco` | {e2e['mujoco_sequential_s']:.1f} | – | – |")
         if fit:
             out.append(f"| `torchelbow fit` McPherson 90 °/s, 4 restarts | {fit['mcpherson_cold_s']:.1f} | "
@@ -982,7 +1005,7 @@ def _config_from_args(args: argparse.Namespace) -> BenchConfig:
     if args.memory_mode:
         changes["memory_mode"] = args.memory_mode
     if args.fit_seeds:
-        changes["fit_seeds"] = tuple(int(x) for x in args.fit_seeds.split(","))
+        changes["fit_seeds"] = () if args.fit_seeds == "none" else tuple(int(x) for x in args.fit_seeds.split(","))
     if args.cma_time_factor is not None:
         if not args.cma_time_factor > 0:
             raise SystemExit(f"--cma-time-factor must be > 0, got {args.cma_time_factor}")
@@ -1030,7 +1053,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--only", help=f"comma-separated sections to run (default all): {','.join(SECTIONS)}")
     p.add_argument("--cma-time-factor", type=float, default=None,
                    help="fit: CMA-ES's time budget over the gradient fit's wall time (default 5: decides the 5x goal)")
-    p.add_argument("--fit-seeds", help="seeds of the 18-parameter fit comparison, comma-separated (default 0,1,2)")
+    p.add_argument("--fit-seeds", help="seeds of the 18-parameter fit comparison, comma-separated (default 0,1,2; none: only the McPherson fits)")
     p.set_defaults(func=_cli)
 
 

@@ -69,6 +69,10 @@ def register(subparsers) -> None:
                    help=f"random restarts run as one batch (default {defaults['restarts']})")
     o.add_argument("--seed", type=int, default=None, help=f"seed of the restarts (default {defaults['seed']})")
     o.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
+    o.add_argument("--compile", choices=("step", "scan"), default="step",
+                   help="the compiled engine: step (each step one graph, built once per machine and cached on "
+                        "disk; default) or scan (the whole rollout one graph: faster per step, built again in "
+                        "every process)")
     o.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
                    help="gradient checkpointing every STEPS plant steps, ≥ 1 (less memory, more compute)")
     add_protocol_options(f, velocities=None, backend=False, profile_default=PROFILE_DEFAULT)
@@ -167,14 +171,14 @@ def run(args: argparse.Namespace) -> int:
     # StretchLoss checks the protocol, the trajectories and checkpoint_every before any simulation
     extra = {} if trajectories is None else {"trajectories": trajectories}
     loss = fitting.StretchLoss(curves, params, spasticity_preset(args.model, 0.0), protocol, plant=plant,
-                               dtype=dtype, device=device, compile=not args.no_compile,
+                               dtype=dtype, device=device, compile=False if args.no_compile else args.compile,
                                checkpoint_every=args.checkpoint_every, **extra)
     if loss.n_excluded:
         print(f"note: {loss.n_excluded} of {loss.n_used + loss.n_excluded} reference points lie outside the "
               f"stretch range [{protocol.start_deg:g}, {protocol.end_deg:g}] deg and are not fitted")
     if not args.no_compile and not args.no_progress:
-        print("torchelbow: compiling the rollouts (torch.compile): the first iteration takes longest",
-              file=sys.stderr)
+        print(f"torchelbow: compiled rollouts (torch.compile, {args.compile}): the first iteration takes longest "
+              "(it builds them, or loads them from the compile cache)", file=sys.stderr)
     info = {**run_info(args), "profile": describe_profile(protocol)}
     try:
         result = fitting.fit_reflex(loss, config)

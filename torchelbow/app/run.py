@@ -40,12 +40,16 @@ def simulate(trials, protocol, args: argparse.Namespace, plant, dtype, device, t
     """Run the batch (``run_stretch``) with a step bar; returns ``(result, wall seconds, warnings)``."""
     from torchelbow.experiment.protocol import run_stretch
 
+    import torch
+
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught, \
+    # no autograd: nothing here is differentiated (with it, every step's graph would be kept)
+    with torch.no_grad(), warnings.catch_warnings(record=True) as caught, \
             StepBar(f"simulating {len(trials)} trials ({args.backend})", enabled=not args.no_progress) as bar:
         warnings.simplefilter("always")
+        compile = {"off": False}.get(args.compile, args.compile) if args.backend == "torch" else False
         result = run_stretch(trials, protocol, simulator=args.backend, plant=plant, trajectory=trajectory, law=law,
-                             dtype=dtype, device=device, progress=bar)
+                             dtype=dtype, device=device, progress=bar, compile=compile)
     return result, time.perf_counter() - t0, [str(w.message) for w in caught]
 
 

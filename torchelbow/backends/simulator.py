@@ -17,6 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+from torchelbow.sim.compiled import compile_mode
 from torchelbow.sim.rollout import Record, rollout
 from torchelbow.sim.state import PlantState
 
@@ -49,13 +50,14 @@ class Simulator(Protocol):
 
 class TorchSimulator:
     """The torch plant as a :class:`Simulator`: :func:`~torchelbow.sim.rollout.rollout` with this
-    simulator's ``compile`` and ``checkpoint_every`` settings."""
+    simulator's ``compile`` (``False``, ``True``/``"step"`` or ``"scan"``) and ``checkpoint_every`` settings."""
 
     name = "torch"
 
-    def __init__(self, plant, *, compile: bool = False, checkpoint_every: int | None = None):
+    def __init__(self, plant, *, compile: bool | str = False, checkpoint_every: int | None = None):
         self.plant = plant
-        self.compile = bool(compile)
+        compile_mode(compile)  # a bad value fails here, naming the allowed ones
+        self.compile = compile
         self.checkpoint_every = checkpoint_every
         self.model = plant.model
         self.timestep = float(plant.timestep)

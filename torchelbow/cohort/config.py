@@ -27,6 +27,7 @@ from torchelbow.cohort.distributions import (
 )
 from torchelbow.control.reflex import DEFAULT_REFLEX_MUSCLES, SPASTICITY_MODELS, ReflexConfig
 from torchelbow.conventions import joint_rad_to_clinical_deg
+from torchelbow.sim.compiled import COMPILE_MODES
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -102,12 +103,13 @@ class MuscleSpec:
 
 @dataclass(frozen=True)
 class SimulationSpec:
-    """Numerics: dtype, ``torch.compile`` (faster for large shards after tens of seconds of
-    compilation per process; changes results at round-off, so it is part of the dataset's identity),
-    and the time-series sampling period (ms, a multiple of the model's 2 ms step)."""
+    """Numerics: dtype, ``torch.compile`` (``compile`` of :func:`~torchelbow.sim.rollout.rollout`:
+    ``false``, ``true``/``"step"``, cached on disk, or ``"scan"``, faster per step at large batch
+    but built in every process; changes results at round-off, so it is part of the dataset's
+    identity), and the time-series sampling period (ms, a multiple of the model's 2 ms step)."""
 
     dtype: str = "float64"
-    compile: bool = False
+    compile: bool | str = False
     timeseries_period_ms: float = 10.0
 
 
@@ -316,7 +318,11 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
     if not (ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
         raise CohortConfigError(f"simulation.timeseries_period_ms = {period:g} must be a positive multiple of the "
                                 f"model's timestep {step_ms:g} ms")
-    simulation = SimulationSpec(dtype, _bool(s.get("compile", False), "simulation.compile"), period)
+    compile = s.get("compile", False)
+    if not (isinstance(compile, bool) or compile in COMPILE_MODES):
+        raise CohortConfigError(f"simulation.compile must be true, false or one of {list(COMPILE_MODES)}, got "
+                                f"{compile!r}")
+    simulation = SimulationSpec(dtype, compile, period)
     return CohortConfig(seed, data.get("name", ""), data.get("description", ""), protocol, reflex, muscles,
                         simulation, source)
 

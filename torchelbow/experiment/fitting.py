@@ -47,10 +47,13 @@ restarts × curves, the summed loss has independent gradients per restart, and t
 (Adam, elementwise; a batched L-BFGS with a line search per restart, see :func:`fit_reflex`) keep
 the restarts independent. The result is the best point of any restart over all evaluations.
 
-Compiled rollouts (``compile=True``) build once per process and structure: batch sizes ≥ 2 and
-rollout lengths are dynamic; Python-float settings of the trajectory (e.g. ``hold_before_s``) are
-constants of the build; with a fitted delay, every change of the delay's whole number of plant
-steps (2 ms) changes the delay line's length and builds again.
+Compiled rollouts (``compile=True``, the ``"step"`` engine of :func:`~torchelbow.sim.rollout.rollout`)
+build one step graph per structure and batch size (the batch of a fit never changes), once per
+machine: it is stored in the on-disk compile cache and loaded by later processes in seconds.
+Python-float settings of the trajectory (e.g. ``hold_before_s``) are constants of a build; with a
+fitted delay, every change of the delay's whole number of plant steps (2 ms) changes the delay
+line's length and builds again. ``compile="scan"`` builds the whole rollout as one scan instead
+(faster per step, built again in every process).
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from torchelbow.sim.compiled import compile_mode
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.analysis import ReflexTorqueTerms
 from torchelbow.experiment.protocol import (
@@ -313,7 +317,7 @@ class StretchLoss:
     def __init__(self, curves: Sequence[ReferenceCurve], parameters: Sequence[FitParameter], base: ReflexParams,
                  protocol: StretchProtocol | str | None = None, *, baseline_velocity_deg_s: float = 10.0,
                  plant: ElbowPlant | None = None, dtype: torch.dtype = torch.float64, device=None,
-                 compile: bool = False, checkpoint_every: int | None = None,
+                 compile: bool | str = False, checkpoint_every: int | None = None,
                  passive: PassiveTerms | None = None, trajectories: Sequence[Trajectory] | None = None):
         if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
                                              or checkpoint_every < 1):
@@ -321,6 +325,7 @@ class StretchLoss:
                              f"checkpointing), got {checkpoint_every!r}")
         if not (math.isfinite(baseline_velocity_deg_s) and baseline_velocity_deg_s > 0):
             raise ValueError(f"baseline_velocity_deg_s must be > 0 deg/s, got {baseline_velocity_deg_s}")
+        compile_mode(compile)  # a bad value fails here, naming the allowed ones
         self.compile = compile
         self.checkpoint_every = checkpoint_every
         if not curves:
@@ -724,7 +729,7 @@ def fit_reflex(loss: StretchLoss, config: FitConfig | None = None, initial: dict
         # the bar says what its first (longest) evaluation is doing instead of sitting silently at 0 %
         first = "first loss + gradient evaluation"
         if getattr(loss, "compile", False):
-            first += ": building the compiled rollouts (tens of seconds, minutes on a busy CPU)"
+            first += ": building the compiled rollouts, or loading them from the cache (tens of seconds the first time)"
         bar.set_postfix_str(first, refresh=True)
         f, g = objective(raw0)
         history.append(float(objective.best_rmse.min()))

@@ -721,7 +721,7 @@ def validate_stretch(trials: Sequence[Trial], protocol: StretchProtocol, plant, 
 
 
 # ---------------------------------------------------------------------------------------------- run
-def _resolve_simulator(simulator, plant: ElbowPlant, protocol: StretchProtocol, compile: bool,
+def _resolve_simulator(simulator, plant: ElbowPlant, protocol: StretchProtocol, compile: bool | str,
                        checkpoint_every: int | None):
     if isinstance(simulator, str):
         if simulator == "torch":
@@ -747,7 +747,7 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
                 trajectory: Trajectory | None = None, law: Callable | None = None,
                 drive: Callable[[Observation], torch.Tensor] | None = None,
                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
-                compile: bool = False, checkpoint_every: int | None = None,
+                compile: bool | str = False, checkpoint_every: int | None = None,
                 record: Sequence[str] | None = None, progress: ProgressCallback | None = None) -> StretchResult:
     """Run all ``trials`` as one batch and return their records.
 

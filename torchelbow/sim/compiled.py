@@ -1,14 +1,18 @@
-"""The ``torch.compile`` machinery behind ``rollout(compile=True)``, with every switch it needs scoped.
+"""The ``torch.compile`` machinery behind ``rollout(compile=...)``, with every switch it needs scoped.
+
+Two compiled engines (:data:`COMPILE_MODES`):
+
+* ``"step"`` (:func:`compiled_step`, the default of ``compile=True``): each step is one compiled
+  graph, called from a Python loop. Inductor's FX-graph and AOTAutograd caches store it on disk
+  (:func:`cache_dir`), so a new process loads it in seconds instead of building it again.
+* ``"scan"`` (:func:`compiled_scan`): the whole rollout is one ``scan`` whose loop runs in
+  generated code — faster per step, but torch 2.13 stores a compiled *scan* in neither cache, so
+  each process traces and lowers it again (minutes with gradients), reusing only identical kernels' C++.
 
 Nothing here changes process-wide settings for longer than a compiled call: the Inductor
 decompositions the scan needs are handed to this module's own Inductor backend (not written into
 Inductor's global table), and the thread count, cyclic GC and dynamo settings are set by
 :func:`compiled_run_context`, which restores them on exit (exceptions included).
-
-Inductor caches generated code on disk (:func:`cache_dir`; ``TORCHINDUCTOR_CACHE_DIR``
-relocates it, deleting the folder clears it). In torch 2.13 a compiled *scan* is not stored by the
-FX-graph or AOTAutograd caches, so each process traces and lowers it again, reusing only the
-compiled C++ of identical kernels.
 """
 
 from __future__ import annotations
@@ -22,8 +26,8 @@ from collections.abc import Callable, Iterator
 
 import torch
 
-__all__ = ["compiled_step", "compiled_scan", "compiled_run_context", "scan_threads", "cache_dir",
-           "MIN_RECOMPILE_LIMIT", "MIN_BATCH_PER_THREAD"]
+__all__ = ["COMPILE_MODES", "compile_mode", "compiled_step", "compiled_scan", "compiled_run_context", "compiled_step_context",
+           "scan_threads", "cache_dir", "MIN_RECOMPILE_LIMIT", "MIN_BATCH_PER_THREAD"]
 
 log = logging.getLogger("torchelbow")
 
@@ -32,6 +36,9 @@ log = logging.getLogger("torchelbow")
 MIN_RECOMPILE_LIMIT = 64
 #: trials per thread below which a compiled rollout uses fewer threads (see :func:`scan_threads`)
 MIN_BATCH_PER_THREAD = 1024
+
+#: the compiled engines ``rollout(compile=...)`` accepts; ``compile=True`` is the first
+COMPILE_MODES = ("step", "scan")
 
 _COMPILED: dict[str, Callable] = {}  # one torch.compile wrapper per kind: its graphs serve every rollout
 
@@ -79,15 +86,39 @@ def _inductor_backend(options: dict, extra_decompositions: bool) -> Callable:
     return backend
 
 
+def compile_mode(compile: bool | str) -> str | None:
+    """``rollout``'s ``compile`` argument as an engine: ``None`` (eager) for ``False``, ``"step"``
+    for ``True``, or one of :data:`COMPILE_MODES` by name (ValueError naming them otherwise)."""
+    if compile is False or compile is None:
+        return None
+    if compile is True:
+        return COMPILE_MODES[0]
+    if isinstance(compile, str) and compile in COMPILE_MODES:
+        return compile
+    raise ValueError(f"compile must be False, True (= {COMPILE_MODES[0]!r}) or one of {COMPILE_MODES}, got {compile!r}")
+
+
+#: Inductor options of the compiled step. Scalar C++ (Inductor's vectorised code for the float64
+#: backward of the batch-first step corrupted the heap in torch 2.13, "free(): invalid next size",
+#: and was 2-3x slower here) and no size asserts (dynamo's guards already check every input's sizes
+#: and strides; the forward graph with gradients has ~180 inputs and outputs per step). No C++
+#: wrapper: with scalar code it emitted vectorised reductions without their header for one fit's
+#: graph ("'at::vec' has not been declared").
+STEP_OPTIONS = {"cpp.vec_isa_ok": False, "size_asserts": False}
+
+
 def compiled_step(name: str, fn: Callable) -> Callable:
-    """``torch.compile`` of one step (the fallback engine when a controller cannot be traced into a
-    scan), shared by all rollouts: new plants/controllers of the same structure and batch size
-    reuse its graphs (tensors are graph inputs, not constants)."""
+    """``torch.compile`` of one step (the ``"step"`` engine, and the fallback when a controller
+    cannot be traced into a scan), shared by all rollouts: new plants/controllers of the same
+    structure and batch size reuse its graphs (tensors are graph inputs, not constants).
+
+    Static shapes (one graph per batch size: a dynamic build compiled 1.6x slower, ran 1.7x slower
+    per step and missed the on-disk cache) and Inductor's own decompositions only (a custom table
+    makes the FX-graph cache skip the graph), so a graph built once on a machine is loaded from
+    :func:`cache_dir` by every later process."""
     key = f"step-{name}"
     if key not in _COMPILED:
-        # Inductor's vectorised CPU code for the float64 backward of the batch-first step corrupted
-        # the heap in torch 2.13 ("free(): invalid next size"); the per-step engine keeps scalar code
-        _COMPILED[key] = torch.compile(fn, dynamic=False, backend=_inductor_backend({"cpp.vec_isa_ok": False}, False))
+        _COMPILED[key] = torch.compile(fn, dynamic=False, backend=_inductor_backend(STEP_OPTIONS, False))
     return _COMPILED[key]
 
 
@@ -154,6 +185,23 @@ def compiled_run_context(threads: int) -> Iterator[None]:
             gc.enable()
 
 
+@contextlib.contextmanager
+def compiled_step_context() -> Iterator[None]:
+    """Run ``"step"``-engine code without cyclic GC (a step allocates its saved buffers; GC passes
+    then cost time) and with a recompile limit of at least :data:`MIN_RECOMPILE_LIMIT` (one graph
+    per batch size and structure; past dynamo's default of 8 it would silently run eagerly). Both
+    restored on exit, also after an exception."""
+    gc_was_enabled = gc.isenabled()
+    limit = max(torch._dynamo.config.recompile_limit, MIN_RECOMPILE_LIMIT)
+    gc.disable()
+    try:
+        with torch._dynamo.config.patch(recompile_limit=limit):
+            yield
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+
+
 @functools.cache
 def _said_where_the_cache_is() -> bool:
     log.info("compiled rollouts are cached in %s (set TORCHINDUCTOR_CACHE_DIR to move it, delete it to clear it)",
@@ -161,11 +209,17 @@ def _said_where_the_cache_is() -> bool:
     return True
 
 
-def announce_build(kind: str, batch: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
-    """Log (``logging.getLogger("torchelbow")``, INFO) that a compiled rollout is being built: the
-    first call of a (dtype, grad mode, recorded fields, structure) in a process compiles; the build
-    then serves every batch size ≥ 2 and every length of that process (a batch of one builds its own)."""
+def announce_build(engine: str, kind: str, batch: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
+    """Log (``logging.getLogger("torchelbow")``, INFO) that a compiled rollout is being built or
+    loaded: ``engine`` ``"step"`` (one graph per dtype, grad mode, batch size, structure and recorded
+    fields, stored in :func:`cache_dir`) or ``"scan"`` (built in every process, then serving every
+    batch size ≥ 2 and every length of that process; a batch of one builds its own)."""
     _said_where_the_cache_is()
-    log.info("building the compiled rollout (%s, batch %d, %s, %s, %d steps): tens of seconds, minutes on a busy "
-             "CPU; later rollouts of any batch size and length reuse it", kind, batch,
-             str(dtype).replace("torch.", ""), "with gradients" if grad else "no gradients", steps)
+    what = (f"{kind}, batch {batch}, {str(dtype).replace('torch.', '')}, "
+            f"{'with gradients' if grad else 'no gradients'}, {steps} steps")
+    if engine == "step":
+        log.info("building the compiled rollout step (%s), or loading it from the cache: tens of seconds the first "
+                 "time on this machine (longer on a busy CPU), seconds once cached", what)
+    else:
+        log.info("building the compiled rollout scan (%s): minutes with gradients, tens of seconds without, on a busy "
+                 "CPU more; later rollouts of any batch size and length in this process reuse it", what)

@@ -22,7 +22,7 @@ import torch.utils.checkpoint
 from torchelbow.sim.record import OBS_FIELDS, STEP_FIELDS
 from torchelbow.sim.state import PlantState
 
-__all__ = ["step_body", "initial_monitor", "run_chunks", "stepwise_chunk", "scan_chunk", "DEFAULT_CHUNK_STEPS"]
+__all__ = ["step_body", "unaliased", "differentiable_step", "UniformGradStep", "initial_monitor", "run_chunks", "stepwise_chunk", "scan_chunk", "DEFAULT_CHUNK_STEPS"]
 
 #: steps per chunk of an eager rollout without checkpointing (how often ``progress`` is called)
 DEFAULT_CHUNK_STEPS = 100
@@ -39,6 +39,24 @@ def initial_monitor(plant, state: PlantState) -> Monitor:
         lo, hi = plant.q_range
         left = ((state.q < lo) | (state.q > hi)).to(plant.dtype)
     return bad_time, left
+
+
+def unaliased(tree: Any) -> Any:
+    """``tree`` (a controller state pytree) with every tensor that appears more than once after its
+    first appearance replaced by a copy: a compiled step guards on which inputs alias each other, so
+    an initial state whose zeros are one shared tensor would build a second graph at step 1."""
+    from torch.utils._pytree import tree_flatten, tree_unflatten
+
+    leaves, spec = tree_flatten(tree)
+    seen: set[int] = set()
+    out = []
+    for x in leaves:
+        if isinstance(x, torch.Tensor):
+            if id(x) in seen:
+                x = x.clone()
+            seen.add(id(x))
+        out.append(x)
+    return tree_unflatten(out, spec)
 
 
 def step_body(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t: torch.Tensor,
@@ -61,6 +79,59 @@ def step_body(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t
         q = res.next_state.q
         left = torch.maximum(left, ((q < lo) | (q > hi)).to(left.dtype))
     return res, ctl_state, (bad_time, left)
+
+
+def _needing_grad(tree: Any) -> Any:
+    """``tree`` with each floating tensor that does not require grad replaced by a detached copy that
+    does (a tensor that does not require grad has no gradient path to anything, so this changes no
+    gradient; it only makes the pattern the same at every step)."""
+    from torch.utils._pytree import tree_map
+
+    def need(x):
+        if isinstance(x, torch.Tensor) and x.is_floating_point() and not x.requires_grad:
+            return x.detach().requires_grad_(True)
+        return x
+
+    return tree_map(need, tree)
+
+
+def _any_requires_grad(tree: Any) -> bool:
+    from torch.utils._pytree import tree_leaves
+
+    return any(isinstance(x, torch.Tensor) and x.requires_grad for x in tree_leaves(tree))
+
+
+def differentiable_step(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t: torch.Tensor,
+                        ctrl: torch.Tensor | None) -> bool:
+    """Whether a step from these inputs has results that require grad (autograd on): one eager
+    :func:`step_body`, its results discarded (controllers are pure functions of their inputs)."""
+    if not torch.is_grad_enabled():
+        return False
+    res, ctl_state, monitor = step_body(plant, ctl, state, ctl_state, monitor, t, ctrl)
+    return _any_requires_grad((res.next_state, ctl_state, monitor))
+
+
+class UniformGradStep:
+    """A compiled step (``step``, :func:`step_body`'s signature) that builds one graph per grad mode.
+
+    A compiled step guards on which inputs require grad, and with autograd on that changes over the
+    first steps (step 0's state does not, step 1's does once it depends on a parameter, a
+    controller's integrator from step 2, ...): each change would build another graph (measured: 3
+    for a stretch). With ``differentiable`` (:func:`differentiable_step` of the rollout's first
+    step) every step's floating state and controller state are made to require grad
+    (:func:`_needing_grad`) before the compiled step sees them — the same at every step, in the
+    forward and in a checkpointed chunk's recomputation.
+    """
+
+    def __init__(self, step: Callable, differentiable: bool):
+        self.step = step
+        self.differentiable = differentiable
+
+    def __call__(self, plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t: torch.Tensor,
+                 ctrl: torch.Tensor | None):
+        if self.differentiable and torch.is_grad_enabled():
+            state, ctl_state, monitor = _needing_grad((state, ctl_state, monitor))
+        return self.step(plant, ctl, state, ctl_state, monitor, t, ctrl)
 
 
 def recorded(res, fields: tuple[str, ...]) -> list[torch.Tensor]:

@@ -10,6 +10,7 @@ stepwise and scan engines), the ``torch.compile`` machinery in :mod:`torchelbow.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import operator
@@ -87,7 +88,7 @@ def check_n_steps(n_steps) -> int:
 
 def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = None, *,
             controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
-            n_steps: int | None = None, start_time: float = 0.0, compile: bool = False,
+            n_steps: int | None = None, start_time: float = 0.0, compile: bool | str = False,
             checkpoint_every: int | None = None, record: Sequence[str] | None = None,
             progress: ProgressFn | None = None) -> Record:
     """Run the torch plant for ``T`` steps.
@@ -99,16 +100,19 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         controller: closed loop: a :class:`Controller` or ``f(obs) -> ctrl (B, U)``; needs ``n_steps``.
         n_steps: closed loop: the number of steps ``T``, in [1, :data:`MAX_STEPS`].
         start_time: time of the first step, s; step ``k`` is at ``start_time + k × timestep``.
-        compile: run the rollout through ``torch.compile`` as one ``scan`` over the steps (the step
-            is compiled once, fused and vectorised along the batch; the loop runs in generated code;
-            forward and backward). The first call for a new dtype/grad mode/structure/recorded
-            fields builds it (tens of seconds on CPU, about twice that with gradients); the build
-            serves every batch size ≥ 2 and every length (a batch of one builds its own). A new
-            process builds again (torch 2.13 does not cache a compiled scan across processes;
-            only its generated C++ is reused, see :func:`torchelbow.sim.compiled.cache_dir`).
-            It pays off for repeated rollouts (fitting, training, sweeps) and long ones, not for one
-            short one. The controller must be traceable without side effects (a pure function of
-            ``obs`` and its state); otherwise the rollout falls back to compiling each step separately.
+        compile: run the steps through ``torch.compile`` (:data:`~torchelbow.sim.compiled.COMPILE_MODES`):
+            ``True`` or ``"step"``: each step one compiled graph (fused, called from a Python loop;
+            forward and backward), built once per machine: the first call for a new dtype, grad
+            mode, batch size, structure and recorded fields builds it (20–30 s on a 2-core CPU with
+            gradients) and stores it in the on-disk cache
+            (:func:`torchelbow.sim.compiled.cache_dir`), from which later processes load it in
+            seconds. ``"scan"``: the whole rollout one compiled ``scan`` (the loop in generated code,
+            vectorised along the batch: about 2x faster per step than ``"step"``), one build per
+            process serving every batch size ≥ 2 and every length (a batch of one builds its own),
+            but built again in every process (minutes with gradients: torch 2.13 does not cache a
+            compiled scan). ``False``: eager. Compiling pays off for repeated rollouts (fitting,
+            training, sweeps) and long ones. The controller must be traceable without side effects
+            (a pure function of ``obs`` and its state); otherwise ``"scan"`` falls back to ``"step"``.
         checkpoint_every: gradient checkpointing: keep only every ``checkpoint_every``-th state for
             backward and recompute the steps in between (memory ∝ T / checkpoint_every instead of T).
         record: the :data:`RECORD_FIELDS` to record (default all); the others are ``None`` in the
@@ -126,6 +130,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
             controls, ``n_steps`` outside its range, or a controller output that is not finite
             (named with its step).
     """
+    mode = _compiled.compile_mode(compile)
     plant.check_state(initial_state)
     B = initial_state.q.shape[0]
     if (controls is None) == (controller is None):
@@ -152,29 +157,38 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     record = check_record_fields(record)
     fields = tuple(f for f in RECORD_FIELDS if (record is None or f in record) and f != "time")
     ctl = as_controller(controller) if controller is not None else None
-    ctl_state = ctl.initial_state(B, plant.dtype, plant.device) if ctl is not None else None
+    ctl_state = engine.unaliased(ctl.initial_state(B, plant.dtype, plant.device)) if ctl is not None else None
     h = plant.timestep
     # the clock is float64 in every dtype (Observation.time); the record keeps the plant's dtype
     times = start_time + float(h) * torch.arange(n_steps, dtype=torch.float64, device=plant.device)
     monitor = engine.initial_monitor(plant, initial_state)
     ckpt = checkpoint_every is not None
     run = None
-    if compile:
+    if mode == "scan":
         try:
             run = _run_scan(plant, ctl, initial_state, ctl_state, monitor, times, controls, fields,
                             checkpoint_every, progress)
         except torch._dynamo.exc.TorchDynamoException as exc:
-            warnings.warn(f"compile=True: the rollout could not be compiled as one scan ({type(exc).__name__}: "
+            warnings.warn(f"compile='scan': the rollout could not be compiled as one scan ({type(exc).__name__}: "
                           f"{str(exc).splitlines()[0] if str(exc) else ''}); compiling each step instead",
                           stacklevel=2)
+            mode = "step"
     if run is None:
-        step = _compiled.compiled_step("body", engine.step_body) if compile else engine.step_body
+        step, context = engine.step_body, None
+        if mode == "step":
+            differentiable = engine.differentiable_step(plant, ctl, initial_state, ctl_state, monitor, times[0],
+                                                        None if controls is None else controls[:, 0])
+            step = engine.UniformGradStep(_compiled.compiled_step("body", engine.step_body), differentiable)
+            context = _compiled.compiled_step_context
+            _announce_step_build(plant, ctl, B, fields, n_steps)
 
         def chunk_fn(*args):
             return engine.stepwise_chunk(*args, step=step)
 
-        run = engine.run_chunks(chunk_fn, plant, ctl, initial_state, ctl_state, monitor, times, controls, fields,
-                                int(checkpoint_every) if ckpt else engine.DEFAULT_CHUNK_STEPS, ckpt, progress)
+        with context() if context is not None else contextlib.nullcontext():
+            run = engine.run_chunks(chunk_fn, plant, ctl, initial_state, ctl_state, monitor, times, controls, fields,
+                                    int(checkpoint_every) if ckpt else engine.DEFAULT_CHUNK_STEPS, ckpt, progress,
+                                    context)
     final, _, (bad_time, left), ys = run
     if ctl is not None and bool(torch.isfinite(bad_time).any()):
         b = int(torch.argmin(bad_time))
@@ -197,7 +211,16 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     return record_
 
 
-_BUILT: set[tuple] = set()  # (batch of one, threads, dtype, grad, fields, open loop) built here (the log line)
+_BUILT: set[tuple] = set()  # the builds this process has announced (the log line)
+
+
+def _announce_step_build(plant, ctl, B: int, fields, n_steps: int) -> None:
+    grad = torch.is_grad_enabled()
+    key = ("step", B, plant.dtype, grad, fields, ctl is None)
+    if key not in _BUILT:
+        _compiled.announce_build("step", "closed loop" if ctl is not None else "open loop", B, plant.dtype, grad,
+                                 n_steps)
+        _BUILT.add(key)
 
 
 def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress):
@@ -208,9 +231,9 @@ def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, ch
     chunk = T if checkpoint_every is None else int(checkpoint_every)
     threads = _compiled.scan_threads(B)
     # batch size and length are dynamic; a batch of one and each thread count build their own
-    key = (B == 1, threads, plant.dtype, grad, fields, ctl is None)
+    key = ("scan", B == 1, threads, plant.dtype, grad, fields, ctl is None)
     if key not in _BUILT:
-        _compiled.announce_build("closed loop" if ctl is not None else "open loop", B, plant.dtype, grad, chunk)
+        _compiled.announce_build("scan", "closed loop" if ctl is not None else "open loop", B, plant.dtype, grad, chunk)
         _BUILT.add(key)
     context = lambda: _compiled.compiled_run_context(threads)  # noqa: E731
     with context():
