@@ -162,7 +162,6 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     # the clock is float64 in every dtype (Observation.time); the record keeps the plant's dtype
     times = start_time + float(h) * torch.arange(n_steps, dtype=torch.float64, device=plant.device)
     monitor = engine.initial_monitor(plant, initial_state)
-    ckpt = checkpoint_every is not None
     run = None
     if mode == "scan":
         try:
@@ -174,21 +173,8 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
                           stacklevel=2)
             mode = "step"
     if run is None:
-        step, context = engine.step_body, None
-        if mode == "step":
-            differentiable = engine.differentiable_step(plant, ctl, initial_state, ctl_state, monitor, times[0],
-                                                        None if controls is None else controls[:, 0])
-            step = engine.UniformGradStep(_compiled.compiled_step("body", engine.step_body), differentiable)
-            context = _compiled.compiled_step_context
-            _announce_step_build(plant, ctl, B, fields, n_steps)
-
-        def chunk_fn(*args):
-            return engine.stepwise_chunk(*args, step=step)
-
-        with context() if context is not None else contextlib.nullcontext():
-            run = engine.run_chunks(chunk_fn, plant, ctl, initial_state, ctl_state, monitor, times, controls, fields,
-                                    int(checkpoint_every) if ckpt else engine.DEFAULT_CHUNK_STEPS, ckpt, progress,
-                                    context)
+        run = _run_stepwise(plant, ctl, initial_state, ctl_state, monitor, times, controls, fields,
+                            checkpoint_every, progress, compiled=mode == "step")
     final, _, (bad_time, left), ys = run
     if ctl is not None and bool(torch.isfinite(bad_time).any()):
         b = int(torch.argmin(bad_time))
@@ -221,6 +207,27 @@ def _announce_step_build(plant, ctl, B: int, fields, n_steps: int) -> None:
         _compiled.announce_build("step", "closed loop" if ctl is not None else "open loop", B, plant.dtype, grad,
                                  n_steps)
         _BUILT.add(key)
+
+
+def _run_stepwise(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress,
+                  compiled: bool):
+    """The eager engine, or with ``compiled`` the ``"step"`` engine: a Python loop over the step body."""
+    ckpt = checkpoint_every is not None
+    step, context = engine.step_body, None
+    if compiled:
+        differentiable = engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0],
+                                                    None if controls is None else controls[:, 0])
+        step = engine.UniformGradStep(_compiled.compiled_step("body", engine.step_body), differentiable)
+        context = _compiled.compiled_step_context
+        _announce_step_build(plant, ctl, state.q.shape[0], fields, times.shape[0])
+
+    def chunk_fn(*args):
+        return engine.stepwise_chunk(*args, step=step)
+
+    with context() if context is not None else contextlib.nullcontext():
+        return engine.run_chunks(chunk_fn, plant, ctl, state, ctl_state, monitor, times, controls, fields,
+                                 int(checkpoint_every) if ckpt else engine.DEFAULT_CHUNK_STEPS, ckpt, progress,
+                                 context)
 
 
 def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress):
