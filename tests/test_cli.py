@@ -145,6 +145,7 @@ BAD = [
     (["--reflex-period-ms", "3"], ["--reflex-period-ms", "0.002 s"]),
     (["--torque-limit-nm", "0"], ["--torque-limit-nm", "> 0"]),
     (["--backend", "mujoco", "--dtype", "float32"], ["--backend mujoco", "float64"]),
+    (["--backend", "mujoco", "--compile", "step"], ["--compile step", "--backend mujoco"]),
     (["--device", "warp-drive"], ["--device"]),
     (["--model", "spastic"], ["--model", "invalid choice"]),
     (["--velocities", "90", "--trajectory", "TRAJ:time_s,angle_deg\n0,80\n1,100\n"], ["--trajectory", "--velocities"]),

@@ -345,15 +345,19 @@ def _dtype(variant: str) -> torch.dtype:
     return torch.float64 if variant.endswith("float64") else torch.float32
 
 
+#: a torch variant's engine (its name's prefix) -> (``rollout``'s ``compile``, the tables' name)
+_ENGINES = {"eager": (False, "eager"), "step": ("step", "compiled step"), "compiled": ("scan", "compiled scan")}
+
+
 def _label(variant: str) -> str:
     """A torch variant as the tables name it: "eager float64", "compiled step float32", "compiled scan float64"."""
     kind, dtype = variant.split("_", 1)
-    return {"eager": "eager", "step": "compiled step", "compiled": "compiled scan"}[kind] + f" {dtype}"
+    return f"{_ENGINES[kind][1]} {dtype}"
 
 
 def _compile(variant: str) -> bool | str:
     """``rollout``'s ``compile`` of a torch variant: ``eager_*`` False, ``step_*`` "step", ``compiled_*`` "scan"."""
-    return {"eager": False, "step": "step", "compiled": "scan"}[variant.split("_")[0]]
+    return _ENGINES[variant.split("_", 1)[0]][0]
 
 
 def _timed(fn: Callable[[], object]) -> tuple[float, object]:

@@ -249,4 +249,7 @@ def resolve_dtype_device(args: argparse.Namespace):
         device = resolve_device(args.device)
     if getattr(args, "backend", "torch") == "mujoco" and (dtype != torch.float64 or device.type != "cpu"):
         raise CLIError("--backend mujoco runs in float64 on the CPU: use --dtype float64 --device cpu")
+    if getattr(args, "backend", "torch") == "mujoco" and getattr(args, "compile", "off") != "off":
+        raise CLIError(f"--compile {args.compile} compiles the torch backend; --backend mujoco steps MuJoCo: drop "
+                       "--compile (or use --backend torch)")
     return dtype, device

@@ -47,7 +47,7 @@ def simulate(trials, protocol, args: argparse.Namespace, plant, dtype, device, t
     with torch.no_grad(), warnings.catch_warnings(record=True) as caught, \
             StepBar(f"simulating {len(trials)} trials ({args.backend})", enabled=not args.no_progress) as bar:
         warnings.simplefilter("always")
-        compile = {"off": False}.get(args.compile, args.compile) if args.backend == "torch" else False
+        compile = False if args.compile == "off" else args.compile  # only "off" with --backend mujoco (options)
         result = run_stretch(trials, protocol, simulator=args.backend, plant=plant, trajectory=trajectory, law=law,
                              dtype=dtype, device=device, progress=bar, compile=compile)
     return result, time.perf_counter() - t0, [str(w.message) for w in caught]

@@ -156,41 +156,12 @@ def scan_threads(batch: int) -> int:
 
 
 @contextlib.contextmanager
-def compiled_run_context(threads: int) -> Iterator[None]:
-    """Run compiled rollout code with ``threads`` torch threads, without cyclic GC (the generated
-    loop allocates per step; GC passes cost ~10 % at large batch), with dynamo's
-    ``capture_scalar_outputs`` (the scan's length), ``specialize_float`` (a dynamic build would
-    otherwise turn Python float constants such as the timestep into float32 inputs: 1e-6 N·m off
-    eager in float64), no duck sizing (a batch equal to a static size, e.g. 3 reflex muscles,
-    would otherwise be specialised) and a recompile limit of at least :data:`MIN_RECOMPILE_LIMIT`.
-    Every setting is restored on exit, also after an exception."""
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
-    before = torch.get_num_threads()
-    gc_was_enabled = gc.isenabled()
-    limit = max(torch._dynamo.config.recompile_limit, MIN_RECOMPILE_LIMIT)
-    gc.disable()
-    try:
-        if threads != before:
-            torch.set_num_threads(threads)
-        from torch.fx.experimental import _config as fx_config
-
-        with torch._dynamo.config.patch(capture_scalar_outputs=True, recompile_limit=limit, specialize_float=True), \
-                fx_config.patch(use_duck_shape=False):
-            yield
-    finally:
-        if torch.get_num_threads() != before:
-            torch.set_num_threads(before)
-        if gc_was_enabled:
-            gc.enable()
-
-
-@contextlib.contextmanager
 def compiled_step_context() -> Iterator[None]:
-    """Run ``"step"``-engine code without cyclic GC (a step allocates its saved buffers; GC passes
-    then cost time) and with a recompile limit of at least :data:`MIN_RECOMPILE_LIMIT` (one graph
-    per batch size and structure; past dynamo's default of 8 it would silently run eagerly). Both
-    restored on exit, also after an exception."""
+    """Run compiled code without cyclic GC (compiled steps allocate their buffers every step; GC
+    passes cost ~10 % at large batch) and with a recompile limit of at least
+    :data:`MIN_RECOMPILE_LIMIT` (one graph per batch size and structure for the ``"step"`` engine;
+    past dynamo's default of 8 it would silently run eagerly). Both restored on exit, also after an
+    exception. The ``"step"`` engine's context; :func:`compiled_run_context` adds the scan's."""
     gc_was_enabled = gc.isenabled()
     limit = max(torch._dynamo.config.recompile_limit, MIN_RECOMPILE_LIMIT)
     gc.disable()
@@ -200,6 +171,32 @@ def compiled_step_context() -> Iterator[None]:
     finally:
         if gc_was_enabled:
             gc.enable()
+
+
+@contextlib.contextmanager
+def compiled_run_context(threads: int) -> Iterator[None]:
+    """Run compiled rollout code (the scan) with ``threads`` torch threads, the settings of
+    :func:`compiled_step_context` (no cyclic GC, a recompile limit of at least
+    :data:`MIN_RECOMPILE_LIMIT`), and dynamo's ``capture_scalar_outputs`` (the scan's length),
+    ``specialize_float`` (a dynamic build would otherwise turn Python float constants such as the
+    timestep into float32 inputs: 1e-6 N·m off eager in float64) and no duck sizing (a batch equal
+    to a static size, e.g. 3 reflex muscles, would otherwise be specialised). Every setting is
+    restored on exit, also after an exception."""
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    before = torch.get_num_threads()
+    try:
+        if threads != before:
+            torch.set_num_threads(threads)
+        from torch.fx.experimental import _config as fx_config
+
+        with compiled_step_context(), \
+                torch._dynamo.config.patch(capture_scalar_outputs=True, specialize_float=True), \
+                fx_config.patch(use_duck_shape=False):
+            yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
 
 
 @functools.cache

@@ -22,7 +22,8 @@ import torch.utils.checkpoint
 from torchelbow.sim.record import OBS_FIELDS, STEP_FIELDS
 from torchelbow.sim.state import PlantState
 
-__all__ = ["step_body", "unaliased", "differentiable_step", "UniformGradStep", "initial_monitor", "run_chunks", "stepwise_chunk", "scan_chunk", "DEFAULT_CHUNK_STEPS"]
+__all__ = ["step_body", "unaliased", "differentiable_step", "UniformGradStep", "initial_monitor", "run_chunks",
+           "stepwise_chunk", "scan_chunk", "DEFAULT_CHUNK_STEPS"]
 
 #: steps per chunk of an eager rollout without checkpointing (how often ``progress`` is called)
 DEFAULT_CHUNK_STEPS = 100
@@ -129,7 +130,7 @@ class UniformGradStep:
 
     def __call__(self, plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t: torch.Tensor,
                  ctrl: torch.Tensor | None):
-        if self.differentiable and torch.is_grad_enabled():
+        if self.differentiable:
             state, ctl_state, monitor = _needing_grad((state, ctl_state, monitor))
         return self.step(plant, ctl, state, ctl_state, monitor, t, ctrl)
 

@@ -200,12 +200,10 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
 _BUILT: set[tuple] = set()  # the builds this process has announced (the log line)
 
 
-def _announce_step_build(plant, ctl, B: int, fields, n_steps: int) -> None:
-    grad = torch.is_grad_enabled()
-    key = ("step", B, plant.dtype, grad, fields, ctl is None)
+def _announce_once(key: tuple, engine: str, ctl, B: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
+    """Log a build of ``engine`` the first time this process runs a rollout of build ``key``."""
     if key not in _BUILT:
-        _compiled.announce_build("step", "closed loop" if ctl is not None else "open loop", B, plant.dtype, grad,
-                                 n_steps)
+        _compiled.announce_build(engine, "closed loop" if ctl is not None else "open loop", B, dtype, grad, steps)
         _BUILT.add(key)
 
 
@@ -219,7 +217,10 @@ def _run_stepwise(plant, ctl, state, ctl_state, monitor, times, controls, fields
                                                     None if controls is None else controls[:, 0])
         step = engine.UniformGradStep(_compiled.compiled_step("body", engine.step_body), differentiable)
         context = _compiled.compiled_step_context
-        _announce_step_build(plant, ctl, state.q.shape[0], fields, times.shape[0])
+        B, grad = state.q.shape[0], torch.is_grad_enabled()
+        # static shapes: each batch size is a build of its own
+        _announce_once(("step", B, plant.dtype, grad, fields, ctl is None), "step", ctl, B, plant.dtype, grad,
+                       times.shape[0])
 
     def chunk_fn(*args):
         return engine.stepwise_chunk(*args, step=step)
@@ -238,10 +239,8 @@ def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, ch
     chunk = T if checkpoint_every is None else int(checkpoint_every)
     threads = _compiled.scan_threads(B)
     # batch size and length are dynamic; a batch of one and each thread count build their own
-    key = ("scan", B == 1, threads, plant.dtype, grad, fields, ctl is None)
-    if key not in _BUILT:
-        _compiled.announce_build("scan", "closed loop" if ctl is not None else "open loop", B, plant.dtype, grad, chunk)
-        _BUILT.add(key)
+    _announce_once(("scan", B == 1, threads, plant.dtype, grad, fields, ctl is None), "scan", ctl, B, plant.dtype,
+                   grad, chunk)
     context = lambda: _compiled.compiled_run_context(threads)  # noqa: E731
     with context():
         return engine.run_chunks(fn, plant, ctl, state, ctl_state, monitor, times, controls, fields, chunk,
