@@ -487,7 +487,8 @@ def test_cli_bad_options(tmp_path, capsys):
     cases = [(["--velocity", "90", "--velocity", "60"], "one --velocity per --reference"),
              (["--velocity", "90", "--initial", "gain=2,lambda=0.3"], "unknown parameter(s) ['lambda']"),
              (["--velocity", "90", "--initial", "gain"], "NAME=VALUE"),
-             (["--velocity", "90", "--params", "gain_lenght"], "unknown reflex parameter")]
+             (["--velocity", "90", "--params", "gain_lenght"], "unknown reflex parameter"),
+             (["--velocity", "90", "--compile", "scan"], "argument --no-compile: not allowed with argument --compile")]
     for extra, message in cases:
         rc = main(["fit", "--reference", ref, *extra, "--iterations", "0", "--no-compile", *SHORT_ARGS,
                    "--out", str(tmp_path / "o")])

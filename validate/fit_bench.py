@@ -43,6 +43,7 @@ the default run takes ≈ 15–20 min on a 2-core CPU.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -75,14 +76,20 @@ MANY_TRUTH = {
 }
 
 
+@contextlib.contextmanager
+def _compiled_as(loss: StretchLoss, compile: bool | str):
+    """``loss`` with its rollouts' ``compile`` set to ``compile`` inside the block, restored after."""
+    before, loss.compile = loss.compile, compile
+    try:
+        yield loss
+    finally:
+        loss.compile = before
+
+
 def _eager_rmse(loss: StretchLoss, values: torch.Tensor) -> torch.Tensor:
     """The loss without gradient and without compiling (one-off evaluations)."""
-    compiled, loss.compile = loss.compile, False
-    try:
-        with torch.no_grad():
-            return loss(values)
-    finally:
-        loss.compile = compiled
+    with _compiled_as(loss, False), torch.no_grad():
+        return loss(values)
 
 
 def mcpherson_problem(compile: bool | str = True, profile: str = "custom"):
@@ -204,12 +211,10 @@ def _bench(name: str, loss: StretchLoss, initial: dict, cfg: FitConfig, args, tr
     budget = dict(time_budget_s=factor * grad_wall) if args.budget == "time" else dict(eval_budget=grad_sets)
     # CMA-ES evaluates large no-grad batches many times: it runs on its own best engine (the scan,
     # vectorised along the batch; its build counts in its time)
-    grad_compile, loss.compile = loss.compile, (args.cma_compile if loss.compile else False)
-    try:
+    cma_compile = args.cma_compile if loss.compile else False
+    with _compiled_as(loss, cma_compile):
         cma_res = run_cma(loss, initial, popsize=args.popsize, seed=cfg.seed, **budget)
-    finally:
-        loss.compile = grad_compile
-    cma_res["compile"] = loss.compile and args.cma_compile
+    cma_res["compile"] = cma_compile
     # read from its per-generation history: its best RMSE by the time the gradient fit had
     # finished, and when it first reached the gradient fit's RMSE (None: never within its budget)
     history = list(zip(cma_res["history"], cma_res["history_wall_s"]))
@@ -297,8 +302,9 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default=None,
                    help="several seeds, comma-separated (e.g. 0,1,2): each case runs once per seed and the spread "
                         "(median, min, max, std of RMSE and wall time) is printed; overrides --seed")
-    p.add_argument("--no-compile", action="store_true", help="eager rollouts")
-    p.add_argument("--compile", choices=("step", "scan"), default="step",
+    engine = p.add_mutually_exclusive_group()  # --no-compile and an engine contradict each other
+    engine.add_argument("--no-compile", action="store_true", help="eager rollouts")
+    engine.add_argument("--compile", choices=("step", "scan"), default="step",
                    help="the gradient fit's compiled engine (rollout's compile=): step (cached on disk, the default) "
                         "or scan")
     p.add_argument("--cma-compile", choices=("step", "scan"), default="scan",

@@ -68,11 +68,12 @@ def register(subparsers) -> None:
     o.add_argument("--restarts", type=int, default=None,
                    help=f"random restarts run as one batch (default {defaults['restarts']})")
     o.add_argument("--seed", type=int, default=None, help=f"seed of the restarts (default {defaults['seed']})")
-    o.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
-    o.add_argument("--compile", choices=("step", "scan"), default="step",
-                   help="the compiled engine: step (each step one graph, built once per machine and cached on "
-                        "disk; default) or scan (the whole rollout one graph: faster per step, built again in "
-                        "every process)")
+    engine = o.add_mutually_exclusive_group()  # --no-compile and an engine contradict each other
+    engine.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
+    engine.add_argument("--compile", choices=("step", "scan"), default="step",
+                        help="the compiled engine: step (each step one graph, built once per machine and cached on "
+                             "disk; default) or scan (the whole rollout one graph: faster per step, built again in "
+                             "every process)")
     o.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
                    help="gradient checkpointing every STEPS plant steps, ≥ 1 (less memory, more compute)")
     add_protocol_options(f, velocities=None, backend=False, profile_default=PROFILE_DEFAULT)
