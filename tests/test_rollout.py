@@ -227,6 +227,47 @@ def test_step_engine_matches_eager_with_one_graph_per_grad_mode():
     assert torch.equal(loss_again, loss_c)
 
 
+def test_needing_grad_promotes_exactly_the_floating_tensors_that_do_not_require_grad():
+    """engine._needing_grad walks tuples, named tuples, lists and dicts itself and other pytree
+    nodes by tree_map: the same tree back, each floating tensor that did not require grad now a
+    detached copy that does (same values), every other leaf the same object."""
+    from dataclasses import dataclass
+
+    from torch.utils._pytree import register_dataclass, tree_flatten
+
+    from torchelbow.control.robot import PositionControllerState
+    from torchelbow.sim.engine import _needing_grad
+    from torchelbow.sim.state import PlantState
+
+    @dataclass
+    class Custom:  # a pytree node the fast path does not know
+        hidden: torch.Tensor
+
+    register_dataclass(Custom, field_names=["hidden"], drop_field_names=[])
+    B = 3
+    grad_x = torch.ones(B, dtype=F64, requires_grad=True) * 2.0  # requires grad, non-leaf
+    plain = torch.arange(B, dtype=F64)
+    state = PlantState(grad_x, plain, torch.zeros(6, B, dtype=torch.float32))
+    ctl = (PositionControllerState(*(torch.full((B,), float(i), dtype=F64) for i in range(6)), torch.tensor(True)),
+           [torch.tensor(3), {"buf": torch.zeros(4, B, dtype=F64)}, None, 1.5], Custom(torch.ones(2, B, dtype=F64)))
+    tree = (state, ctl, (plain, torch.zeros(B, dtype=torch.long)))
+    out = _needing_grad(tree)
+    flat_in, spec_in = tree_flatten(tree)
+    flat_out, spec_out = tree_flatten(out)
+    assert spec_out == spec_in
+    assert isinstance(out[0], PlantState) and isinstance(out[1][0], PositionControllerState)
+    assert isinstance(out[1][2], Custom)
+    promoted = 0
+    for a, b in zip(flat_in, flat_out):
+        if isinstance(a, torch.Tensor) and a.is_floating_point() and not a.requires_grad:
+            assert b is not a and b.requires_grad and b.is_leaf and torch.equal(b.detach(), a)
+            promoted += 1
+        else:
+            assert b is a
+    assert promoted == 11  # qdot, act, the 6 PID fields, the dict's buffer, Custom.hidden, the monitor's first
+    assert not plain.requires_grad  # the input is untouched
+
+
 _STEP_CHILD = """
 import json, torch
 from torch._dynamo.utils import counters

@@ -206,7 +206,9 @@ def run(args: argparse.Namespace) -> int:
         (run_dir.path / "fit.json").write_text(json.dumps(doc, indent=2))
         best = torch.tensor([[result.params[p.name] for p in params]], dtype=dtype, device=device)
         start = torch.tensor([[initial[p.name] for p in params]], dtype=dtype, device=device)
-        plot_fit(curves, loss.reflex_curves(best), loss.reflex_curves(start), result, run_dir.path / "fit.png",
+        # both parameter sets in one rollout (its cost is per step, nearly not per trial)
+        both = loss.reflex_curves(torch.cat([best, start]))
+        plot_fit(curves, both[:len(curves)], both[len(curves):], result, run_dir.path / "fit.png",
                  profile=protocol.profile)
     print(f"fitted {', '.join(f'{k} = {v:.4g}' for k, v in result.params.items())}: RMSE {result.rmse_nm:.3f} N·m "
           f"(initial {result.initial_rmse_nm:.3f}) in {result.iterations} iterations, {doc['wall_s']:.1f} s")

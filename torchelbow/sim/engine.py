@@ -5,7 +5,7 @@
 * :func:`run_chunks` — the steps in chunks: gradient checkpointing per chunk, progress after each.
 * engines, each ``(plant, ctl, state, ctl_state, monitor, times, controls, fields) -> (state,
   ctl_state, monitor, ys)`` for one chunk (``ys``: the recorded fields, each (n, B, ...)):
-  :func:`stepwise_chunk` (a Python loop over :func:`step_body`, each step optionally compiled) and
+  :func:`stepwise_chunk` (a Python loop over :func:`kept_step`, each step optionally compiled) and
   :func:`scan_chunk` (one ``scan`` over :func:`step_body`, compiled by ``torch.compile``: the loop
   runs in generated code; autograd goes through scan's reverse scan).
 """
@@ -22,7 +22,7 @@ import torch.utils.checkpoint
 from torchelbow.sim.record import OBS_FIELDS, STEP_FIELDS
 from torchelbow.sim.state import PlantState
 
-__all__ = ["step_body", "unaliased", "differentiable_step", "UniformGradStep", "initial_monitor", "run_chunks",
+__all__ = ["step_body", "kept_step", "unaliased", "differentiable_step", "UniformGradStep", "initial_monitor", "run_chunks",
            "stepwise_chunk", "scan_chunk", "DEFAULT_CHUNK_STEPS"]
 
 #: steps per chunk of an eager rollout without checkpointing (how often ``progress`` is called)
@@ -82,18 +82,38 @@ def step_body(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t
     return res, ctl_state, (bad_time, left)
 
 
+def kept_step(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t: torch.Tensor,
+              ctrl: torch.Tensor | None, fields: tuple[str, ...]):
+    """:func:`step_body` returning only what a rollout keeps: ``(next_state, ctl_state, monitor,
+    recorded)``, ``recorded`` the values of ``fields`` (see :func:`recorded`). Compiled, the step's
+    graph then has no outputs nobody reads (the full step result is ~3x as many tensors, each an
+    allocation per step and, with autograd, a gradient input of the backward)."""
+    res, ctl_state, monitor = step_body(plant, ctl, state, ctl_state, monitor, t, ctrl)
+    return res.next_state, ctl_state, monitor, recorded(res, fields)
+
+
 def _needing_grad(tree: Any) -> Any:
     """``tree`` with each floating tensor that does not require grad replaced by a detached copy that
     does (a tensor that does not require grad has no gradient path to anything, so this changes no
-    gradient; it only makes the pattern the same at every step)."""
+    gradient; it only makes the pattern the same at every step).
+
+    Runs every step: tuples (named ones included), lists and dicts are walked here (15 µs instead
+    of ``tree_map``'s 42 µs for a PID + reflex state), other pytree nodes by ``tree_map``."""
+    if isinstance(tree, torch.Tensor):
+        if tree.is_floating_point() and not tree.requires_grad:
+            return tree.detach().requires_grad_(True)
+        return tree
+    if tree is None or isinstance(tree, (bool, int, float, str)):
+        return tree
+    if type(tree) is tuple or type(tree) is list:
+        return type(tree)(_needing_grad(x) for x in tree)
+    if isinstance(tree, tuple) and hasattr(tree, "_fields"):  # a NamedTuple
+        return type(tree)(*(_needing_grad(x) for x in tree))
+    if type(tree) is dict:
+        return {k: _needing_grad(v) for k, v in tree.items()}
     from torch.utils._pytree import tree_map
 
-    def need(x):
-        if isinstance(x, torch.Tensor) and x.is_floating_point() and not x.requires_grad:
-            return x.detach().requires_grad_(True)
-        return x
-
-    return tree_map(need, tree)
+    return tree_map(lambda x: _needing_grad(x) if isinstance(x, torch.Tensor) else x, tree)
 
 
 def _any_requires_grad(tree: Any) -> bool:
@@ -113,7 +133,7 @@ def differentiable_step(plant, ctl, state: PlantState, ctl_state: Any, monitor: 
 
 
 class UniformGradStep:
-    """A compiled step (``step``, :func:`step_body`'s signature) that builds one graph per grad mode.
+    """A compiled step (``step``, :func:`kept_step`'s signature) that builds one graph per grad mode.
 
     A compiled step guards on which inputs require grad, and with autograd on that changes over the
     first steps (step 0's state does not, step 1's does once it depends on a parameter, a
@@ -129,10 +149,10 @@ class UniformGradStep:
         self.differentiable = differentiable
 
     def __call__(self, plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, t: torch.Tensor,
-                 ctrl: torch.Tensor | None):
+                 ctrl: torch.Tensor | None, fields: tuple[str, ...]):
         if self.differentiable:
             state, ctl_state, monitor = _needing_grad((state, ctl_state, monitor))
-        return self.step(plant, ctl, state, ctl_state, monitor, t, ctrl)
+        return self.step(plant, ctl, state, ctl_state, monitor, t, ctrl, fields)
 
 
 def recorded(res, fields: tuple[str, ...]) -> list[torch.Tensor]:
@@ -185,14 +205,13 @@ class _nothing:
 
 # ----------------------------------------------------------------------------- stepwise engine
 def stepwise_chunk(plant, ctl, state: PlantState, ctl_state: Any, monitor: Monitor, times: torch.Tensor,
-                   controls: torch.Tensor | None, fields: tuple[str, ...], step: Callable = step_body):
-    """The steps of ``times`` one Python iteration each (``step``: :func:`step_body` or its compiled form)."""
+                   controls: torch.Tensor | None, fields: tuple[str, ...], step: Callable = kept_step):
+    """The steps of ``times`` one Python iteration each (``step``: :func:`kept_step` or its compiled form)."""
     rows: list[list[torch.Tensor]] = []
     for k in range(times.shape[0]):
-        res, ctl_state, monitor = step(plant, ctl, state, ctl_state, monitor, times[k],
-                                       None if controls is None else controls[:, k])
-        state = res.next_state
-        rows.append(recorded(res, fields))
+        state, ctl_state, monitor, row = step(plant, ctl, state, ctl_state, monitor, times[k],
+                                              None if controls is None else controls[:, k], fields)
+        rows.append(row)
     ys = [torch.stack(col, 0) for col in zip(*rows)] if rows and rows[0] else []
     return state, ctl_state, monitor, ys
 

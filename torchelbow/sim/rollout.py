@@ -211,11 +211,11 @@ def _run_stepwise(plant, ctl, state, ctl_state, monitor, times, controls, fields
                   compiled: bool):
     """The eager engine, or with ``compiled`` the ``"step"`` engine: a Python loop over the step body."""
     ckpt = checkpoint_every is not None
-    step, context = engine.step_body, None
+    step, context = engine.kept_step, None
     if compiled:
         differentiable = engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0],
                                                     None if controls is None else controls[:, 0])
-        step = engine.UniformGradStep(_compiled.compiled_step("body", engine.step_body), differentiable)
+        step = engine.UniformGradStep(_compiled.compiled_step("kept", engine.kept_step), differentiable)
         context = _compiled.compiled_step_context
         B, grad = state.q.shape[0], torch.is_grad_enabled()
         # static shapes: each batch size is a build of its own
