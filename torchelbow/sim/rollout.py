@@ -103,7 +103,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         compile: run the steps through ``torch.compile`` (:data:`~torchelbow.sim.compiled.COMPILE_MODES`):
             ``True`` or ``"step"``: each step one compiled graph (fused, called from a Python loop;
             forward and backward), built once per machine: the first call for a new dtype, grad
-            mode, batch size, structure and recorded fields builds it (20–30 s on a 2-core CPU with
+            mode, batch size, structure and recorded fields builds it (17–45 s on a 2-core CPU with
             gradients) and stores it in the on-disk cache
             (:func:`torchelbow.sim.compiled.cache_dir`), from which later processes load it in
             seconds. ``"scan"``: the whole rollout one compiled ``scan`` (the loop in generated code,
