@@ -42,6 +42,7 @@ from torchelbow.experiment.fitting import (
     default_fit_parameters,
     fit_reflex,
     load_reference_csv,
+    safe_sqrt,
 )
 from torchelbow.experiment.protocol import StretchProtocol
 from torchelbow.experiment.reference import read_angle_torque_csv
@@ -159,6 +160,31 @@ def test_fit_recovers_known_parameters(generator, gain, threshold, start_gain, s
     assert result.rmse_nm < result.initial_rmse_nm, msg
     assert abs(result.params["gain"] - gain) <= GAIN_TOL, msg
     assert abs(result.params["threshold"] - threshold) <= THRESHOLD_TOL, msg
+
+
+def test_an_exact_fit_has_a_zero_gradient_not_nan(generator):
+    # found by test_fit_recovers_known_parameters: L-BFGS reached the generating parameters bit for bit
+    # (iteration 17), the RMSE was exactly 0, and the gradient of RMSE² through sqrt was 0 · inf = NaN,
+    # so a converged fit ended as "diverged"
+    values = [1.5012688427049818, 0.054202231278230074]
+    reference = _generate(generator, values)
+    loss = StretchLoss(_curves(reference), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                       compile=True, passive=generator.passive)
+    truth = torch.tensor([values], dtype=torch.float64, requires_grad=True)
+    rmse = loss(truth)
+    assert float(rmse.detach()) == 0.0
+    (grad,) = torch.autograd.grad(rmse.pow(2).sum(), truth)
+    assert torch.equal(grad, torch.zeros_like(grad))
+
+
+def test_safe_sqrt_is_sqrt_with_a_zero_gradient_at_zero():
+    x = torch.tensor([0.0, 1e-300, 2e-12, 0.25, 3.0], dtype=torch.float64, requires_grad=True)
+    y = safe_sqrt(x)
+    ref = torch.sqrt(x.detach())
+    assert torch.equal(y.detach(), ref)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    assert g[0] == 0.0 and torch.equal(g[1:], 0.5 / ref[1:])
+    assert torch.autograd.gradcheck(safe_sqrt, (torch.tensor([0.3, 2.0, 7.5], dtype=torch.float64, requires_grad=True),))
 
 
 # ---------------------------------------------------------------------------------------------- API pieces

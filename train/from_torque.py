@@ -49,6 +49,7 @@ from torchelbow.experiment.fitting import (
     default_fit_parameters,
     fit_reflex,
     interpolate_on_ramp,
+    safe_sqrt,
 )
 from torchelbow.experiment.protocol import StretchProtocol, StretchResult, Trial, run_stretch
 from torchelbow.sim.plant import ElbowPlant
@@ -193,12 +194,12 @@ class JointStretchLoss:
                 sub = _rows(res, a, b)
                 pred = interpolate_on_ramp(sub, loss.ref_angle, loss.reflex_torque(sub))
                 err = (pred - loss.ref_reflex) * loss.weights
-                row.append(torch.sqrt(err.pow(2).sum() / loss.n_used))
+                row.append(safe_sqrt(err.pow(2).sum() / loss.n_used))
             series.append(torch.stack(row))
         return torch.stack(series)
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
-        return torch.sqrt(self.per_loss_rmse(values).pow(2).sum(dim=1))
+        return safe_sqrt(self.per_loss_rmse(values).pow(2).sum(dim=1))
 
 
 def _rows(result: StretchResult, a: int, b: int) -> StretchResult:

@@ -85,6 +85,7 @@ from torchelbow.experiment.lbfgs import batched_lbfgs
 from torchelbow.experiment.reference import ReferenceCurveError, read_angle_torque_csv
 
 __all__ = [
+    "safe_sqrt",
     "ReferenceCurveError",
     "ReferenceCurve",
     "load_reference_csv",
@@ -542,11 +543,20 @@ class StretchLoss:
     def rmse_from(self, result) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m of a :meth:`simulate` result (what :meth:`__call__` returns)."""
         err = (self.predict_from(result) - self.ref_reflex) * self.weights
-        return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
+        return safe_sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves."""
         return self.rmse_from(self.simulate(values))
+
+
+def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(x)`` (x ≥ 0) whose gradient at ``x = 0`` is 0 instead of inf: an RMSE of exactly zero
+    (a fit that reproduces a synthetic curve bit for bit) is the loss' minimum, and the optimiser,
+    which minimises RMSE², would otherwise get ``0 · inf = NaN`` there. Equal to ``torch.sqrt``
+    (value and gradient) wherever ``x > 0``."""
+    positive = x > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), torch.zeros_like(x))
 
 
 def interpolate_on_ramp(result, angles_deg: torch.Tensor, series: torch.Tensor | None = None) -> torch.Tensor:
