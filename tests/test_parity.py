@@ -58,6 +58,33 @@ TOL_ROLLOUT = {
     "joint_torque": 5e-10,  # N·m, measured 7.1e-12
     "qacc": 5e-9,  # rad/s², measured 7.5e-11
 }
+# Next to a wrap switch (within SWITCH_WINDOW_RAD of the angle where a tendon starts or stops
+# wrapping) the wrapped path's arc angle is acos of a cosine within round-off of 1: acos(1 - e) is
+# ~sqrt(2 e), so the cosine's last-bit differences between MuJoCo's and torch's arithmetic become
+# radius * sqrt(2 * ulps * eps) of tendon length there (TRI_wrap, 1.6 cm: 3.4e-10 m for one ulp;
+# measured 3.2e-10 m at 2e-8 rad from the switch, 1.9e-12 m at 5e-7 rad, 1.9e-13 m at 1e-5 rad, 5e-14 m
+# at 5e-5 rad; the force, ~6.5e3 N per m of length, meets the one-step 5e-10 N at ~5e-5 rad).
+# Rollouts that come that close are compared by test_geometry_next_to_the_wrap_switches instead.
+SWITCH_WINDOW_RAD = 1e-4
+SWITCH_ULPS = 4  # the bound allows the cosine 4 ulps apart (measured: about 1)
+# one step within SWITCH_WINDOW_RAD of a switch: the length error's effect on the rest (measured up to
+# 9.8e-13 m/rad, 2.1e-6 N, 7.2e-8 N·m, 7.5e-7 rad/s² over 2,800 angles per switch, activation 0.1–0.3)
+TOL_NEAR_SWITCH = {
+    "muscle_moment": 5e-12,  # m/rad
+    "actuator_force": 1e-5,  # N
+    "joint_torque": 3e-7,  # N·m
+    "qacc": 3e-6,  # rad/s²
+}
+
+
+def _far_from_switches(q: torch.Tensor, switches: list[dict]) -> torch.Tensor:
+    """(B,) rollouts whose angle ``q`` (B, T) never comes within SWITCH_WINDOW_RAD of a wrap switch."""
+    far = torch.ones(q.shape[0], dtype=torch.bool)
+    for s in switches:
+        far &= ((q - 0.5 * (s["below"] + s["above"])).abs() >= SWITCH_WINDOW_RAD).all(1)
+    return far
+
+
 # closed loop (PD on the exo), 1000 steps, fixed inputs (measured max over both gravity settings)
 TOL_CLOSED = {
     "q": 5e-13,  # rad, measured 3.3e-15
@@ -90,8 +117,10 @@ finite = dict(allow_nan=False, allow_infinity=False)
     excitation=st.lists(st.floats(-0.1, 1.1, **finite), min_size=6, max_size=6),
     exo=st.floats(-3.0, 3.0, **finite),
 )
-def test_one_step(plants, mujocos, gravity, q, qdot, act, excitation, exo):
+def test_one_step(plants, mujocos, wrap_switches, gravity, q, qdot, act, excitation, exo):
     plant, mj = plants[gravity], mujocos[gravity]
+    # next to a wrap switch the geometry is ill-conditioned: test_geometry_next_to_the_wrap_switches
+    assume(bool(_far_from_switches(torch.tensor([[q]], dtype=torch.float64), wrap_switches)))
     T = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
     state = torchelbow.PlantState(T([q]), T([qdot]), T([act]))
     ctrl = plant.make_ctrl(T([excitation]), T([exo]))
@@ -149,7 +178,8 @@ def _rollout_errors(rec, ref, keep) -> dict[str, float]:
     exo_amp=st.floats(0.0, 0.8, **finite),
     n_sines=st.integers(1, 4),
 )
-def test_open_loop_smooth_controls(plants, mujocos, seed, gravity, muscle_max, exo_amp, n_sines):
+@example(seed=761861982, gravity=True, muscle_max=0.12062068684291154, exo_amp=0.32013622715763423, n_sines=2)
+def test_open_loop_smooth_controls(plants, mujocos, wrap_switches, seed, gravity, muscle_max, exo_amp, n_sines):
     plant, mj = plants[gravity], mujocos[gravity]
     rng = np.random.default_rng(seed)
     B, T = 4, 1000
@@ -160,7 +190,8 @@ def test_open_loop_smooth_controls(plants, mujocos, seed, gravity, muscle_max, e
     q0 = torch.as_tensor(rng.uniform(0.25, 2.0, B), dtype=torch.float64)
     state = torchelbow.PlantState(q0, torch.zeros(B, dtype=torch.float64), muscles[:, 0].clone())
     ref = mj.rollout(state, ctrl)  # cheap: screen first, then run the torch plant on the survivors
-    keep = ~ref.left_joint_range
+    # (the example above: a step 3e-7 rad from BRA's wrap switch, 8.1e-12 m of BRA length apart)
+    keep = ~ref.left_joint_range & _far_from_switches(torch.cat([ref.q, ref.final_state.q[:, None]], 1), wrap_switches)
     assume(bool(keep.any()))
     idx = keep.nonzero()[:, 0]
     sub = torchelbow.PlantState(*(x[idx] for x in state))
@@ -171,6 +202,42 @@ def test_open_loop_smooth_controls(plants, mujocos, seed, gravity, muscle_max, e
     errors = _rollout_errors(rec, ref, slice(None))
     print(f"open loop (gravity={gravity}, {len(idx)} of {B} in range): " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     _assert_within(errors, TOL_ROLLOUT, "open-loop rollout")
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_geometry_next_to_the_wrap_switches(plants, mujocos, wrap_switches, model, gravity):
+    """One step at 2,800 angles within SWITCH_WINDOW_RAD of each switch (linear, and logarithmic down
+    to 1e-15 rad on both sides): the tendon lengths agree within the conditioning bound of the arc's
+    acos, the rest within TOL_NEAR_SWITCH; just outside the window, within the one-step tolerances."""
+    import mujoco
+
+    plant, mj = plants[gravity], mujocos[gravity]
+    for s in wrap_switches:
+        q0 = 0.5 * (s["below"] + s["above"])
+        near = np.concatenate([q0 + np.linspace(-SWITCH_WINDOW_RAD, SWITCH_WINDOW_RAD, 2001),
+                               q0 + np.logspace(-15, -4, 400), q0 - np.logspace(-15, -4, 400)])
+        outside = q0 + np.concatenate([np.linspace(1, 10, 50), -np.linspace(1, 10, 50)]) * SWITCH_WINDOW_RAD
+        radius = max(float(model.mj_model.geom_size[mujoco.mj_name2id(model.mj_model, mujoco.mjtObj.mjOBJ_GEOM, g)][0])
+                     for g in s["geoms"])
+        length_bound = radius * math.sqrt(2 * SWITCH_ULPS * torch.finfo(torch.float64).eps)
+        for qs, tols in ((near, {"muscle_length": length_bound, **TOL_NEAR_SWITCH}), (outside, TOL_STEP)):
+            q = torch.as_tensor(qs, dtype=torch.float64)
+            B = q.shape[0]
+            state = torchelbow.PlantState(q, torch.zeros(B, dtype=torch.float64), torch.full((B, 6), 0.3, dtype=torch.float64))
+            ctrl = plant.make_ctrl(torch.full((B, 6), 0.3, dtype=torch.float64), torch.zeros(B, dtype=torch.float64))
+            with torch.no_grad():
+                res = plant.step(state, ctrl)
+            ref = mj.rollout(state, ctrl.unsqueeze(1))
+            errors = {
+                "muscle_length": _max_err(res.observation.muscle_length, ref.muscle_length[:, 0]),
+                "muscle_moment": _max_err(res.observation.muscle_moment, ref.muscle_moment[:, 0]),
+                "actuator_force": _max_err(res.actuator_force, ref.actuator_force[:, 0]),
+                "joint_torque": _max_err(res.joint_torque, ref.joint_torque[:, 0]),
+                "qacc": _max_err(res.qacc, ref.qacc[:, 0]),
+            }
+            where = "within" if qs is near else "just outside"
+            print(f"{s['tendons']} {where} {SWITCH_WINDOW_RAD:g} rad: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+            _assert_within(errors, {k: tols[k] for k in errors}, f"{where} the window of the switch at {q0:.6f}")
 
 
 def test_open_loop_crosses_both_wrap_switches(plants, mujocos, wrap_switches):
