@@ -30,7 +30,7 @@ from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import torchelbow
-from validate.parity import PARITY_KEYS, VERSION_KEYS, run_parity, smooth_controls
+from validate.parity import PARITY_KEYS, VERSION_KEYS, run_parity, smooth_controls, switch_distance
 
 Q_MIN, Q_MAX = 0.0, 2.26893
 
@@ -79,10 +79,7 @@ TOL_NEAR_SWITCH = {
 
 def _far_from_switches(q: torch.Tensor, switches: list[dict]) -> torch.Tensor:
     """(B,) rollouts whose angle ``q`` (B, T) never comes within SWITCH_WINDOW_RAD of a wrap switch."""
-    far = torch.ones(q.shape[0], dtype=torch.bool)
-    for s in switches:
-        far &= ((q - 0.5 * (s["below"] + s["above"])).abs() >= SWITCH_WINDOW_RAD).all(1)
-    return far
+    return torch.as_tensor((switch_distance(q.numpy(), switches) >= SWITCH_WINDOW_RAD).all(1))
 
 
 # closed loop (PD on the exo), 1000 steps, fixed inputs (measured max over both gravity settings)
@@ -108,6 +105,23 @@ def _assert_within(errors: dict[str, float], tols: dict[str, float], what: str) 
 finite = dict(allow_nan=False, allow_infinity=False)
 
 
+def _step_errors(res, ref) -> dict[str, float]:
+    """Max errors of one torch step (``plant.step``) against the MuJoCo backend's one-step rollout."""
+    obs = res.observation
+    return {
+        "muscle_length": _max_err(obs.muscle_length, ref.muscle_length[:, 0]),
+        "muscle_velocity": _max_err(obs.muscle_velocity, ref.muscle_velocity[:, 0]),
+        "muscle_moment": _max_err(obs.muscle_moment, ref.muscle_moment[:, 0]),
+        "actuator_force": _max_err(res.actuator_force, ref.actuator_force[:, 0]),
+        "joint_torque": _max_err(res.joint_torque, ref.joint_torque[:, 0]),
+        "qacc": _max_err(res.qacc, ref.qacc[:, 0]),
+        "q": _max_err(res.next_state.q, ref.final_state.q),
+        "qdot": _max_err(res.next_state.qdot, ref.final_state.qdot),
+        "act": _max_err(res.next_state.act, ref.final_state.act),
+        "ctrl": _max_err(res.ctrl, ref.ctrl[:, 0]),
+    }
+
+
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     gravity=st.booleans(),
@@ -126,20 +140,7 @@ def test_one_step(plants, mujocos, wrap_switches, gravity, q, qdot, act, excitat
     ctrl = plant.make_ctrl(T([excitation]), T([exo]))
     with torch.no_grad():
         res = plant.step(state, ctrl)
-    ref = mj.rollout(state, ctrl.unsqueeze(1))
-    obs = res.observation
-    errors = {
-        "muscle_length": _max_err(obs.muscle_length, ref.muscle_length[:, 0]),
-        "muscle_velocity": _max_err(obs.muscle_velocity, ref.muscle_velocity[:, 0]),
-        "muscle_moment": _max_err(obs.muscle_moment, ref.muscle_moment[:, 0]),
-        "actuator_force": _max_err(res.actuator_force, ref.actuator_force[:, 0]),
-        "joint_torque": _max_err(res.joint_torque, ref.joint_torque[:, 0]),
-        "qacc": _max_err(res.qacc, ref.qacc[:, 0]),
-        "q": _max_err(res.next_state.q, ref.final_state.q),
-        "qdot": _max_err(res.next_state.qdot, ref.final_state.qdot),
-        "act": _max_err(res.next_state.act, ref.final_state.act),
-        "ctrl": _max_err(res.ctrl, ref.ctrl[:, 0]),
-    }
+    errors = _step_errors(res, mj.rollout(state, ctrl.unsqueeze(1)))
     _assert_within(errors, TOL_STEP, f"one step at q={q!r}, gravity={gravity}")
 
 
@@ -227,17 +228,10 @@ def test_geometry_next_to_the_wrap_switches(plants, mujocos, wrap_switches, mode
             ctrl = plant.make_ctrl(torch.full((B, 6), 0.3, dtype=torch.float64), torch.zeros(B, dtype=torch.float64))
             with torch.no_grad():
                 res = plant.step(state, ctrl)
-            ref = mj.rollout(state, ctrl.unsqueeze(1))
-            errors = {
-                "muscle_length": _max_err(res.observation.muscle_length, ref.muscle_length[:, 0]),
-                "muscle_moment": _max_err(res.observation.muscle_moment, ref.muscle_moment[:, 0]),
-                "actuator_force": _max_err(res.actuator_force, ref.actuator_force[:, 0]),
-                "joint_torque": _max_err(res.joint_torque, ref.joint_torque[:, 0]),
-                "qacc": _max_err(res.qacc, ref.qacc[:, 0]),
-            }
+            errors = _step_errors(res, mj.rollout(state, ctrl.unsqueeze(1)))
             where = "within" if qs is near else "just outside"
-            print(f"{s['tendons']} {where} {SWITCH_WINDOW_RAD:g} rad: " + ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
-            _assert_within(errors, {k: tols[k] for k in errors}, f"{where} the window of the switch at {q0:.6f}")
+            print(f"{s['tendons']} {where} {SWITCH_WINDOW_RAD:g} rad: " + ", ".join(f"{k} {errors[k]:.1e}" for k in tols))
+            _assert_within(errors, tols, f"{where} the window of the switch at {q0:.6f}")
 
 
 def test_open_loop_crosses_both_wrap_switches(plants, mujocos, wrap_switches):

@@ -39,7 +39,7 @@ from hypothesis import strategies as st
 import torchelbow
 from torchelbow.sim.paths import MusclePaths, check_paths_against_mujoco
 from torchelbow.sim.wrapping import wrap
-from validate.parity import mujoco_tendon_geometry, mujoco_wrapped_geoms, wrap_switch_angles
+from validate.parity import mujoco_tendon_geometry, mujoco_wrapped_geoms, switch_distance, wrap_switch_angles
 
 Q_MIN, Q_MAX = 0.0, 2.26893
 OFFSETS = 10.0 ** np.arange(-13.0, -1.49, 0.5)  # distances from each switch that are sampled
@@ -66,17 +66,6 @@ def tol_autograd(dist):
 TOL_FD = 3e-10  # central difference, h = 3e-5, dist > 1e-2: measured 2.6e-11 (truncation h^2 L'''/6)
 
 
-def _switch_q(switches):
-    return np.array([0.5 * (s["below"] + s["above"]) for s in switches])
-
-
-def _dist(q, switches):
-    sw = _switch_q(switches)
-    if sw.size == 0:
-        return np.full(np.shape(q), np.inf)
-    return np.min(np.abs(np.asarray(q)[..., None] - sw), axis=-1)
-
-
 def _grid(switches, n=4001):
     qs = [np.linspace(Q_MIN, Q_MAX, n)]
     for s in switches:
@@ -97,7 +86,7 @@ def grid(model, paths, wrap_switches):
     with torch.no_grad():
         L, J = paths(torch.as_tensor(q))
     L_mj, J_mj = mujoco_tendon_geometry(model, q)
-    return {"q": q, "L": L.numpy(), "J": J.numpy(), "L_mj": L_mj, "J_mj": J_mj, "dist": _dist(q, wrap_switches)}
+    return {"q": q, "L": L.numpy(), "J": J.numpy(), "L_mj": L_mj, "J_mj": J_mj, "dist": switch_distance(q, wrap_switches)}
 
 
 # --------------------------------------------------------------------------- wrap switches
@@ -159,7 +148,7 @@ def test_moment_changes_sign_and_is_nontrivial(grid):
 @settings(max_examples=150, deadline=None)
 @given(q=st.floats(min_value=Q_MIN, max_value=Q_MAX, allow_nan=False))
 def test_random_angles(model, paths, wrap_switches, q):
-    dist = _dist(np.array([q]), wrap_switches)
+    dist = switch_distance(np.array([q]), wrap_switches)
     with torch.no_grad():
         L, J = paths(torch.tensor([q], dtype=torch.float64))
     L_mj, J_mj = mujoco_tendon_geometry(model, [q])
@@ -176,7 +165,7 @@ def test_no_jumps_next_to_switches(model, paths, wrap_switches):
             with torch.no_grad():
                 L, J = paths(torch.as_tensor(q))
             L_mj, J_mj = mujoco_tendon_geometry(model, q)
-            _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, _dist(q, wrap_switches))
+            _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, switch_distance(q, wrap_switches))
 
 
 def test_batch_shapes_and_order(model, paths):
@@ -258,7 +247,7 @@ def test_wrap_tangent_points_match_mujoco(model, wrap_switches):
                 assert bool(res.wrapped) == mj_wrapped, (tendon.name, q)
                 seen[mj_wrapped] += 1
                 if mj_wrapped:
-                    tol = 5e-15 if _dist(np.array([q]), wrap_switches)[0] > 1e-4 else 5e-12
+                    tol = 5e-15 if switch_distance(np.array([q]), wrap_switches)[0] > 1e-4 else 5e-12
                     np.testing.assert_allclose(res.point0.numpy(), points[t][k + 1][1], rtol=0, atol=tol)
                     np.testing.assert_allclose(res.point1.numpy(), points[t][k + 2][1], rtol=0, atol=tol)
                     k += 3
@@ -311,7 +300,7 @@ def _check_model_parity(model, n=801):
     with torch.no_grad():
         L, J = MusclePaths(model)(torch.as_tensor(q))
     L_mj, J_mj = mujoco_tendon_geometry(model, q)
-    _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, _dist(q, switches))
+    _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, switch_distance(q, switches))
     return switches
 
 

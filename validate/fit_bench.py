@@ -305,8 +305,8 @@ def main(argv=None) -> int:
     engine = p.add_mutually_exclusive_group()  # --no-compile and an engine contradict each other
     engine.add_argument("--no-compile", action="store_true", help="eager rollouts")
     engine.add_argument("--compile", choices=("step", "scan"), default="step",
-                   help="the gradient fit's compiled engine (rollout's compile=): step (cached on disk, the default) "
-                        "or scan")
+                        help="the gradient fit's compiled engine (rollout's compile=): step (cached on disk, the "
+                             "default) or scan")
     p.add_argument("--cma-compile", choices=("step", "scan"), default="scan",
                    help="CMA-ES's compiled engine (default scan: faster for its large no-grad batches)")
     p.add_argument("--progress", action="store_true", help="progress bar of the gradient fit")

@@ -42,6 +42,7 @@ __all__ = [
     "mujoco_tendon_geometry",
     "mujoco_wrapped_geoms",
     "wrap_switch_angles",
+    "switch_distance",
     "random_step_inputs",
     "smooth_controls",
     "in_range_rollout_inputs",
@@ -104,6 +105,16 @@ def mujoco_wrapped_geoms(model: ElbowModel, q: float, d: mujoco.MjData | None = 
         a, n = int(d.ten_wrapadr[t]), int(d.ten_wrapnum[t])
         out.append(tuple(sorted({int(g) for g in obj[a:a + n] if g >= 0})))
     return tuple(out)
+
+
+def switch_distance(q, switches: list[dict]) -> np.ndarray:
+    """Distance (rad) of each angle in ``q`` (any shape) from the nearest switch of
+    :func:`wrap_switch_angles` (the middle of its bracket); ``inf`` where there is none."""
+    q = np.asarray(q, dtype=np.float64)
+    if not switches:
+        return np.full(q.shape, np.inf)
+    middle = np.array([0.5 * (s["below"] + s["above"]) for s in switches])
+    return np.min(np.abs(q[..., None] - middle), axis=-1)
 
 
 def wrap_switch_angles(model: ElbowModel, n_grid: int = 2001, tol: float = 1e-14) -> list[dict]:
