@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Sequence
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -416,13 +416,30 @@ class RecordedTrajectory:
         return theta, torch.where(inside, slope, torch.zeros_like(slope))
 
 
+class _RecordingTables(NamedTuple):
+    """:class:`RecordedTrajectories`' lookup tables in one dtype/device (made once per pair)."""
+
+    times: torch.Tensor  # (G, W) each recording's sample times, +inf past its end
+    segment: torch.Tensor  # (G * W, 3) for the segment ending at flat sample j: start time, start angle, slope
+    group: torch.Tensor  # (1, B) long, each trial's recording
+    last_index: torch.Tensor  # (B,) long, each trial's last sample
+    offset: torch.Tensor  # (B,) long, each trial's first flat sample
+    first: torch.Tensor  # (B,) each trial's first sample time, s
+    last: torch.Tensor  # (B,) its last sample time, s
+    angle_first: torch.Tensor  # (B,) deg
+    angle_last: torch.Tensor  # (B,) deg
+    zero: torch.Tensor  # 0-d
+
+
 class RecordedTrajectories:
     """Several recordings, trial ``b`` replaying ``recordings[assignment[b]]`` (each as
     :class:`RecordedTrajectory` would, bit for bit): ``reference(t)`` with ``t`` (..., B).
 
     All recordings are evaluated in one batched lookup (a padded (G, N) table, one
     ``searchsorted`` for every (recording, trial) pair, then each trial's own row), so a sweep over
-    many recorded velocities costs the same per step as one recording.
+    many recorded velocities costs the same per step as one recording. Each segment's start and
+    slope are computed once (the same operations on the same samples as a lookup would do, so
+    the same bits): an eager step's lookup is ~25 torch calls instead of ~55.
     """
 
     def __init__(self, recordings: Sequence[RecordedTrajectory], assignment: Sequence[int]):
@@ -443,15 +460,18 @@ class RecordedTrajectories:
             times[i, :n], angles[i, :n] = r.time_s, r.angle_deg
             angles[i, n:] = r.angle_deg[-1]
         n_samples = np.array([len(r.time_s) for r in recordings])[g]
-        first = np.array([r.time_s[0] for r in recordings])[g]
-        last = np.array([r.time_s[-1] for r in recordings])[g]
         self._width = width
-        self._tensors = tuple(torch.tensor(x, dtype=torch.float64) for x in (times, angles))
+        self._samples = tuple(torch.tensor(x, dtype=torch.float64) for x in (times, angles))
         self._trial = tuple(torch.tensor(x, dtype=torch.float64) for x in
-                            (first, last, np.array([r.angle_deg[0] for r in recordings])[g],
+                            (np.array([r.time_s[0] for r in recordings])[g],
+                             np.array([r.time_s[-1] for r in recordings])[g],
+                             np.array([r.angle_deg[0] for r in recordings])[g],
                              np.array([r.angle_deg[-1] for r in recordings])[g]))
         self._group = torch.tensor(g, dtype=torch.long)
         self._last_index = torch.tensor(n_samples - 1, dtype=torch.long)
+        # the float64 CPU tables (the robot's clock is float64) made now, others on first use
+        self._float64_cpu = self._make_tables(torch.float64, torch.device("cpu"))
+        self._tables: dict[tuple[torch.dtype, torch.device], _RecordingTables] = {}
 
     @property
     def batch_size(self) -> int:
@@ -472,27 +492,60 @@ class RecordedTrajectories:
     def duration_s(self, dtype=torch.float64, device=None) -> torch.Tensor:
         return self._trial[1].to(dtype=dtype, device=device)
 
+    def _make_tables(self, dtype: torch.dtype, device: torch.device) -> _RecordingTables:
+        # the samples in float64 first, then in dtype (as RecordedTrajectory: see RampAndHold._arrays)
+        ts, ang = (x.to(dtype=dtype, device=device) for x in self._samples)
+        flat_t, flat_a = ts.reshape(-1), ang.reshape(-1)
+        before = (torch.arange(flat_t.shape[0], device=device) - 1).clamp(min=0)
+        t0, a0 = flat_t[before], flat_a[before]
+        # a row's first sample is never a segment's end (lookups clamp to index >= 1), nor a pad past the
+        # last sample (clamped to last_index): their entries are unused
+        slope = (flat_a - a0) / (flat_t - t0)  # as RecordedTrajectory.reference, element for element
+        group = self._group.to(device)
+        first, last, angle_first, angle_last = (x.to(dtype=dtype, device=device) for x in self._trial)
+        return _RecordingTables(ts, torch.stack([t0, a0, slope], -1), group.unsqueeze(0), self._last_index.to(device),
+                                group * self._width, first, last, angle_first, angle_last,
+                                torch.zeros((), dtype=dtype, device=device))
+
+    def _lookup_tables(self, dtype: torch.dtype, device: torch.device) -> _RecordingTables:
+        """The tables in ``dtype`` on ``device``: made once per pair and kept (eager); traced code
+        reads only the float64 CPU tables (moved to ``device``: exact) and makes others in the graph
+        (a cache filled while tracing would be a side effect of the graph, and a guard on the cache)."""
+        device = torch.device(device)
+        if torch.compiler.is_compiling():
+            if dtype == torch.float64:
+                return self._float64_cpu if device.type == "cpu" else \
+                    _RecordingTables(*(x.to(device) for x in self._float64_cpu))
+            return self._make_tables(dtype, device)
+        if dtype == torch.float64 and device.type == "cpu":
+            return self._float64_cpu
+        key = (dtype, device)
+        tables = self._tables.get(key)
+        if tables is None:
+            tables = self._tables[key] = self._make_tables(dtype, device)
+        return tables
+
     def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B = self.batch_size
         if t.shape[-1:] != (B,):
             raise ValueError(f"t must have shape (..., {B}) (one column per trial), got {tuple(t.shape)}")
-        ts, ang = (x.to(dtype=t.dtype, device=t.device) for x in self._tensors)  # (G, N)
-        first, last, angle_first, angle_last = (x.to(dtype=t.dtype, device=t.device) for x in self._trial)
-        group, last_index = self._group.to(t.device), self._last_index.to(t.device)
+        c = self._lookup_tables(t.dtype, t.device)
         flat = t.reshape(-1, B)  # (L, B)
         L = flat.shape[0]
-        pairs = torch.searchsorted(ts, flat.reshape(1, L * B).expand(ts.shape[0], L * B).contiguous(), right=True)
-        rows = group.repeat(L)
-        idx = pairs.gather(0, rows.unsqueeze(0)).squeeze(0)
-        idx = torch.minimum(idx.clamp(min=1), last_index.repeat(L)) + rows * self._width  # into the flat table
-        ts, ang = ts.reshape(-1), ang.reshape(-1)
-        t0, t1, a0, a1 = ts[idx - 1], ts[idx], ang[idx - 1], ang[idx]
-        shape = flat.shape
-        t0, t1, a0, a1 = (x.reshape(shape) for x in (t0, t1, a0, a1))
-        slope = (a1 - a0) / (t1 - t0)  # as RecordedTrajectory.reference, element for element
-        inside = (flat >= first) & (flat <= last)
-        theta = torch.where(flat < first, angle_first, torch.where(flat > last, angle_last, a0 + slope * (flat - t0)))
-        return theta.reshape(t.shape), torch.where(inside, slope, torch.zeros_like(slope)).reshape(t.shape)
+        G = c.times.shape[0]
+        values = flat.reshape(1, L * B)
+        pairs = torch.searchsorted(c.times, values.expand(G, L * B).contiguous() if G > 1 else values, right=True)
+        if L == 1:
+            rows, last_index, offset = c.group, c.last_index, c.offset
+        else:
+            rows, last_index, offset = c.group.repeat(1, L), c.last_index.repeat(L), c.offset.repeat(L)
+        idx = pairs.gather(0, rows).squeeze(0)
+        idx = torch.minimum(idx.clamp(min=1), last_index) + offset  # into the flat table
+        t0, a0, slope = c.segment[idx].reshape(L, B, 3).unbind(-1)
+        inside = (flat >= c.first) & (flat <= c.last)
+        theta = torch.where(flat < c.first, c.angle_first,
+                            torch.where(flat > c.last, c.angle_last, a0 + slope * (flat - t0)))
+        return theta.reshape(t.shape), torch.where(inside, slope, c.zero).reshape(t.shape)
 
 
 class PerTrialTrajectory:
@@ -509,8 +562,9 @@ class PerTrialTrajectory:
         merged: list[tuple[Trajectory, list[int]]] = [(tr, list(idx)) for tr, idx in groups
                                                        if not isinstance(tr, RecordedTrajectory)]
         if recorded:
-            trials = [b for _, idx in recorded for b in idx]
-            assignment = [g for g, (_, idx) in enumerate(recorded) for _ in idx]
+            # the recorded trials in trial order: a batch that is all recorded then needs no gather
+            pairs = sorted((b, g) for g, (_, idx) in enumerate(recorded) for b in idx)
+            trials, assignment = [b for b, _ in pairs], [g for _, g in pairs]
             merged.insert(0, (RecordedTrajectories([tr for tr, _ in recorded], assignment), trials))
         self.groups = merged
         self.batch = batch
