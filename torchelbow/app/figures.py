@@ -66,6 +66,34 @@ def _save(fig: Figure, path: Path, dpi: int = DPI) -> Path:
     return path
 
 
+def _panel_grid(fig: Figure, nrows: int, ncols: int, *, legend_rows: int = 0, left: float = 0.75,
+                right: float = 0.2, top: float = 0.6, bottom: float = 0.55, wspace: float = 0.6,
+                hspace: float = 0.62, **kw) -> np.ndarray:
+    """``fig.subplots(nrows, ncols)`` (squeezed to a 2-D array) with fixed margins and gaps, in inches:
+    room for a suptitle (``top``), axes titles and tick labels (``hspace``, ``wspace``), the y label
+    (``left``), the bottom row's x label (``bottom``) and ``legend_rows`` rows of a figure legend
+    below it (see :func:`_bottom_legend`). A constrained layout measures every label with a draw
+    of its own before the real one (~40 % of a 12-panel figure's time here)."""
+    width, height = fig.get_size_inches()
+    bottom += 0.2 * legend_rows
+    axes_w = (width - left - right - wspace * (ncols - 1)) / ncols
+    axes_h = (height - top - bottom - hspace * (nrows - 1)) / nrows
+    grid = dict(left=left / width, right=1 - right / width, top=1 - top / height, bottom=bottom / height,
+                wspace=wspace / axes_w, hspace=hspace / axes_h)
+    return fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
+
+
+def _suptitle(fig: Figure, text: str, fontsize: float = 11) -> None:
+    """The figure's title, 0.1 inch below its top edge (above the room :func:`_panel_grid` keeps)."""
+    fig.suptitle(text, fontsize=fontsize, y=1 - 0.1 / fig.get_size_inches()[1], va="top")
+
+
+def _bottom_legend(fig: Figure, handles, labels, ncol: int) -> None:
+    """A figure legend centred below the panels (in the room :func:`_panel_grid` left for it)."""
+    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, 0.005), ncol=ncol, fontsize=8,
+               frameon=False)
+
+
 def _vlabel(v: float) -> str:
     return f"{v:g} °/s"
 
@@ -147,8 +175,11 @@ def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "
     ``"total"`` (resistance torque, with the elastic baseline dashed) or ``"reflex"`` (``T_s``)."""
     series = series or _Series(an)
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
-    fig = Figure(figsize=(4.0 * len(gains), 2.9 * len(models) + 0.6), layout="constrained")
-    axes = fig.subplots(len(models), len(gains), sharex=True, squeeze=False)
+    baseline = quantity == "total" and an.settings.get("reflex_torque_definition") != "reflex-off difference"
+    n_labels = len(colors) + baseline
+    ncol = min(6, n_labels)
+    fig = Figure(figsize=(4.0 * len(gains), 2.9 * len(models) + 0.6))
+    axes = _panel_grid(fig, len(models), len(gains), legend_rows=-(-n_labels // ncol), sharex=True, hspace=0.45)
     ylab = _total_label(an) if quantity == "total" else "reflex torque $T_s$ [N·m]"
     for i, model in enumerate(models):
         for j, g in enumerate(gains):
@@ -169,11 +200,10 @@ def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "
             if i == len(models) - 1:
                 ax.set_xlabel("elbow angle θ [deg] (180 = extended)", fontsize=9)
     _ramp_xlim(axes.ravel(), an)
-    handles, labels = _velocity_legend(axes, colors, an, baseline=quantity == "total" and an.settings.get(
-        "reflex_torque_definition") != "reflex-off difference")
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(labels)), fontsize=8)
+    handles, labels = _velocity_legend(axes, colors, an, baseline=baseline)
+    _bottom_legend(fig, handles, labels, ncol)
     what = "Robot" if quantity == "total" else "Reflex"
-    fig.suptitle(f"{what} torque vs elbow angle during the stretch" + _profile_title(an), fontsize=11)
+    _suptitle(fig, f"{what} torque vs elbow angle during the stretch" + _profile_title(an))
     return _save(fig, path, dpi)
 
 
@@ -243,8 +273,10 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
     series = series or _Series(an)
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
     ncol = len(gains) + 1
-    fig = Figure(figsize=(3.6 * ncol, 2.8 * len(models) + 0.7), layout="constrained")
-    axes = fig.subplots(len(models), ncol, squeeze=False)
+    n_labels = len(colors)
+    fig = Figure(figsize=(3.6 * ncol, 2.8 * len(models) + 0.7))
+    axes = _panel_grid(fig, len(models), ncol, legend_rows=-(-n_labels // min(9, n_labels)), left=0.7,
+                       wspace=0.5)
     letters = iter("abcdefghijklmnop")
     for i, model in enumerate(models):
         for j, g in enumerate([*gains, time_gain]):
@@ -271,9 +303,8 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
                 ax.set_xlabel("time [s]" if vs_time else "elbow angle θ [deg] (180 = extended)", fontsize=8)
     _ramp_xlim([axes[i, j] for i in range(len(models)) for j in range(len(gains))], an)
     handles, labels = _velocity_legend(axes, colors, an, baseline=False)
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(9, len(labels)), fontsize=8)
-    fig.suptitle("Fig. 3 — reflex torque of the length-, velocity- and force-dependent models" + _profile_title(an),
-                 fontsize=11)
+    _bottom_legend(fig, handles, labels, min(9, len(labels)))
+    _suptitle(fig, "Fig. 3 — reflex torque of the length-, velocity- and force-dependent models" + _profile_title(an))
     return _save(fig, path, dpi)
 
 
@@ -284,8 +315,8 @@ def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", veloc
     velocity, one panel per gain G, lines = models."""
     series = series or _Series(an)
     k = an.result.muscle_names.index(muscle)
-    fig = Figure(figsize=(6.0 * len(gains), 4.1), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(1, len(gains), squeeze=False)).ravel()
+    fig = Figure(figsize=(6.0 * len(gains), 4.1))
+    axes = _panel_grid(fig, 1, len(gains), legend_rows=1).ravel()
     for ax, g in zip(axes, gains):
         ramp_end = an.result.ramp_start_s
         for model in models:
@@ -311,8 +342,8 @@ def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", veloc
     labels = list(models)
     handles += [Line2D([], [], color="k", lw=1.1), Line2D([], [], color="k", lw=0.9, ls=":"), Patch(color="0.92")]
     labels += ["excitation", "activation", "stretch"]
-    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
-    fig.suptitle(f"Fig. 4 — {muscle} excitation at {velocity_deg_s:g} °/s" + _profile_title(an), fontsize=11)
+    _bottom_legend(fig, handles, labels, len(labels))
+    _suptitle(fig, f"Fig. 4 — {muscle} excitation at {velocity_deg_s:g} °/s" + _profile_title(an))
     return _save(fig, path, dpi)
 
 
@@ -414,8 +445,8 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
              + _profile_title(an))
     files = []
 
-    fig = Figure(figsize=(11.0, 4.3), layout="constrained")
-    ax1, ax2 = fig.subplots(1, 2, sharex=True)
+    fig = Figure(figsize=(11.0, 4.3))
+    ax1, ax2 = _panel_grid(fig, 1, 2, wspace=0.9, sharex=True).ravel()
     series = _Series(an)
     _torque_angle_panel(ax1, an, trials, "total", colors, baseline=True, series=series)
     _torque_angle_panel(ax2, an, trials, "reflex", colors, baseline=False, series=series)
@@ -432,7 +463,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     ax1.legend(fontsize=7)
     ax2.set_title("reflex torque $T_s$ (▼ onset)", fontsize=9)
     ax1.set_title("robot torque during the stretch", fontsize=9)
-    fig.suptitle(title, fontsize=10)
+    _suptitle(fig, title, fontsize=10)
     files.append(_save(fig, out_dir / "torque_angle.png", dpi))
     done(files[-1].name)
 
@@ -454,8 +485,8 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     done(files[-1].name)
 
     reflex = list(an.result.reflex_muscles)
-    fig = Figure(figsize=(4.2 * len(reflex), 3.8), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(1, len(reflex), squeeze=False)).ravel()
+    fig = Figure(figsize=(4.2 * len(reflex), 3.8))
+    axes = _panel_grid(fig, 1, len(reflex), wspace=0.9).ravel()
     for ax, name in zip(axes, reflex):
         k = an.result.muscle_names.index(name)
         for b in trials:
@@ -468,7 +499,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
         ax.set_ylabel("excitation [0–1]")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle(title, fontsize=10)
+    _suptitle(fig, title, fontsize=10)
     files.append(_save(fig, out_dir / "excitation.png", dpi))
     done(files[-1].name)
     return files
