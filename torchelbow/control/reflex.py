@@ -399,6 +399,9 @@ class ReflexLoop:
         self._delay_batch = self.config.delay_batch_size()
         max_steps = float(self.delay_steps.detach().max())
         self.history_len = int(math.floor(max_steps + 1e-9)) + 2
+        # a delay that is not being differentiated is split into whole steps and a fraction once
+        # (not at every step); one that requires grad is split in each step's graph
+        self._delay_split = None if self.delay_steps.requires_grad else self._split_delay()
         if self.config.period_s is None:
             self.period_steps = 1
         else:
@@ -437,9 +440,8 @@ class ReflexLoop:
         history, first = state.history, state.first
         H = history.shape[0]
         d = self.delay_steps
-        whole = torch.floor(d.detach() + 1e-9).clamp(max=H - 2)
-        frac = (d - whole).clamp(min=0.0)  # (), (B,) or (R, B): broadcasts against a (3, R, B) sample
-        newest = state.step - 1 - whole.long()  # step index of the sample `whole` steps back
+        whole, frac, rest = self._split_delay() if self._delay_split is None else self._delay_split
+        newest = state.step - 1 - whole  # step index of the sample `whole` steps back
         if d.ndim == 0:  # index_select, not history[k]: no data-dependent indexing for torch.compile
             def sample(k):
                 picked = history.index_select(0, (k % H).reshape(1))[0]
@@ -448,7 +450,15 @@ class ReflexLoop:
             def sample(k):
                 idx = (k % H).expand(history.shape[2:]).unsqueeze(0).unsqueeze(0).expand(1, *history.shape[1:])
                 return torch.where(k >= 0, history.gather(0, idx)[0], first)
-        return sample(newest) * (1 - frac) + sample(newest - 1) * frac
+        return sample(newest) * rest + sample(newest - 1) * frac
+
+    def _split_delay(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``delay_steps`` as (whole steps, long; the fraction of a step; 1 - fraction), each (), (B,)
+        or (R, B); the fraction broadcasts against a (3, R, B) sample."""
+        d = self.delay_steps
+        whole = torch.floor(d.detach() + 1e-9).clamp(max=self.history_len - 2)
+        frac = (d - whole).clamp(min=0.0)
+        return whole.long(), frac, 1 - frac
 
     def __call__(self, obs: Observation, state: ReflexLoopState) -> tuple[torch.Tensor, ReflexLoopState]:
         fb = self._feedback_t(obs)  # (3, R, B)

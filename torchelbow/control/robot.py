@@ -136,6 +136,15 @@ class PositionControllerState(NamedTuple):
     started: torch.Tensor  # () bool: previous errors valid
 
 
+def _pid(kp, ki, kd, error: torch.Tensor, integral: torch.Tensor, derivative: torch.Tensor) -> torch.Tensor:
+    """``kp e + ki ∫e + kd ė`` (docs/physics.md §4); a D gain of exactly 0 adds nothing, so its
+    term is left out (one op less per loop, the same values)."""
+    out = kp * error + ki * integral
+    if isinstance(kd, (int, float)) and kd == 0:
+        return out
+    return out + kd * derivative
+
+
 class PositionController:
     """Cascaded position controller following a :class:`~torchelbow.control.trajectory.Trajectory`.
 
@@ -174,28 +183,29 @@ class PositionController:
 
     def __call__(self, obs: Observation, state: PositionControllerState) -> tuple[torch.Tensor, PositionControllerState]:
         g, h = self.gains, self.timestep
+        dtype = obs.q.dtype
         # the reference is evaluated on the float64 clock, then used in the plant's dtype
-        q_ref, qdot_ref = (x.to(obs.q.dtype) for x in self.reference_q(obs.time))
+        q_ref, qdot_ref = (x if x.dtype == dtype else x.to(dtype) for x in self.reference_q(obs.time))
         alpha = h / (g.derivative_filter_s + h)  # first-order low-pass of the derivative
 
         e_q = q_ref - obs.q
-        d_raw = torch.where(state.started, (e_q - state.outer_error) / h, torch.zeros_like(e_q))
+        d_raw = torch.where(state.started, (e_q - state.outer_error) / h, 0.0)
         d_q = state.outer_derivative + alpha * (d_raw - state.outer_derivative)
         i_q = state.outer_integral + h * e_q
-        v_set = g.outer_kp * e_q + g.outer_ki * i_q + g.outer_kd * d_q
+        v_set = _pid(g.outer_kp, g.outer_ki, g.outer_kd, e_q, i_q, d_q)
         if g.velocity_feedforward:
             v_set = v_set + qdot_ref
 
         e_v = v_set - obs.qdot
-        d_raw_v = torch.where(state.started, (e_v - state.inner_error) / h, torch.zeros_like(e_v))
+        d_raw_v = torch.where(state.started, (e_v - state.inner_error) / h, 0.0)
         d_v = state.inner_derivative + alpha * (d_raw_v - state.inner_derivative)
         i_v_try = state.inner_integral + h * e_v
-        raw = g.inner_kp * e_v + g.inner_ki * i_v_try + g.inner_kd * d_v
+        raw = _pid(g.inner_kp, g.inner_ki, g.inner_kd, e_v, i_v_try, d_v)
         limit = g.torque_limit_nm
         # anti-windup: keep integrating only while unsaturated or when the error unwinds the integral
         winding = (raw.abs() > limit) & (torch.sign(e_v) == torch.sign(raw))
         i_v = torch.where(winding, state.inner_integral, i_v_try)
-        raw = g.inner_kp * e_v + g.inner_ki * i_v + g.inner_kd * d_v
+        raw = _pid(g.inner_kp, g.inner_ki, g.inner_kd, e_v, i_v, d_v)
         torque = torch.clamp(raw, -limit, limit)
         if self.compensation is not None:  # added after the clip: the limit is the PID part's
             torque = torque + self.compensation.feedforward_nm(obs.q)
