@@ -30,7 +30,8 @@ from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import torchelbow
-from validate.parity import PARITY_KEYS, VERSION_KEYS, run_parity, smooth_controls, switch_distance
+from validate.parity import (PARITY_KEYS, VERSION_KEYS, near_switch_length_tolerance, run_parity, smooth_controls,
+                             switch_distance, switch_radius)
 
 Q_MIN, Q_MAX = 0.0, 2.26893
 
@@ -61,12 +62,12 @@ TOL_ROLLOUT = {
 # Next to a wrap switch (within SWITCH_WINDOW_RAD of the angle where a tendon starts or stops
 # wrapping) the wrapped path's arc angle is acos of a cosine within round-off of 1: acos(1 - e) is
 # ~sqrt(2 e), so the cosine's last-bit differences between MuJoCo's and torch's arithmetic become
-# radius * sqrt(2 * ulps * eps) of tendon length there (TRI_wrap, 1.6 cm: 3.4e-10 m for one ulp;
+# radius * sqrt(2 * ulps * eps) of tendon length there (validate.parity.near_switch_length_tolerance,
+# also tests/test_paths.py's bound; TRI_wrap, 1.6 cm: 3.4e-10 m for one ulp;
 # measured 3.2e-10 m at 2e-8 rad from the switch, 1.9e-12 m at 5e-7 rad, 1.9e-13 m at 1e-5 rad, 5e-14 m
 # at 5e-5 rad; the force, ~6.5e3 N per m of length, meets the one-step 5e-10 N at ~5e-5 rad).
 # Rollouts that come that close are compared by test_geometry_next_to_the_wrap_switches instead.
 SWITCH_WINDOW_RAD = 1e-4
-SWITCH_ULPS = 4  # the bound allows the cosine 4 ulps apart (measured: about 1)
 # one step within SWITCH_WINDOW_RAD of a switch: the length error's effect on the rest (measured up to
 # 9.8e-13 m/rad, 2.1e-6 N, 7.2e-8 N·m, 7.5e-7 rad/s² over 2,800 angles per switch, activation 0.1–0.3)
 TOL_NEAR_SWITCH = {
@@ -210,17 +211,13 @@ def test_geometry_next_to_the_wrap_switches(plants, mujocos, wrap_switches, mode
     """One step at 2,800 angles within SWITCH_WINDOW_RAD of each switch (linear, and logarithmic down
     to 1e-15 rad on both sides): the tendon lengths agree within the conditioning bound of the arc's
     acos, the rest within TOL_NEAR_SWITCH; just outside the window, within the one-step tolerances."""
-    import mujoco
-
     plant, mj = plants[gravity], mujocos[gravity]
     for s in wrap_switches:
         q0 = 0.5 * (s["below"] + s["above"])
         near = np.concatenate([q0 + np.linspace(-SWITCH_WINDOW_RAD, SWITCH_WINDOW_RAD, 2001),
                                q0 + np.logspace(-15, -4, 400), q0 - np.logspace(-15, -4, 400)])
         outside = q0 + np.concatenate([np.linspace(1, 10, 50), -np.linspace(1, 10, 50)]) * SWITCH_WINDOW_RAD
-        radius = max(float(model.mj_model.geom_size[mujoco.mj_name2id(model.mj_model, mujoco.mjtObj.mjOBJ_GEOM, g)][0])
-                     for g in s["geoms"])
-        length_bound = radius * math.sqrt(2 * SWITCH_ULPS * torch.finfo(torch.float64).eps)
+        length_bound = float(near_switch_length_tolerance(0.0, switch_radius(model, [s])))  # the window's worst
         for qs, tols in ((near, {"muscle_length": length_bound, **TOL_NEAR_SWITCH}), (outside, TOL_STEP)):
             q = torch.as_tensor(qs, dtype=torch.float64)
             B = q.shape[0]

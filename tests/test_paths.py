@@ -39,16 +39,11 @@ from hypothesis import strategies as st
 import torchelbow
 from torchelbow.sim.paths import MusclePaths, check_paths_against_mujoco
 from torchelbow.sim.wrapping import wrap
-from validate.parity import mujoco_tendon_geometry, mujoco_wrapped_geoms, switch_distance, wrap_switch_angles
+from validate.parity import (mujoco_tendon_geometry, mujoco_wrapped_geoms, near_switch_length_tolerance,
+                             switch_distance, switch_radius, wrap_switch_angles)
 
 Q_MIN, Q_MAX = 0.0, 2.26893
 OFFSETS = 10.0 ** np.arange(-13.0, -1.49, 0.5)  # distances from each switch that are sampled
-
-
-def tol_length(dist):
-    """|torch - MuJoCo| bound for the tendon length at a distance ``dist`` (rad) from the nearest
-    wrap switch: 10x the measured envelope min(3.8e-10 m, 8e-18/dist) plus 5e-15 m."""
-    return np.minimum(4e-9, 5e-15 + 8e-17 / np.maximum(dist, 1e-300))
 
 
 def tol_moment(dist):
@@ -86,7 +81,8 @@ def grid(model, paths, wrap_switches):
     with torch.no_grad():
         L, J = paths(torch.as_tensor(q))
     L_mj, J_mj = mujoco_tendon_geometry(model, q)
-    return {"q": q, "L": L.numpy(), "J": J.numpy(), "L_mj": L_mj, "J_mj": J_mj, "dist": switch_distance(q, wrap_switches)}
+    return {"q": q, "L": L.numpy(), "J": J.numpy(), "L_mj": L_mj, "J_mj": J_mj, "dist": switch_distance(q, wrap_switches),
+            "radius": switch_radius(model, wrap_switches)}
 
 
 # --------------------------------------------------------------------------- wrap switches
@@ -116,19 +112,20 @@ def test_grid_covers_both_sides_of_every_switch(model, grid, wrap_switches):
 
 
 # --------------------------------------------------------------------------- values
-def _assert_close_by_distance(L, L_mj, J, J_mj, dist):
-    keep = np.ones(dist.shape, dtype=bool)
-    eL = np.abs(L - L_mj)[keep]
-    eJ = np.abs(J - J_mj)[keep]
-    tL = tol_length(dist[keep])[:, None]
-    tJ = tol_moment(dist[keep])[:, None]
+def _assert_close_by_distance(L, L_mj, J, J_mj, dist, radius):
+    """Lengths within the acos conditioning bound of the nearest wrap switch (``radius``: its geom's,
+    validate.parity.near_switch_length_tolerance), moment arms within :func:`tol_moment`."""
+    eL = np.abs(L - L_mj)
+    eJ = np.abs(J - J_mj)
+    tL = near_switch_length_tolerance(dist, radius)[:, None]
+    tJ = tol_moment(dist)[:, None]
     worst_L, worst_J = np.argmax((eL / tL).max(1)), np.argmax((eJ / tJ).max(1))
-    assert np.all(eL <= tL), f"length: max err {eL.max():.3e} m, worst at dist {dist[keep][worst_L]:.3e}"
-    assert np.all(eJ <= tJ), f"moment: max err {eJ.max():.3e} m/rad, worst at dist {dist[keep][worst_J]:.3e}"
+    assert np.all(eL <= tL), f"length: max err {eL.max():.3e} m, worst at dist {dist[worst_L]:.3e}"
+    assert np.all(eJ <= tJ), f"moment: max err {eJ.max():.3e} m/rad, worst at dist {dist[worst_J]:.3e}"
 
 
 def test_dense_grid_length_and_moment(grid):
-    _assert_close_by_distance(grid["L"], grid["L_mj"], grid["J"], grid["J_mj"], grid["dist"])
+    _assert_close_by_distance(grid["L"], grid["L_mj"], grid["J"], grid["J_mj"], grid["dist"], grid["radius"])
     far = grid["dist"] > 1e-2
     print(f"far from switches: max |dL| {np.abs(grid['L'] - grid['L_mj'])[far].max():.2e} m, "
           f"max |dJ| {np.abs(grid['J'] - grid['J_mj'])[far].max():.2e} m/rad")
@@ -152,7 +149,7 @@ def test_random_angles(model, paths, wrap_switches, q):
     with torch.no_grad():
         L, J = paths(torch.tensor([q], dtype=torch.float64))
     L_mj, J_mj = mujoco_tendon_geometry(model, [q])
-    _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, dist)
+    _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, dist, switch_radius(model, wrap_switches))
 
 
 def test_no_jumps_next_to_switches(model, paths, wrap_switches):
@@ -165,7 +162,8 @@ def test_no_jumps_next_to_switches(model, paths, wrap_switches):
             with torch.no_grad():
                 L, J = paths(torch.as_tensor(q))
             L_mj, J_mj = mujoco_tendon_geometry(model, q)
-            _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, switch_distance(q, wrap_switches))
+            _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, switch_distance(q, wrap_switches),
+                                      switch_radius(model, wrap_switches))
 
 
 def test_batch_shapes_and_order(model, paths):
@@ -300,7 +298,8 @@ def _check_model_parity(model, n=801):
     with torch.no_grad():
         L, J = MusclePaths(model)(torch.as_tensor(q))
     L_mj, J_mj = mujoco_tendon_geometry(model, q)
-    _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, switch_distance(q, switches))
+    _assert_close_by_distance(L.numpy(), L_mj, J.numpy(), J_mj, switch_distance(q, switches),
+                              switch_radius(model, switches))
     return switches
 
 

@@ -43,6 +43,9 @@ __all__ = [
     "mujoco_wrapped_geoms",
     "wrap_switch_angles",
     "switch_distance",
+    "switch_radius",
+    "near_switch_length_tolerance",
+    "SWITCH_ULPS",
     "random_step_inputs",
     "smooth_controls",
     "in_range_rollout_inputs",
@@ -115,6 +118,34 @@ def switch_distance(q, switches: list[dict]) -> np.ndarray:
         return np.full(q.shape, np.inf)
     middle = np.array([0.5 * (s["below"] + s["above"]) for s in switches])
     return np.min(np.abs(q[..., None] - middle), axis=-1)
+
+
+def switch_radius(model: ElbowModel, switches: list[dict]) -> float:
+    """The largest radius (m) of the geoms wrapped at the switches of :func:`wrap_switch_angles`
+    (0 if there are none)."""
+    m = model.mj_model
+    return max((float(m.geom_size[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g), 0])
+                for s in switches for g in s["geoms"]), default=0.0)
+
+
+#: how many ulps (of 1) the cosine of a wrap arc may differ between MuJoCo and torch in
+#: :func:`near_switch_length_tolerance` (measured: the project model's errors fit a bound of 1)
+SWITCH_ULPS = 4
+
+
+def near_switch_length_tolerance(dist, radius_m: float, ulps: int = SWITCH_ULPS) -> np.ndarray:
+    """Bound (m) on |torch - MuJoCo| of a tendon length at ``dist`` rad (any shape) from the nearest
+    wrap switch, on a geom of radius ``radius_m``.
+
+    The arc angle is the ``acos`` of the cosine between the tangent points, and acos(1 - e) is
+    ~sqrt(2 e): cosines ``ulps`` ulps apart give arcs up to sqrt(2 ulps eps) rad apart at the switch
+    (where the arc is 0), and ~ulps eps / theta for an arc theta, which grows about as fast as the
+    joint angle from the switch; times the radius, plus 5e-15 m for the rest of the path's round-off
+    (measured 6.4e-16 m far from switches). The project model's errors on tests/test_paths.py's
+    grid stay below 0.35 of it (below 0.8 of the bound with ``ulps=1``)."""
+    eps = np.finfo(np.float64).eps
+    dist = np.maximum(np.asarray(dist, dtype=np.float64), 1e-300)
+    return 5e-15 + radius_m * np.minimum(math.sqrt(2 * ulps * eps), ulps * eps / dist)
 
 
 def wrap_switch_angles(model: ElbowModel, n_grid: int = 2001, tol: float = 1e-14) -> list[dict]:
