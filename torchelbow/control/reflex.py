@@ -276,19 +276,29 @@ class EquationReflex(torch.nn.Module):
         self.gains = {k: p[k] for k in ReflexParams.GAINS}
         self.thresholds = {k: p[k] for k in ReflexParams.THRESHOLDS}
         self.l_0, self.l_r, self.v_max, self.f_max = (_batch_last(x) for x in normalizers.tensors(dtype, device))
+        # thresholds and scale do not change during a rollout: made once here unless a parameter is
+        # being differentiated (then in every step's graph, so each backward has its own)
+        constant = not any(x.requires_grad for x in (*p.values(), self.l_0, self.l_r, self.v_max, self.f_max))
+        self._constants = self._threshold_terms() if constant else None
+
+    def _threshold_terms(self) -> tuple[torch.Tensor, ...]:
+        """(A, l_t, v_t, f_t, l_0 + l_r), each (B, R) or broadcasting to it (E6–E9)."""
+        l_0, l_r, v_max, f_max = self.l_0, self.l_r, self.v_max, self.f_max
+        span = l_0 + l_r
+        scale = 3 * l_r / span  # E9: A
+        l_t = l_0 + self.thresholds["threshold_length"] * l_r  # E6
+        v_t = self.thresholds["threshold_velocity"] * v_max  # E7
+        f_t = self.thresholds["threshold_force"] * f_max  # E8
+        return scale, l_t, v_t, f_t, span
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device) -> None:
         return None
 
     def excitation(self, length: torch.Tensor, velocity: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
-        l_0, l_r, v_max, f_max = self.l_0, self.l_r, self.v_max, self.f_max
-        scale = 3 * l_r / (l_0 + l_r)  # E9: A
-        l_t = l_0 + self.thresholds["threshold_length"] * l_r  # E6
-        v_t = self.thresholds["threshold_velocity"] * v_max  # E7
-        f_t = self.thresholds["threshold_force"] * f_max  # E8
-        r_l = torch.relu(length - l_t) / (l_0 + l_r)
-        r_v = scale * torch.relu(velocity - v_t) / v_max
-        r_f = scale * torch.relu(force - f_t) / f_max
+        scale, l_t, v_t, f_t, span = self._threshold_terms() if self._constants is None else self._constants
+        r_l = torch.relu(length - l_t) / span
+        r_v = scale * torch.relu(velocity - v_t) / self.v_max
+        r_f = scale * torch.relu(force - f_t) / self.f_max
         return (self.gains["gain_length"] * r_l + self.gains["gain_velocity"] * r_v
                 + self.gains["gain_force"] * r_f)  # E5 without C
 
@@ -468,7 +478,7 @@ class ReflexLoop:
         written = ReflexLoopState(history, first, state.held, step + 1)
         delayed = self.delayed(written)
         # the law is batch-first: (B, R)
-        reflex, law_state = self.law(delayed[0].T, delayed[1].T, delayed[2].T, state.law)
+        reflex, law_state = self.law(*delayed.transpose(1, 2).unbind(0), state.law)
         reflex = reflex.T.expand(len(self.index), obs.q.shape[0])
         if self.period_steps != 1:  # zero-order hold: the law is evaluated every step, its output used every period
             update = (state.step % self.period_steps) == 0

@@ -340,6 +340,7 @@ class StretchController:
         self.n_actuators = model.n_actuators
         self.muscle_ids = torch.as_tensor(model.muscles.actuator_ids, device=plant.device)
         self.motor_id = int(model.motors.actuator_ids[0])
+        self._motor_index = torch.tensor([self.motor_id], device=plant.device)
         self.motor_scale = float(model.motors.gear[0] * model.motors.gain[0])
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device):
@@ -354,8 +355,7 @@ class StretchController:
         if self.reflex is not None:
             excitation, reflex_state = self.reflex(obs, reflex_state)
             ctrl = ctrl.index_copy(1, self.muscle_ids, excitation)
-        ctrl = ctrl.index_copy(1, torch.tensor([self.motor_id], device=obs.q.device),
-                               (torque / self.motor_scale).unsqueeze(1))
+        ctrl = ctrl.index_copy(1, self._motor_index, (torque / self.motor_scale).unsqueeze(1))
         return ctrl, (robot_state, reflex_state)
 
 
