@@ -332,3 +332,26 @@ def test_per_trial_trajectory_puts_each_group_back_in_trial_order():
     assert durations[1] == pytest.approx(float(ramp.duration_s()[0]))
     with pytest.raises(TrajectoryError, match="must cover 0..4 once each"):
         PerTrialTrajectory([(rec[0], [0, 1]), (ramp, [1, 4])], 5)
+
+
+@pytest.mark.parametrize("n_recordings", [1, 3])
+def test_recorded_trajectories_take_the_plants_expanded_clock(monkeypatch, n_recordings):
+    """The robot looks up ``obs.time``, a 0-d clock expanded to (B,) (stride 0): the lookup gives
+    what it gives for the materialised times, and hands ``searchsorted`` contiguous values (it warns,
+    once per process, and copies otherwise)."""
+    recs = [RecordedTrajectory((0.0, 1.0, 2.0 + i), (80.0, 100.0 + i, 100.0 + i)) for i in range(n_recordings)]
+    batched = RecordedTrajectories(recs, [i % n_recordings for i in range(5)])
+    seen = []
+    searchsorted = torch.searchsorted
+
+    def spy(sorted_sequence, values, *args, **kwargs):
+        seen.append(values.is_contiguous())
+        return searchsorted(sorted_sequence, values, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "searchsorted", spy)
+    for t in (0.5, 1.5, 2.7):
+        clock = torch.tensor(t, dtype=torch.float64).expand(5)
+        theta, dot = batched.reference(clock)
+        want_theta, want_dot = batched.reference(clock.contiguous())
+        assert torch.equal(theta, want_theta) and torch.equal(dot, want_dot)
+    assert seen and all(seen)

@@ -532,9 +532,8 @@ class RecordedTrajectories:
         c = self._lookup_tables(t.dtype, t.device)
         flat = t.reshape(-1, B)  # (L, B)
         L = flat.shape[0]
-        G = c.times.shape[0]
-        values = flat.reshape(1, L * B)
-        pairs = torch.searchsorted(c.times, values.expand(G, L * B).contiguous() if G > 1 else values, right=True)
+        values = flat.reshape(1, L * B).expand(c.times.shape[0], L * B).contiguous()  # t may be an expanded 0-d
+        pairs = torch.searchsorted(c.times, values, right=True)
         if L == 1:
             rows, last_index, offset = c.group, c.last_index, c.offset
         else:
