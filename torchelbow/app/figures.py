@@ -273,10 +273,9 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
     series = series or _Series(an)
     colors = velocity_colors([m.velocity_deg_s for m in an.metrics])
     ncol = len(gains) + 1
-    n_labels = len(colors)
+    legend_ncol = min(9, len(colors))
     fig = Figure(figsize=(3.6 * ncol, 2.8 * len(models) + 0.7))
-    axes = _panel_grid(fig, len(models), ncol, legend_rows=-(-n_labels // min(9, n_labels)), left=0.7,
-                       wspace=0.5)
+    axes = _panel_grid(fig, len(models), ncol, legend_rows=-(-len(colors) // legend_ncol), left=0.7, wspace=0.5)
     letters = iter("abcdefghijklmnop")
     for i, model in enumerate(models):
         for j, g in enumerate([*gains, time_gain]):
@@ -303,7 +302,7 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
                 ax.set_xlabel("time [s]" if vs_time else "elbow angle θ [deg] (180 = extended)", fontsize=8)
     _ramp_xlim([axes[i, j] for i in range(len(models)) for j in range(len(gains))], an)
     handles, labels = _velocity_legend(axes, colors, an, baseline=False)
-    _bottom_legend(fig, handles, labels, min(9, len(labels)))
+    _bottom_legend(fig, handles, labels, legend_ncol)
     _suptitle(fig, "Fig. 3 — reflex torque of the length-, velocity- and force-dependent models" + _profile_title(an))
     return _save(fig, path, dpi)
 

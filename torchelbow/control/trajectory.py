@@ -471,7 +471,8 @@ class RecordedTrajectories:
         self._last_index = torch.tensor(n_samples - 1, dtype=torch.long)
         # the float64 CPU tables (the robot's clock is float64) made now, others on first use
         self._float64_cpu = self._make_tables(torch.float64, torch.device("cpu"))
-        self._tables: dict[tuple[torch.dtype, torch.device], _RecordingTables] = {}
+        self._tables: dict[tuple[torch.dtype, torch.device], _RecordingTables] = {
+            (torch.float64, torch.device("cpu")): self._float64_cpu}
 
     @property
     def batch_size(self) -> int:
@@ -517,8 +518,6 @@ class RecordedTrajectories:
                 return self._float64_cpu if device.type == "cpu" else \
                     _RecordingTables(*(x.to(device) for x in self._float64_cpu))
             return self._make_tables(dtype, device)
-        if dtype == torch.float64 and device.type == "cpu":
-            return self._float64_cpu
         key = (dtype, device)
         tables = self._tables.get(key)
         if tables is None:
