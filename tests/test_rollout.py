@@ -186,7 +186,7 @@ def test_one_compiled_build_serves_other_batch_sizes_and_lengths():
 def test_compile_takes_false_true_or_an_engine_name(plant):
     state, controls = _open_loop(plant, 2, 3)
     for bad in ("fast", "Step", 1, 0.0):
-        with pytest.raises(ValueError, match=r"compile must be False, True \(= 'step'\) or one of \('step', 'scan'\)"):
+        with pytest.raises(ValueError, match=r"compile must be False, True \(= 'step'\) or one of \('step', 'scan', 'aot'\)"):
             rollout(plant, state, controls, compile=bad)
     from torchelbow.backends.simulator import TorchSimulator
 

@@ -171,10 +171,12 @@ def add_protocol_options(p: argparse.ArgumentParser, *, velocities: str | None =
     if backend:
         n.add_argument("--backend", choices=("torch", "mujoco"), default="torch",
                        help="torch (this package) or mujoco (reference path, float64 CPU) (default torch)")
-        n.add_argument("--compile", choices=("off", "step", "scan"), default="off",
-                       help="torch backend: run the steps through torch.compile, 'step' (built once per machine "
-                            "and cached on disk) or 'scan' (faster per step, built again in every process) "
-                            "(default off: eager)")
+        n.add_argument("--compile", choices=("off", "aot", "step", "scan"), default="off",
+                       help="torch backend: 'aot' compiles this run's step ahead of time, once per configuration "
+                            "on this machine (about a minute; later runs of the same configuration load it in "
+                            "milliseconds and simulate ~8x faster than eagerly); 'step' / 'scan' run through "
+                            "torch.compile (built once per machine and cached on disk, seconds to load in each "
+                            "process / faster per step, built again in every process) (default off: eager)")
     n.add_argument("--dtype", choices=("float32", "float64"), default="float64", help="default float64")
     n.add_argument("--device", default="cpu", help="torch device: cpu or cuda[:N] (default cpu)")
 

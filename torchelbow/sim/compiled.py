@@ -1,6 +1,6 @@
 """The ``torch.compile`` machinery behind ``rollout(compile=...)``, with every switch it needs scoped.
 
-Two compiled engines (:data:`COMPILE_MODES`):
+Three compiled engines (:data:`COMPILE_MODES`):
 
 * ``"step"`` (:func:`compiled_step`, the default of ``compile=True``): each step is one compiled
   graph, called from a Python loop. Inductor's FX-graph and AOTAutograd caches store it on disk
@@ -8,6 +8,10 @@ Two compiled engines (:data:`COMPILE_MODES`):
 * ``"scan"`` (:func:`compiled_scan`): the whole rollout is one ``scan`` whose loop runs in
   generated code — faster per step, but torch 2.13 stores a compiled *scan* in neither cache, so
   each process traces and lowers it again (minutes with gradients), reusing only identical kernels' C++.
+* ``"aot"`` (:mod:`torchelbow.sim.aot`, rollouts without gradients): the step compiled ahead of time
+  by AOTInductor into a shared library, one build per configuration (values included) and machine
+  (about a minute), stored in :func:`cache_dir` and loaded by later processes in milliseconds,
+  without ``torch.compile``.
 
 Nothing here changes process-wide settings for longer than a compiled call: the Inductor
 decompositions the scan needs are handed to this module's own Inductor backend (not written into
@@ -20,13 +24,17 @@ from __future__ import annotations
 import contextlib
 import functools
 import gc
+import getpass
 import logging
 import os
+import re
+import tempfile
 from collections.abc import Callable, Iterator
 
 import torch
 
 __all__ = ["COMPILE_MODES", "compile_mode", "compiled_step", "compiled_scan", "compiled_run_context", "compiled_step_context",
+           "no_cyclic_gc",
            "scan_threads", "cache_dir", "MIN_RECOMPILE_LIMIT", "MIN_BATCH_PER_THREAD"]
 
 log = logging.getLogger("torchelbow")
@@ -37,8 +45,8 @@ MIN_RECOMPILE_LIMIT = 64
 #: trials per thread below which a compiled rollout uses fewer threads (see :func:`scan_threads`)
 MIN_BATCH_PER_THREAD = 1024
 
-#: the compiled engines ``rollout(compile=...)`` accepts; ``compile=True`` is the first
-COMPILE_MODES = ("step", "scan")
+#: the engines ``rollout(compile=...)`` accepts besides ``False``; ``compile=True`` is the first
+COMPILE_MODES = ("step", "scan", "aot")
 
 _COMPILED: dict[str, Callable] = {}  # one torch.compile wrapper per kind: its graphs serve every rollout
 
@@ -46,10 +54,20 @@ _COMPILED: dict[str, Callable] = {}  # one torch.compile wrapper per kind: its g
 def cache_dir() -> str:
     """The folder of the on-disk compile caches (Inductor's ``TORCHINDUCTOR_CACHE_DIR``, default
     ``/tmp/torchinductor_<user>``). Set that variable before the first compiled rollout to move
-    it; delete the folder to clear it (the next compiled rollout then builds again)."""
-    from torch._inductor.runtime.cache_dir_utils import cache_dir as inductor_cache_dir
+    it; delete the folder to clear it (the next compiled rollout then builds again).
 
-    return os.environ.get("TORCHINDUCTOR_CACHE_DIR") or inductor_cache_dir()
+    Inductor's own rule, written out: importing Inductor to ask it costs ~2 s, which a rollout that
+    loads an ahead-of-time build (:mod:`torchelbow.sim.aot`) would otherwise pay for this path alone.
+    """
+    folder = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if folder:
+        return os.path.abspath(folder)
+    try:
+        user = getpass.getuser()
+    except (KeyError, ModuleNotFoundError, OSError):
+        getuid = getattr(os, "getuid", None)
+        user = f"uid_{getuid()}" if callable(getuid) else "unknown_user"
+    return os.path.join(tempfile.gettempdir(), "torchinductor_" + re.sub(r'[\\/:*?"<>|]', "_", user))
 
 
 def _view_copy_decompositions() -> dict:
@@ -156,21 +174,28 @@ def scan_threads(batch: int) -> int:
 
 
 @contextlib.contextmanager
+def no_cyclic_gc() -> Iterator[None]:
+    """Cyclic GC off (restored on exit, also after an exception): compiled steps allocate their
+    buffers every step, and GC passes cost ~10 % at large batch."""
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+
+
+@contextlib.contextmanager
 def compiled_step_context() -> Iterator[None]:
     """Run compiled code without cyclic GC (compiled steps allocate their buffers every step; GC
     passes cost ~10 % at large batch) and with a recompile limit of at least
     :data:`MIN_RECOMPILE_LIMIT` (one graph per batch size and structure for the ``"step"`` engine;
     past dynamo's default of 8 it would silently run eagerly). Both restored on exit, also after an
     exception. The ``"step"`` engine's context; :func:`compiled_run_context` adds the scan's."""
-    gc_was_enabled = gc.isenabled()
     limit = max(torch._dynamo.config.recompile_limit, MIN_RECOMPILE_LIMIT)
-    gc.disable()
-    try:
-        with torch._dynamo.config.patch(recompile_limit=limit):
-            yield
-    finally:
-        if gc_was_enabled:
-            gc.enable()
+    with no_cyclic_gc(), torch._dynamo.config.patch(recompile_limit=limit):
+        yield
 
 
 @contextlib.contextmanager
@@ -209,7 +234,7 @@ def _said_where_the_cache_is() -> bool:
 def announce_build(engine: str, kind: str, batch: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
     """Log (``logging.getLogger("torchelbow")``, INFO) that a compiled rollout is being built or
     loaded: ``engine`` ``"step"`` (one graph per dtype, grad mode, batch size, structure and recorded
-    fields, stored in :func:`cache_dir`) or ``"scan"`` (built in every process, then serving every
+    fields, stored in :func:`cache_dir`), ``"aot"`` (one build per configuration) or ``"scan"`` (built in every process, then serving every
     batch size ≥ 2 and every length of that process; a batch of one builds its own)."""
     _said_where_the_cache_is()
     what = (f"{kind}, batch {batch}, {str(dtype).replace('torch.', '')}, "
@@ -217,6 +242,9 @@ def announce_build(engine: str, kind: str, batch: int, dtype: torch.dtype, grad:
     if engine == "step":
         log.info("building the compiled rollout step (%s), or loading it from the cache: tens of seconds the first "
                  "time on this machine (longer on a busy CPU), seconds once cached", what)
+    elif engine == "aot":
+        log.info("building the ahead-of-time compiled step (%s) for this configuration: about a minute, once per "
+                 "configuration on this machine; later runs of it load the build in milliseconds", what)
     else:
         log.info("building the compiled rollout scan (%s): minutes with gradients, tens of seconds without, on a busy "
                  "CPU more; later rollouts of any batch size and length in this process reuse it", what)

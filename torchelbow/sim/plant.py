@@ -257,6 +257,13 @@ class ElbowPlant(torch.nn.Module):
         new.fpmax_scale_t = (passive_scale / force_scale).T.contiguous()
         return new
 
+    def __getstate__(self) -> dict:
+        # the step's parameter-only terms are derived (rebuilt on first use): not part of the plant's
+        # state, so two equal plants pickle alike (the ahead-of-time builds' key, torchelbow.sim.aot)
+        state = dict(self.__dict__)
+        state["_observe_cache"] = state["_advance_cache"] = None
+        return state
+
     @property
     def trial_batch(self) -> int | None:
         """B of :meth:`with_muscle_scales` (the only batch this plant runs), ``None`` for any batch."""

@@ -5,7 +5,8 @@ the plant's buffers made to require grad, and any controller parameters. The MuJ
 (:mod:`torchelbow.backends.mujoco`) returns the same :class:`Record` for the same inputs.
 
 The loop itself lives in :mod:`torchelbow.sim.engine` (one step body, one chunking loop, the
-stepwise and scan engines), the ``torch.compile`` machinery in :mod:`torchelbow.sim.compiled`.
+stepwise and scan engines), the ``torch.compile`` machinery in :mod:`torchelbow.sim.compiled`, the
+ahead-of-time builds in :mod:`torchelbow.sim.aot`.
 """
 
 from __future__ import annotations
@@ -110,9 +111,14 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
             vectorised along the batch: about 2x faster per step than ``"step"``), one build per
             process serving every batch size ≥ 2 and every length (a batch of one builds its own),
             but built again in every process (minutes with gradients: torch 2.13 does not cache a
-            compiled scan). ``False``: eager. Compiling pays off for repeated rollouts (fitting,
-            training, sweeps) and long ones. The controller must be traceable without side effects
-            (a pure function of ``obs`` and its state); otherwise ``"scan"`` falls back to ``"step"``.
+            compiled scan). ``"aot"`` (no gradients): the step compiled ahead of time
+            (:mod:`torchelbow.sim.aot`), one build per configuration — every parameter value
+            included — and machine (about a minute, checked against the eager step on its first
+            steps; equal to eager to round-off), loaded by later processes in milliseconds; for rerunning the same
+            experiment. ``False``: eager. Compiling pays off for repeated
+            rollouts (fitting, training, sweeps) and long ones. The controller must be traceable
+            without side effects (a pure function of ``obs`` and its state); otherwise ``"scan"``
+            falls back to ``"step"``, ``"aot"`` to eager (with a warning saying why).
         checkpoint_every: gradient checkpointing: keep only every ``checkpoint_every``-th state for
             backward and recompute the steps in between (memory ∝ T / checkpoint_every instead of T).
         record: the :data:`RECORD_FIELDS` to record (default all); the others are ``None`` in the
@@ -163,6 +169,9 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     times = start_time + float(h) * torch.arange(n_steps, dtype=torch.float64, device=plant.device)
     monitor = engine.initial_monitor(plant, initial_state)
     run = None
+    if mode == "aot":
+        run = _run_aot(plant, ctl, initial_state, ctl_state, monitor, times, controls, fields, progress)
+        mode = None  # None: no build to use, eager
     if mode == "scan":
         try:
             run = _run_scan(plant, ctl, initial_state, ctl_state, monitor, times, controls, fields,
@@ -231,6 +240,39 @@ def _run_stepwise(plant, ctl, state, ctl_state, monitor, times, controls, fields
                                  context)
 
 
+def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, progress):
+    """The ``"aot"`` engine: the stored build of this configuration, or a new one; ``None`` (after a
+    warning saying why) where the configuration cannot be built (the rollout then runs eagerly)."""
+    from torchelbow.sim import aot
+
+    first_ctrl = None if controls is None else controls[:, 0]
+    if engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0], first_ctrl):
+        raise ValueError("compile='aot' runs rollouts without gradients (under torch.no_grad(), or with nothing "
+                         "that requires grad); for gradients use compile='step' or 'scan'")
+    try:
+        key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls)
+    except aot.AotUnavailable as exc:
+        warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
+        return None
+    step = aot.find_build(key, ctl_state, controls is not None, plant.device)
+    B = state.q.shape[0]
+    if step is None:
+        _announce_once(("aot", key), "aot", ctl, B, plant.dtype, False, times.shape[0])
+        try:
+            step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
+        except aot.AotUnavailable as exc:
+            warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
+            return None
+    log.debug("ahead-of-time build %s", step.path)
+
+    def chunk_fn(*args):
+        return aot.aot_chunk(step, *args)
+
+    with torch.no_grad(), _compiled.no_cyclic_gc():  # not torch._dynamo's settings: nothing is traced here
+        return engine.run_chunks(chunk_fn, plant, ctl, state, ctl_state, monitor, times, controls, fields,
+                                 engine.DEFAULT_CHUNK_STEPS, False, progress)
+
+
 def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress):
     """The compiled engine: one scan per chunk (the whole rollout, or ``checkpoint_every`` steps)."""
     grad = torch.is_grad_enabled()
@@ -247,4 +289,5 @@ def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, ch
                                  checkpoint_every is not None, progress, context)
 
 
-logging.getLogger("torchelbow").addHandler(logging.NullHandler())
+log = logging.getLogger("torchelbow")
+log.addHandler(logging.NullHandler())

@@ -1,0 +1,218 @@
+"""The ``"aot"`` engine (torchelbow.sim.aot): keys, verification, fallback, and one real build that a
+second process loads without compiling anything."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+
+import pytest
+import torch
+
+from torchelbow.control.reflex import ReflexParams
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+from torchelbow.sim import aot, compiled as sim_compiled, engine
+from torchelbow.sim.plant import ElbowPlant
+from torchelbow.sim.rollout import rollout
+
+F64 = torch.float64
+SHORT = StretchProtocol(start_deg=80.0, end_deg=85.0, hold_before_s=0.01, hold_after_s=0.0)
+
+
+def _params(gain: float = 2.0) -> ReflexParams:
+    return ReflexParams(gain_length=gain, gain_velocity=2.0, threshold_length=0.1, threshold_velocity=0.1,
+                        model="hybrid")
+
+
+def _captured(trials, protocol=SHORT):
+    """The first chunk's inputs of ``run_stretch(trials, protocol)``: what rollout hands its engine."""
+    seen = {}
+
+    def capture(plant, ctl, state, ctl_state, monitor, times, controls, fields, step=None):
+        seen.update(plant=plant, ctl=ctl, state=state, ctl_state=ctl_state, monitor=monitor, times=times,
+                    controls=controls, fields=fields)
+        raise _Captured
+
+    original = engine.stepwise_chunk
+    engine.stepwise_chunk = capture
+    try:
+        with torch.no_grad(), pytest.raises(_Captured):
+            run_stretch(trials, protocol, record=("q", "motor_torque"))
+    finally:
+        engine.stepwise_chunk = original
+    return seen
+
+
+class _Captured(Exception):
+    pass
+
+
+def _key(c) -> str:
+    return aot.fingerprint(c["plant"], c["ctl"], c["state"], c["ctl_state"], c["monitor"], c["fields"], c["controls"])
+
+
+# ----------------------------------------------------------------------------- keys
+def test_the_key_follows_every_value_and_the_batch():
+    base = _key(_captured([Trial(_params(), 90.0), Trial(_params(), 60.0)]))
+    assert base == _key(_captured([Trial(_params(), 90.0), Trial(_params(), 60.0)]))  # rebuilt alike
+    assert base != _key(_captured([Trial(_params(2.5), 90.0), Trial(_params(), 60.0)]))  # one gain
+    assert base != _key(_captured([Trial(_params(), 90.0), Trial(_params(), 50.0)]))  # one velocity
+    assert base != _key(_captured([Trial(_params(), 90.0)] * 3))  # the batch
+    longer = StretchProtocol(start_deg=80.0, end_deg=85.0, hold_before_s=0.02, hold_after_s=0.0)
+    assert base != _key(_captured([Trial(_params(), 90.0), Trial(_params(), 60.0)], longer))  # a Python float
+
+
+_KEY_CHILD = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_aot import _captured, _key, _params
+from torchelbow.experiment.protocol import Trial
+print("KEY " + _key(_captured([Trial(_params(), 90.0), Trial(_params(), 60.0)])))
+"""
+
+
+def test_the_key_is_the_same_in_processes_with_other_string_hashing():
+    """Sets (e.g. a module's buffer names) iterate in an order that follows PYTHONHASHSEED."""
+    keys = []
+    for seed in ("1", "2"):
+        env = dict(os.environ, PYTHONHASHSEED=seed, PYTHONWARNINGS="ignore")
+        proc = subprocess.run([sys.executable, "-c", _KEY_CHILD.format(tests=os.path.dirname(__file__))],
+                              capture_output=True, text=True, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        keys.append(next(x for x in proc.stdout.splitlines() if x.startswith("KEY "))[4:])
+    assert keys[0] == keys[1]
+
+
+def _users_drive(obs):  # a function from outside torchelbow: its code is not in any key
+    return torch.zeros_like(obs.muscle_length)
+
+
+def test_code_from_outside_the_package_is_not_built_and_runs_eagerly():
+    trials = [Trial(_params(), 90.0), Trial(_params(), 60.0)]
+    with torch.no_grad():
+        ref = run_stretch(trials, SHORT, drive=_users_drive, record=("q", "motor_torque"))
+        with pytest.warns(UserWarning, match=r"compile='aot': .*_users_drive.*running eagerly"):
+            res = run_stretch(trials, SHORT, drive=_users_drive, compile="aot", record=("q", "motor_torque"))
+    assert torch.equal(res.record.motor_torque, ref.record.motor_torque)
+
+
+def test_aot_refuses_gradients_by_name(model):
+    plant = ElbowPlant(model, dtype=F64)
+    state = plant.initial_state(0.5, batch_size=2)
+    controls = torch.zeros(2, 3, plant.n_actuators, dtype=F64, requires_grad=True)
+    with pytest.raises(ValueError, match=r"compile='aot' runs rollouts without gradients.*'step' or 'scan'"):
+        rollout(plant, state, controls, compile="aot")
+
+
+def test_compile_names_the_aot_engine(model):
+    plant = ElbowPlant(model, dtype=F64)
+    state = plant.initial_state(0.5, batch_size=2)
+    with pytest.raises(ValueError, match=r"one of \('step', 'scan', 'aot'\)"):
+        rollout(plant, state, torch.zeros(2, 3, plant.n_actuators, dtype=F64), compile="ahead")
+
+
+def test_cache_dir_is_inductors_without_importing_it(monkeypatch):
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    assert sim_compiled.cache_dir() == default_cache_dir()
+    assert aot.aot_dir() == __import__("pathlib").Path(default_cache_dir()) / "torchelbow-aot"
+
+
+# ----------------------------------------------------------------------------- verification
+class _Perturbed:
+    """A stand-in for a loaded build: the eager step, with one recorded output moved by ``delta``."""
+
+    def __init__(self, c, delta: float):
+        self.c, self.delta, self.layout = c, delta, aot._layout(c["ctl_state"], False)
+
+    def __call__(self, carry, t, ctrl):
+        c = self.c
+        state, ctl_state, monitor = aot._uncarry(self.layout, carry)
+        state, ctl_state, monitor, rec = engine.kept_step(c["plant"], c["ctl"], state, ctl_state, monitor, t, ctrl,
+                                                          c["fields"])
+        rec = list(rec)
+        rec[-1] = rec[-1] + self.delta
+        return aot._carry(self.layout, state, ctl_state, monitor), rec
+
+
+@pytest.mark.parametrize("delta, ok", [(0.0, True), (1e-13, True), (1e-3, False)])
+def test_a_build_further_from_eager_than_round_off_is_refused(delta, ok):
+    c = _captured([Trial(_params(), 90.0), Trial(_params(), 60.0)])
+    fake = _Perturbed(c, delta)
+    carry = aot._carry(fake.layout, c["state"], c["ctl_state"], c["monitor"])
+    args = (fake, c["plant"], c["ctl"], fake.layout, carry, c["times"], None, c["fields"])
+    if ok:
+        info = aot._verify(*args)
+        assert info["bitwise"] == (delta == 0.0) and info["verified_steps"] == min(aot.VERIFY_STEPS, len(c["times"]))
+        assert info["max_abs_diff"] == pytest.approx(delta, rel=0.01, abs=0)
+    else:
+        with pytest.raises(aot.AotUnavailable, match="differs from the eager step by 0.001 at step 0"):
+            aot._verify(*args)
+
+
+# ----------------------------------------------------------------------------- one real build
+_BUILD_CHILD = """
+import json, sys, torch
+from torchelbow.control.reflex import ReflexParams
+from torchelbow.experiment.protocol import StretchProtocol, Trial, run_stretch
+p = ReflexParams(gain_length=2.0, gain_velocity=2.0, threshold_length=0.1, threshold_velocity=0.1, model="hybrid")
+trials = [Trial(p, 90.0), Trial(p, 60.0), Trial(p, 30.0)]
+protocol = StretchProtocol(start_deg=80.0, end_deg=85.0, hold_before_s=0.01, hold_after_s=0.05)
+with torch.no_grad():
+    res = run_stretch(trials, protocol, compile="aot", record=("q", "motor_torque", "muscle_force"))
+inductor = "torch._inductor" in sys.modules
+with torch.no_grad():
+    ref = run_stretch(trials, protocol, record=("q", "motor_torque", "muscle_force"))
+print("RESULT " + json.dumps({"inductor_imported": inductor, "torque": res.record.motor_torque.tolist(),
+                             "force": res.record.muscle_force.tolist(), "eager_torque": ref.record.motor_torque.tolist(),
+                             "eager_force": ref.record.muscle_force.tolist()}))
+"""
+
+
+def test_a_build_is_made_once_loaded_by_a_new_process_without_compiling_and_matches_eager(tmp_path):
+    """The point of the "aot" engine: the first process builds (and verifies) the step, a second
+    process with the same cache folder loads it without importing Inductor and gets the same
+    results bit for bit; both equal eager to round-off."""
+    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"), PYTHONWARNINGS="ignore")
+    runs = []
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, "-c", _BUILD_CHILD], capture_output=True, text=True, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        runs.append(json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))[7:]))
+    builds = sorted((tmp_path / "cache" / "torchelbow-aot").iterdir())
+    assert [p.suffix for p in builds] == [".json", ".pt2"], builds
+    info = json.loads(builds[0].read_text())
+    n_steps = len(runs[0]["torque"][0])
+    assert info["verified_steps"] == min(aot.VERIFY_STEPS, n_steps) and info["batch"] == 3
+    assert 0 <= info["max_abs_diff"] < 1e-9
+    assert runs[0]["inductor_imported"] and not runs[1]["inductor_imported"]
+    assert runs[1]["torque"] == runs[0]["torque"] and runs[1]["force"] == runs[0]["force"]
+    torch.testing.assert_close(torch.tensor(runs[1]["torque"]), torch.tensor(runs[1]["eager_torque"]),
+                               rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(torch.tensor(runs[1]["force"]), torch.tensor(runs[1]["eager_force"]),
+                               rtol=1e-10, atol=1e-9)
+    assert runs[1]["torque"] != [[0.0] * len(runs[1]["torque"][0])] * 3  # the robot pushed
+
+
+def test_an_open_loop_build_matches_eager(tmp_path, monkeypatch, model):
+    """Open loop: the controls are the step's input (one build per batch size and length of T's
+    column, not per control values), the results equal eager to round-off."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    plant = ElbowPlant(model, dtype=F64)
+    state = plant.initial_state(torch.linspace(0.4, 1.6, 4, dtype=F64))
+    gen = torch.Generator().manual_seed(0)
+    controls = torch.rand(4, 150, plant.n_actuators, dtype=F64, generator=gen)
+    with torch.no_grad():
+        ref = rollout(plant, state, controls)
+        res = rollout(plant, state, controls, compile="aot")
+        again = rollout(plant, state, controls.flip(1), compile="aot")  # other controls: the same build
+        ref_again = rollout(plant, state, controls.flip(1))
+    assert len(list((tmp_path / "cache" / "torchelbow-aot").glob("*.pt2"))) == 1
+    for name in ("q", "qdot", "act", "muscle_force", "actuator_force"):
+        torch.testing.assert_close(getattr(res, name), getattr(ref, name), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(getattr(again, name), getattr(ref_again, name), rtol=1e-10, atol=1e-10)
+    assert not torch.equal(res.q, again.q)

@@ -1,0 +1,370 @@
+"""Ahead-of-time compiled rollout steps (AOTInductor): built once per configuration and machine, loaded in milliseconds.
+
+The ``"aot"`` engine of ``rollout(compile=...)``, for rollouts without gradients. The rollout's step
+(:func:`~torchelbow.sim.engine.kept_step`: plant, controller, monitor, recorded fields) is exported
+with ``torch.export`` and compiled by AOTInductor into a shared library, packaged as
+``<cache_dir()>/torchelbow-aot/<key>.pt2``. A later process finds it by the configuration's
+:func:`fingerprint` and loads it with torch's C++ package loader: no ``torch.compile``, no tracing,
+no Inductor import (those alone cost ~9 s per process for the ``"step"`` engine's cached graphs).
+Each step is then one call into generated C++ (~0.26 ms for the paper's 144 trials, float64, 2
+cores, against ~2.3 ms eagerly).
+
+What a build bakes in, and therefore what the key covers: every value the step reads that is not
+carried from step to step — the plant's buffers and settings, the controller's parameters,
+trajectories and settings (by value: tensors by their bytes) — plus the batch size, dtype,
+device, recorded fields, the structure and dtypes of the carried state, the versions of torch and
+the libraries the step runs, the CPU's vector ISA, the thread count and the source of this package. A configuration that differs
+in any of these is another build. The carried state (plant state, controller state, monitor) and
+the clock are the step's inputs.
+
+A build is checked against the eager step before it is stored: :data:`VERIFY_STEPS` steps of the
+rollout it was built for, every output compared; a build further from eager than round-off
+(:data:`VERIFY_RTOL`) is refused (the rollout runs eagerly, with a warning), and the largest
+difference is kept beside the package (``<key>.json``). The results equal eager to round-off, not
+bitwise: generated code takes its transcendental functions from other math libraries than eager
+torch does (measured: ``cos`` and ``sin`` of the joint angle 1 ulp apart, a muscle force 1.5e-12 N
+apart after 100 steps of the paper sweep), as with the ``"step"`` and ``"scan"`` engines.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import io
+import json
+import logging
+import os
+import pickle
+import platform
+import tempfile
+import time
+import types
+import warnings
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+
+from torchelbow.sim import engine
+from torchelbow.sim.state import PlantState
+
+__all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "AotUnavailable", "fingerprint", "aot_dir", "AotStep",
+           "find_build", "build", "aot_chunk"]
+
+log = logging.getLogger("torchelbow")
+
+#: version of the package layout and key; part of every key
+AOT_FORMAT = 1
+#: steps of the rollout a build is made for that are run eagerly too and compared
+VERIFY_STEPS = 100
+#: the most a verified output may differ from eager, relative to the output's largest magnitude
+#: (at least 1): round-off, not a miscompiled step (float64: measured 1.5e-12 N of ~1e3 N)
+VERIFY_RTOL = {torch.float64: 1e-9, torch.float32: 1e-3}
+#: Inductor options of a build: its defaults (vectorised C++; scalar code measured no faster, 256 vs
+#: 278 µs/step at batch 144 float64, and no closer to eager)
+AOT_OPTIONS: dict = {}
+
+#: the libraries whose code a step may run, their versions part of every key
+_LIBRARIES = ("torch", "numpy", "mujoco", "pytorch_kinematics")
+#: modules whose classes and functions may appear in a configuration: their code is either this
+#: package's (hashed into the key), a versioned library's or the standard library's; anything else
+#: (a user's function) could change without changing the key, so such a configuration is not built
+_KNOWN_CODE = ("torchelbow", *_LIBRARIES, "builtins", "collections", "pathlib", "math", "functools", "copyreg",
+               "_codecs", "enum", "typing", "dataclasses", "operator")
+
+
+class AotUnavailable(Exception):
+    """This rollout cannot use an ahead-of-time build (the reason is the message)."""
+
+
+class _Layout(NamedTuple):
+    """How a rollout's carried values become the step's flat inputs and outputs."""
+
+    spec: Any  # the controller state's pytree spec
+    tensor_at: tuple[int, ...]  # positions of its tensor leaves
+    others: dict  # its non-tensor leaves (e.g. None), by position
+    n_leaves: int
+    open_loop: bool
+
+    @property
+    def n_carry(self) -> int:  # q, qdot, act, controller tensors, bad_time, left
+        return 5 + len(self.tensor_at)
+
+
+def _layout(ctl_state: Any, open_loop: bool) -> _Layout:
+    from torch.utils._pytree import tree_flatten
+
+    leaves, spec = tree_flatten(ctl_state)
+    tensor_at = tuple(i for i, x in enumerate(leaves) if isinstance(x, torch.Tensor))
+    others = {i: x for i, x in enumerate(leaves) if not isinstance(x, torch.Tensor)}
+    return _Layout(spec, tensor_at, others, len(leaves), open_loop)
+
+
+def _carry(layout: _Layout, state: PlantState, ctl_state: Any, monitor) -> list[torch.Tensor]:
+    from torch.utils._pytree import tree_leaves
+
+    leaves = tree_leaves(ctl_state)
+    return [state.q, state.qdot, state.act, *[leaves[i] for i in layout.tensor_at], *monitor]
+
+
+def _uncarry(layout: _Layout, carry: list[torch.Tensor]):
+    from torch.utils._pytree import tree_unflatten
+
+    n = len(layout.tensor_at)
+    full = dict(layout.others)
+    full.update(zip(layout.tensor_at, carry[3:3 + n]))
+    ctl_state = tree_unflatten([full[i] for i in range(layout.n_leaves)], layout.spec)
+    return PlantState(carry[0], carry[1], carry[2]), ctl_state, (carry[3 + n], carry[4 + n])
+
+
+# ----------------------------------------------------------------------------- the key
+class _FingerprintPickler(pickle.Pickler):
+    """Pickles a configuration into a byte string that is the same in every process for the same
+    configuration: tensors as (dtype, shape, strides, offset, device, SHA-256 of their bytes), sets
+    as the sorted digests of their elements (their iteration order follows the process's string
+    hashing), and only code from :data:`_KNOWN_CODE`."""
+
+    def persistent_id(self, obj):
+        if isinstance(obj, torch.Tensor):
+            x = obj.detach()
+            data = x.cpu().contiguous()
+            if data.dtype == torch.bool:
+                data = data.to(torch.uint8)
+            raw = data.view(-1).view(torch.uint8).numpy().tobytes() if data.numel() else b""
+            return ("tensor", str(x.dtype), tuple(x.shape), tuple(x.stride()), x.storage_offset(),
+                    x.device.type, hashlib.sha256(raw).hexdigest())
+        if isinstance(obj, (set, frozenset)):  # the C pickler writes sets without reducer_override
+            return (type(obj).__name__, tuple(sorted(_digest(x) for x in obj)))
+        return None
+
+    def reducer_override(self, obj):
+        if isinstance(obj, (type, types.FunctionType, types.BuiltinFunctionType)):
+            module = getattr(obj, "__module__", None) or ""
+            if module.split(".")[0] not in _KNOWN_CODE:
+                raise AotUnavailable(f"the configuration holds {getattr(obj, '__qualname__', obj)!r} from module "
+                                     f"{module!r}, whose code is not part of the build's key")
+        return NotImplemented
+
+
+def _digest(obj: Any) -> str:
+    """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler`."""
+    buf = io.BytesIO()
+    pickler = _FingerprintPickler(buf, protocol=5)
+    # no memo: which equal values share one object (a tuple of names held by the model and the plant,
+    # or copies made by torch.export) changes the memo's back-references, not the configuration
+    pickler.fast = True
+    pickler.dump(obj)
+    return hashlib.sha256(buf.getvalue()).hexdigest()
+
+
+@functools.cache
+def _versions() -> tuple[tuple[str, str], ...]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    def one(name: str) -> str:
+        try:
+            return version(name.replace("_", "-"))
+        except PackageNotFoundError:
+            return "absent"
+
+    return tuple((name, one(name)) for name in _LIBRARIES)
+
+
+@functools.cache
+def _source_digest() -> str:
+    """SHA-256 of this package's Python sources (a code change is a new key)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _meta(x: torch.Tensor) -> tuple:
+    return str(x.dtype), tuple(x.shape), str(x.device)
+
+
+def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: tuple[str, ...],
+                controls: torch.Tensor | None) -> str:
+    """The key of this rollout's ahead-of-time build (hex SHA-256); see the module docstring.
+
+    Raises:
+        AotUnavailable: the configuration cannot be pickled, or holds code from outside this
+            package and its libraries (e.g. a user's drive function).
+    """
+    layout = _layout(ctl_state, controls is not None)
+    head = {
+        "format": AOT_FORMAT, "torch": torch.__version__, "libraries": _versions(), "source": _source_digest(),
+        "machine": platform.machine(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": torch.get_num_threads(), "options": sorted(AOT_OPTIONS.items()),
+        "fields": list(fields), "carry": [_meta(x) for x in _carry(layout, state, ctl_state, monitor)],
+        "ctl_state_spec": str(layout.spec), "others": repr(sorted(layout.others.items())),
+        "controls": None if controls is None else _meta(controls),
+    }
+    try:
+        return _digest((head, plant, ctl))
+    except AotUnavailable:
+        raise
+    except (pickle.PicklingError, TypeError, AttributeError, ValueError, RecursionError) as exc:
+        raise AotUnavailable(f"the configuration cannot be pickled into a key ({type(exc).__name__}: {exc})") from None
+
+
+def aot_dir() -> Path:
+    """Where the builds are kept: ``torchelbow-aot`` in :func:`~torchelbow.sim.compiled.cache_dir`."""
+    from torchelbow.sim.compiled import cache_dir
+
+    return Path(cache_dir()) / "torchelbow-aot"
+
+
+# ----------------------------------------------------------------------------- build, load, run
+class AotStep:
+    """A loaded build: ``step(carry, t, ctrl) -> (carry, recorded)`` on flat tensor lists."""
+
+    def __init__(self, path: Path, layout: _Layout, device: torch.device, info: dict):
+        index = -1 if device.type == "cpu" else (device.index if device.index is not None else torch.cuda.current_device())
+        self._runner = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, index)
+        self.layout = layout
+        self.path = path
+        self.info = info
+
+    def __call__(self, carry: list[torch.Tensor], t: torch.Tensor, ctrl: torch.Tensor | None):
+        inputs = carry + [t] if ctrl is None else carry + [t, ctrl]
+        out = self._runner.run(inputs)
+        n = self.layout.n_carry
+        return out[:n], out[n:]
+
+
+class _StepModule(torch.nn.Module):
+    """:func:`~torchelbow.sim.engine.kept_step` on flat tensors, for ``torch.export`` (the plant a
+    submodule: its buffers are the package's constants; the controller's tensors are lifted)."""
+
+    def __init__(self, plant, ctl, layout: _Layout, fields: tuple[str, ...]):
+        super().__init__()
+        self.plant = plant
+        self.ctl = ctl
+        self.layout = layout
+        self.fields = fields
+
+    def forward(self, *flat: torch.Tensor):
+        n = self.layout.n_carry
+        carry, t = list(flat[:n]), flat[n]
+        ctrl = flat[n + 1] if self.layout.open_loop else None
+        state, ctl_state, monitor = _uncarry(self.layout, carry)
+        state, ctl_state, monitor, rec = engine.kept_step(self.plant, self.ctl, state, ctl_state, monitor, t, ctrl,
+                                                          self.fields)
+        # row-major carries: the next step's inputs have the strides the build was made for
+        new = [x.contiguous() for x in _carry(self.layout, state, ctl_state, monitor)]
+        return (*new, *rec)
+
+
+def _paths(key: str) -> tuple[Path, Path]:
+    d = aot_dir()
+    return d / f"{key}.pt2", d / f"{key}.json"
+
+
+def find_build(key: str, ctl_state: Any, open_loop: bool, device: torch.device) -> AotStep | None:
+    """The stored build of ``key`` for a rollout with this controller state, loaded (``None`` if there
+    is none: the package and its verification record are written last, so a build cut short is none)."""
+    package, meta = _paths(key)
+    if not (package.is_file() and meta.is_file()):
+        return None
+    try:
+        info = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return None
+    return AotStep(package, _layout(ctl_state, open_loop), device, info)
+
+
+def _dense(x: torch.Tensor) -> torch.Tensor:
+    return x if x.is_contiguous() else x.contiguous()
+
+
+def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
+          controls: torch.Tensor | None, fields: tuple[str, ...]) -> AotStep:
+    """Export and compile this rollout's step, check it against the eager step on the first
+    :data:`VERIFY_STEPS` steps, store it under ``key`` and return it loaded.
+
+    Raises:
+        AotUnavailable: the step cannot be exported or compiled (the reason in the message).
+    """
+    layout = _layout(ctl_state, controls is not None)
+    carry = [_dense(x) for x in _carry(layout, state, ctl_state, monitor)]
+    example = carry + [times[0]] + ([] if controls is None else [_dense(controls[:, 0])])
+    module = _StepModule(plant, ctl, layout, fields)
+    package, meta = _paths(key)
+    package.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    import torch._inductor
+
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            exported = torch.export.export(module, tuple(example), strict=False)
+            with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
+                tmp_package = Path(tmp) / "step.pt2"
+                torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp_package),
+                                                         inductor_configs=dict(AOT_OPTIONS))
+                step = AotStep(tmp_package, layout, state.q.device, {})
+                info = _verify(step, plant, ctl, layout, carry, times, controls, fields)
+                os.replace(tmp_package, package)
+    except AotUnavailable:
+        raise
+    except Exception as exc:  # export and Inductor raise many types; the rollout falls back, saying why
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise AotUnavailable(f"the step could not be compiled ahead of time ({type(exc).__name__}: {first})") from exc
+    info.update(built_s=time.perf_counter() - t0, torch=torch.__version__, batch=int(state.q.shape[0]),
+                dtype=str(state.q.dtype), device=str(state.q.device), fields=list(fields),
+                built=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    meta.write_text(json.dumps(info, indent=1))
+    return AotStep(package, layout, state.q.device, info)
+
+
+def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor], times: torch.Tensor,
+            controls: torch.Tensor | None, fields: tuple[str, ...]) -> dict:
+    """Run the first :data:`VERIFY_STEPS` steps both ways from ``carry`` and compare every output;
+    raise :class:`AotUnavailable` where one differs by more than :data:`VERIFY_RTOL`."""
+    n = min(VERIFY_STEPS, times.shape[0])
+    rtol = VERIFY_RTOL[carry[0].dtype]
+    eager, compiled = list(carry), list(carry)
+    worst, bitwise = 0.0, True
+    with torch.no_grad():
+        for k in range(n):
+            ctrl = None if controls is None else _dense(controls[:, k])
+            state, ctl_state, monitor = _uncarry(layout, eager)
+            state, ctl_state, monitor, rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[k], ctrl,
+                                                              fields)
+            eager = _carry(layout, state, ctl_state, monitor)
+            compiled, rec_c = step(compiled, times[k], ctrl)
+            for a, b in zip(eager + list(rec), compiled + list(rec_c)):
+                if a.shape != b.shape or a.dtype != b.dtype:
+                    raise AotUnavailable(f"the compiled step's outputs differ in shape/dtype from the eager step's "
+                                         f"({tuple(a.shape)} {a.dtype} vs {tuple(b.shape)} {b.dtype})")
+                if torch.equal(a, b):
+                    continue
+                bitwise = False
+                if not a.is_floating_point():
+                    raise AotUnavailable(f"the compiled step differs from the eager step at step {k} (a "
+                                         f"{a.dtype} output)")
+                diff = float((a.double() - b.double()).abs().nan_to_num(float("inf")).max())
+                scale = max(1.0, float(a.double().abs().max()))
+                if not diff <= rtol * scale:
+                    raise AotUnavailable(f"the compiled step differs from the eager step by {diff:.3g} at step {k} "
+                                         f"(more than round-off, {rtol:g} x {scale:.3g})")
+                worst = max(worst, diff)
+    return {"bitwise": bitwise, "verified_steps": n, "max_abs_diff": worst}
+
+
+def aot_chunk(step: AotStep, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
+              controls: torch.Tensor | None, fields: tuple[str, ...]):
+    """The steps of ``times`` through a loaded build (:func:`~torchelbow.sim.engine.stepwise_chunk`'s
+    contract: returns ``(state, ctl_state, monitor, ys)``, ``ys`` the recorded fields (n, B, ...))."""
+    layout = step.layout
+    carry = [_dense(x) for x in _carry(layout, state, ctl_state, monitor)]
+    rows: list[list[torch.Tensor]] = []
+    for k in range(times.shape[0]):
+        carry, row = step(carry, times[k], None if controls is None else _dense(controls[:, k]))
+        rows.append(row)
+    ys = [torch.stack(col, 0) for col in zip(*rows)] if rows and rows[0] else []
+    state, ctl_state, monitor = _uncarry(layout, list(carry))
+    return state, ctl_state, monitor, ys
