@@ -65,6 +65,29 @@ def test_the_key_follows_every_value_and_the_batch():
     assert base != _key(_captured([Trial(_params(), 90.0), Trial(_params(), 60.0)], longer))  # a Python float
 
 
+def test_the_key_covers_the_sources_the_step_runs_not_the_cli(monkeypatch, tmp_path):
+    """An edit to the step's parts (sim, model, control, and the parts whose code the configuration
+    holds) is a new key; an edit to the CLI, the figures or the outputs is not."""
+    c = _captured([Trial(_params(), 90.0), Trial(_params(), 60.0)])
+    seen = []
+    digest = aot._source_digest.__wrapped__
+    monkeypatch.setattr(aot, "_source_digest", lambda parts: seen.append(parts) or digest(parts))
+    _key(c)
+    assert {"sim", "model", "control", "conventions"} <= seen[0] and "app" not in seen[0], seen
+    # the digest reads the files: a copy of the package with one step file changed digests differently
+    import shutil
+    import torchelbow
+
+    root = tmp_path / "torchelbow"
+    shutil.copytree(os.path.dirname(torchelbow.__file__), root)
+    monkeypatch.setattr(aot, "__file__", str(root / "sim" / "aot.py"))
+    before = digest(seen[0])
+    (root / "app" / "figures.py").write_text("# edited\n", encoding="utf-8")
+    assert digest(seen[0]) == before
+    (root / "sim" / "muscle.py").write_text("# edited\n", encoding="utf-8")
+    assert digest(seen[0]) != before
+
+
 _KEY_CHILD = """
 import sys
 sys.path.insert(0, {tests!r})

@@ -14,8 +14,9 @@ their ratios see the same machine load):
   (b) ``mujoco_batch_s``: MuJoCo's fastest CPU path: all trials advanced together by
       ``mujoco.batch.Batch`` on ``--threads`` threads, the controllers vectorised in numpy;
   (c) torch: eager, ``step`` (``rollout(compile="step")``, each step a compiled graph, cached on
-      disk) and ``compiled`` (``rollout(compile="scan")``, the whole rollout one compiled scan),
-      float64 and float32; ``torch_s`` is the fastest, ``speedup`` = (a) / torch, ``speedup_vs_batch`` = (b) / torch;
+      disk), ``compiled`` (``rollout(compile="scan")``, the whole rollout one compiled scan) and
+      ``aot`` (``rollout(compile="aot")``, the step compiled ahead of time by AOTInductor), float64
+      and float32; ``torch_s`` is the fastest, ``speedup`` = (a) / torch, ``speedup_vs_batch`` = (b) / torch;
 
   every path records the joint angle and the robot torque per step, nothing else;
 * ``throughput``: rollout-steps per second (batch x steps / s) of the 90 deg/s stretch versus batch
@@ -29,19 +30,22 @@ their ratios see the same machine load):
   reset after the warm-up);
 * ``end_to_end``: ``torchelbow paper`` in fresh subprocesses: with an empty compile cache
   (``paper_cold_s``), again (``paper_warm_s``), the same with ``--compile step`` (``paper_step_cold_s``,
-  ``paper_step_warm_s``), and on the MuJoCo backend (``mujoco_sequential_s``);
+  ``paper_step_warm_s``) and ``--compile aot`` (``paper_aot_cold_s``, ``paper_aot_warm_s``), and on the
+  MuJoCo backend (``mujoco_sequential_s``);
 * ``fit``: ``torchelbow fit`` on the McPherson curve, cold and warm cache (``mcpherson_cold_s``,
   ``mcpherson_warm_s``), and ``validate.fit_bench --cases many`` (18 parameters, 9 velocities)
   against CMA-ES over several seeds (``many_s``, ``many_rmse_nm``, ``cma_many_s_to_same_rmse``,
   median and spread).
 
-Compile times (first calls) are reported separately and excluded from the timings. ``--only``
+Compile times (first calls) are reported separately and excluded from the timings. They are builds:
+unless ``TORCHINDUCTOR_CACHE_DIR`` is set, the run keeps its compile caches in an empty folder of its own. ``--only``
 runs some sections; ``--markdown`` writes the README's tables from the same result.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import math
@@ -50,6 +54,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -94,7 +99,7 @@ PAPER_MODELS = ("length", "velocity", "force", "hybrid")
 SWEEP_RECORD = ("q", "motor_torque")
 PAPER_GAINS = (1.0, 2.0, 3.0)
 TORCH_VARIANTS = ("eager_float64", "eager_float32", "step_float64", "step_float32", "compiled_float64",
-                  "compiled_float32")
+                  "compiled_float32", "aot_float64", "aot_float32")
 
 
 #: the issue's goals
@@ -127,6 +132,7 @@ class BenchConfig:
     checkpoint_every: int = 100
     memory_mode: str = "compiled"  # (the scan) or "eager"
     end_to_end_velocities: tuple[float, ...] = PAPER_VELOCITIES_DEG_S  # torchelbow paper --velocities
+    end_to_end_aot: bool = True  # also torchelbow paper --compile aot (its first run builds: about a minute)
     fit_seeds: tuple[int, ...] = (0, 1, 2)  # seeds of the 18-parameter fit vs CMA-ES
     cma_time_factor: float = TARGETS["cma_time_ratio"]  # CMA-ES's time over the gradient fit's: decides that goal
     quick: bool = False
@@ -138,7 +144,7 @@ QUICK = BenchConfig(velocities=(90.0, 60.0), models=("hybrid",), gains=(2.0,), r
                     throughput_batches=(1, 4), throughput_steps=60, throughput_sim_steps=200, throughput_min_steps=10,
                     backward_batch=2, backward_steps=60, backward_variants=("eager_float64",), backward_hold_before_s=0.0,
                     memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager",
-                    end_to_end_velocities=(90.0,), fit_seeds=(0,), cma_time_factor=1.0, quick=True)
+                    end_to_end_velocities=(90.0,), end_to_end_aot=False, fit_seeds=(0,), cma_time_factor=1.0, quick=True)
 
 
 def sweep_trials(cfg: BenchConfig = DEFAULT) -> list[Trial]:
@@ -346,7 +352,8 @@ def _dtype(variant: str) -> torch.dtype:
 
 
 #: a torch variant's engine (its name's prefix) -> (``rollout``'s ``compile``, the tables' name)
-_ENGINES = {"eager": (False, "eager"), "step": ("step", "compiled step"), "compiled": ("scan", "compiled scan")}
+_ENGINES = {"eager": (False, "eager"), "step": ("step", "compiled step"), "compiled": ("scan", "compiled scan"),
+            "aot": ("aot", "ahead-of-time")}
 
 
 def _label(variant: str) -> str:
@@ -356,7 +363,8 @@ def _label(variant: str) -> str:
 
 
 def _compile(variant: str) -> bool | str:
-    """``rollout``'s ``compile`` of a torch variant: ``eager_*`` False, ``step_*`` "step", ``compiled_*`` "scan"."""
+    """``rollout``'s ``compile`` of a torch variant: ``eager_*`` False, ``step_*`` "step", ``compiled_*`` "scan",
+    ``aot_*`` "aot"."""
     return _ENGINES[variant.split("_", 1)[0]][0]
 
 
@@ -651,13 +659,22 @@ def bench_end_to_end(cfg: BenchConfig, work: Path) -> dict:
     step_cold = _cli_run([*base, "--compile", "step", "--out", str(work / "paper_step_cold")], step_cache, cfg.threads)
     _log("end to end: torchelbow paper --compile step, warm cache")
     step_warm = _cli_run([*base, "--compile", "step", "--out", str(work / "paper_step_warm")], step_cache, cfg.threads)
+    aot_runs = {}
+    if cfg.end_to_end_aot:
+        aot_cache = work / "compile_cache_aot"
+        for run in ("aot_cold", "aot_warm"):
+            _log(f"end to end: torchelbow paper --compile aot, {'empty' if run == 'aot_cold' else 'warm'} cache")
+            aot_runs[run] = _cli_run([*base, "--compile", "aot", "--out", str(work / f"paper_{run}")], aot_cache,
+                                     cfg.threads)
     _log("end to end: torchelbow paper --backend mujoco")
     mj = _cli_run([*base, "--backend", "mujoco", "--out", str(work / "paper_mujoco")], work / "cache_mujoco",
                   cfg.threads)
     return {"paper_cold_s": cold["wall_s"], "paper_warm_s": warm["wall_s"], "mujoco_sequential_s": mj["wall_s"],
             "paper_step_cold_s": step_cold["wall_s"], "paper_step_warm_s": step_warm["wall_s"],
+            **{f"paper_{run}_s": x["wall_s"] for run, x in aot_runs.items()},
             "velocities": list(cfg.end_to_end_velocities),
-            "runs": {"cold": cold, "warm": warm, "step_cold": step_cold, "step_warm": step_warm, "mujoco": mj},
+            "runs": {"cold": cold, "warm": warm, "step_cold": step_cold, "step_warm": step_warm, **aot_runs,
+                     "mujoco": mj},
             "note": "wall time of the CLI in a fresh subprocess (imports, simulation, analysis, outputs); cold = "
                     "an empty TORCHINDUCTOR_CACHE_DIR, warm = the cache the cold run left"}
 
@@ -727,6 +744,28 @@ def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, wo
     if unknown:
         raise ValueError(f"unknown benchmark section(s) {unknown}; choose from {list(SECTIONS)}")
     torch.set_num_threads(cfg.threads)
+    with tempfile.TemporaryDirectory(prefix="torchelbow_bench_") as tmp:
+        work = Path(work_dir) if work_dir is not None else Path(tmp)
+        with _own_compile_cache(work / "compile_cache_in_process"):
+            result = _run_sections(cfg, sections, work, report)
+    return result
+
+
+@contextlib.contextmanager
+def _own_compile_cache(folder: Path):
+    """``TORCHINDUCTOR_CACHE_DIR`` set to ``folder`` for the run unless the caller set it, so that the
+    first calls the tables report are builds, not loads of an earlier run's (restored on exit)."""
+    if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
+        yield
+        return
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(folder)
+    try:
+        yield
+    finally:
+        os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+
+
+def _run_sections(cfg: BenchConfig, sections: Sequence[str], work: Path, report: Callable[[dict], None]) -> dict:
     t_start = time.perf_counter()
     result: dict[str, object] = {"config": asdict(cfg), "environment": _environment(cfg), "load_start": _load(),
                                  "sections": list(sections)}
@@ -747,17 +786,12 @@ def run_bench(cfg: BenchConfig = DEFAULT, sections: Sequence[str] = SECTIONS, wo
     if "memory" in sections:
         result["memory"] = bench_memory(cfg)
         report(result)
-    if "end_to_end" in sections or "fit" in sections:
-        import tempfile
-
-        with tempfile.TemporaryDirectory(prefix="torchelbow_bench_") as tmp:
-            work = Path(work_dir) if work_dir is not None else Path(tmp)
-            if "end_to_end" in sections:
-                result["end_to_end"] = bench_end_to_end(cfg, work / "end_to_end")
-                report(result)
-            if "fit" in sections:
-                result["fit"] = bench_fit(cfg, work / "fit")
-                report(result)
+    if "end_to_end" in sections:
+        result["end_to_end"] = bench_end_to_end(cfg, work / "end_to_end")
+        report(result)
+    if "fit" in sections:
+        result["fit"] = bench_fit(cfg, work / "fit")
+        report(result)
     result["load_end"] = _load()
     result["wall_s"] = time.perf_counter() - t_start
     result["targets"] = _targets(result)
@@ -783,6 +817,8 @@ def _targets(r: dict) -> dict:
     if e2e:
         out["paper cold <= 10 s"] = e2e["paper_cold_s"] <= TARGETS["paper_cold_s"]
         out["paper warm <= 5 s"] = e2e["paper_warm_s"] <= TARGETS["paper_warm_s"]
+        if "paper_aot_warm_s" in e2e:
+            out["paper --compile aot again <= 5 s"] = e2e["paper_aot_warm_s"] <= TARGETS["paper_warm_s"]
     fit = r.get("fit")
     if fit:
         out["McPherson fit cold <= 20 s"] = fit["mcpherson_cold_s"] <= TARGETS["mcpherson_cold_s"]
@@ -883,6 +919,8 @@ def format_table(r: dict) -> str:
         lines.append(f"end to end (torchelbow paper, {len(e2e['velocities'])} velocities, fresh processes): "
                      f"cold (empty cache) {e2e['paper_cold_s']:.1f} s, warm {e2e['paper_warm_s']:.1f} s, "
                      f"--compile step cold {e2e['paper_step_cold_s']:.1f} s, warm {e2e['paper_step_warm_s']:.1f} s, "
+                     + (f"--compile aot cold {e2e['paper_aot_cold_s']:.1f} s, warm {e2e['paper_aot_warm_s']:.1f} s, "
+                        if "paper_aot_cold_s" in e2e else "") +
                      f"--backend mujoco {e2e['mujoco_sequential_s']:.1f} s")
     fit = r.get("fit")
     if fit:
@@ -971,6 +1009,9 @@ def markdown_tables(r: dict) -> str:
             out.append(f"| `torchelbow paper` | {e2e['paper_cold_s']:.1f} | {e2e['paper_warm_s']:.1f} | ≤ 10 / ≤ 5 |")
             out.append(f"| `torchelbow paper --compile step` | {e2e['paper_step_cold_s']:.1f} | "
                        f"{e2e['paper_step_warm_s']:.1f} | ≤ 10 / ≤ 5 |")
+            if "paper_aot_cold_s" in e2e:
+                out.append(f"| `torchelbow paper --compile aot` | {e2e['paper_aot_cold_s']:.1f} | "
+                           f"{e2e['paper_aot_warm_s']:.1f} | ≤ 10 / ≤ 5 |")
             out.append(f"| `torchelbow paper --backend mujoco` | {e2e['mujoco_sequential_s']:.1f} | – | – |")
         if fit:
             out.append(f"| `torchelbow fit` McPherson 90 °/s, 4 restarts | {fit['mcpherson_cold_s']:.1f} | "

@@ -13,7 +13,9 @@ What a build bakes in, and therefore what the key covers: every value the step r
 carried from step to step — the plant's buffers and settings, the controller's parameters,
 trajectories and settings (by value: tensors by their bytes) — plus the batch size, dtype,
 device, recorded fields, the structure and dtypes of the carried state, the versions of torch and
-the libraries the step runs, the CPU's vector ISA, the thread count and the source of this package. A configuration that differs
+the libraries the step runs, the CPU's vector ISA, the thread count and the sources of this package's parts
+that the step runs (``sim``, ``model``, ``control``, and any other part whose classes or functions the
+configuration holds; an edit to the CLI or the figures keeps the builds). A configuration that differs
 in any of these is another build. The carried state (plant state, controller state, monitor) and
 the clock are the step's inputs.
 
@@ -122,7 +124,15 @@ class _FingerprintPickler(pickle.Pickler):
     """Pickles a configuration into a byte string that is the same in every process for the same
     configuration: tensors as (dtype, shape, strides, offset, device, SHA-256 of their bytes), sets
     as the sorted digests of their elements (their iteration order follows the process's string
-    hashing), and only code from :data:`_KNOWN_CODE`."""
+    hashing), and only code from :data:`_KNOWN_CODE`. ``modules`` collects the modules of the classes
+    and functions it meets."""
+
+    def __init__(self, file, modules: set[str]):
+        super().__init__(file, protocol=5)
+        self.modules = modules
+        # no memo: which equal values share one object (a tuple of names held by the model and the plant,
+        # or copies made by torch.export) changes the memo's back-references, not the configuration
+        self.fast = True
 
     def persistent_id(self, obj):
         if isinstance(obj, torch.Tensor):
@@ -134,26 +144,23 @@ class _FingerprintPickler(pickle.Pickler):
             return ("tensor", str(x.dtype), tuple(x.shape), tuple(x.stride()), x.storage_offset(),
                     x.device.type, hashlib.sha256(raw).hexdigest())
         if isinstance(obj, (set, frozenset)):  # the C pickler writes sets without reducer_override
-            return (type(obj).__name__, tuple(sorted(_digest(x) for x in obj)))
+            return (type(obj).__name__, tuple(sorted(_digest(x, self.modules) for x in obj)))
         return None
 
     def reducer_override(self, obj):
         if isinstance(obj, (type, types.FunctionType, types.BuiltinFunctionType)):
             module = getattr(obj, "__module__", None) or ""
+            self.modules.add(module)
             if module.split(".")[0] not in _KNOWN_CODE:
                 raise AotUnavailable(f"the configuration holds {getattr(obj, '__qualname__', obj)!r} from module "
                                      f"{module!r}, whose code is not part of the build's key")
         return NotImplemented
 
 
-def _digest(obj: Any) -> str:
-    """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler`."""
+def _digest(obj: Any, modules: set[str]) -> str:
+    """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler` (the modules of its code added to ``modules``)."""
     buf = io.BytesIO()
-    pickler = _FingerprintPickler(buf, protocol=5)
-    # no memo: which equal values share one object (a tuple of names held by the model and the plant,
-    # or copies made by torch.export) changes the memo's back-references, not the configuration
-    pickler.fast = True
-    pickler.dump(obj)
+    _FingerprintPickler(buf, modules).dump(obj)
     return hashlib.sha256(buf.getvalue()).hexdigest()
 
 
@@ -170,14 +177,29 @@ def _versions() -> tuple[tuple[str, str], ...]:
     return tuple((name, one(name)) for name in _LIBRARIES)
 
 
+#: the parts of this package a step always runs (the plant, its model, the controllers): their sources are
+#: in every key
+_STEP_PARTS = ("sim", "model", "control", "conventions")
+
+
+def _part(module: str) -> str | None:
+    """The part of this package (a subpackage or a top-level module) that ``module`` lies in, if any."""
+    names = module.split(".")
+    return names[1] if names[0] == "torchelbow" and len(names) > 1 else None
+
+
 @functools.cache
-def _source_digest() -> str:
-    """SHA-256 of this package's Python sources (a code change is a new key)."""
+def _source_digest(parts: frozenset[str]) -> str:
+    """SHA-256 of the Python sources of these parts of this package (a change to them is a new key; a
+    change to e.g. the CLI or the figures is not)."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode())
-        h.update(path.read_bytes())
+    for part in sorted(parts):
+        files = sorted((root / part).rglob("*.py")) if (root / part).is_dir() else [root / f"{part}.py"]
+        for path in files:
+            if path.is_file():
+                h.update(str(path.relative_to(root)).encode())
+                h.update(path.read_bytes())
     return h.hexdigest()
 
 
@@ -195,15 +217,20 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     """
     layout = _layout(ctl_state, controls is not None)
     head = {
-        "format": AOT_FORMAT, "torch": torch.__version__, "libraries": _versions(), "source": _source_digest(),
+        "format": AOT_FORMAT, "torch": torch.__version__, "libraries": _versions(),
         "machine": platform.machine(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "threads": torch.get_num_threads(), "options": sorted(AOT_OPTIONS.items()),
         "fields": list(fields), "carry": [_meta(x) for x in _carry(layout, state, ctl_state, monitor)],
         "ctl_state_spec": str(layout.spec), "others": repr(sorted(layout.others.items())),
         "controls": None if controls is None else _meta(controls),
     }
+    modules: set[str] = set()
     try:
-        return _digest((head, plant, ctl))
+        body = _digest((plant, ctl), modules)
+        # the sources of the step's own parts and of every part whose code the configuration holds
+        parts = frozenset(_STEP_PARTS) | {p for p in map(_part, modules) if p is not None}
+        head["source"] = _source_digest(parts)
+        return _digest((head, body), modules)
     except AotUnavailable:
         raise
     except (pickle.PicklingError, TypeError, AttributeError, ValueError, RecursionError) as exc:
