@@ -177,6 +177,35 @@ def test_a_build_further_from_eager_than_round_off_is_refused(delta, ok):
             aot._verify(*args)
 
 
+def test_a_failed_build_is_recorded_and_not_tried_again(tmp_path, monkeypatch):
+    """A configuration whose build fails runs eagerly; later rollouts of it read why instead of
+    spending the build's time again, until the record is deleted."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    tries = []
+
+    def failing(*args):
+        tries.append(1)
+        raise aot.AotUnavailable("the step could not be compiled ahead of time (RuntimeError: no compiler)")
+
+    monkeypatch.setattr(aot, "_build", failing)
+    trials = [Trial(_params(), 90.0), Trial(_params(), 60.0)]
+    with torch.no_grad():
+        ref = run_stretch(trials, SHORT, record=("q", "motor_torque"))
+        with pytest.warns(UserWarning, match=r"compile='aot': .*no compiler\); running eagerly"):
+            first = run_stretch(trials, SHORT, compile="aot", record=("q", "motor_torque"))
+        with pytest.warns(UserWarning, match=r"no compiler\) \(recorded .* delete that file to try the build again\)"):
+            again = run_stretch(trials, SHORT, compile="aot", record=("q", "motor_torque"))
+        assert len(tries) == 1
+        records = list((tmp_path / "cache" / "torchelbow-aot").glob("*.refused.json"))
+        assert len(records) == 1 and "no compiler" in json.loads(records[0].read_text())["reason"]
+        records[0].unlink()
+        with pytest.warns(UserWarning, match="no compiler"):
+            run_stretch(trials, SHORT, compile="aot", record=("q", "motor_torque"))
+    assert len(tries) == 2
+    assert torch.equal(first.record.motor_torque, ref.record.motor_torque)
+    assert torch.equal(again.record.motor_torque, ref.record.motor_torque)
+
+
 # ----------------------------------------------------------------------------- one real build
 _BUILD_CHILD = """
 import json, sys, torch

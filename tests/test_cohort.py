@@ -111,6 +111,8 @@ def test_default_config_is_valid_and_documented():
     ({"protocol": {"profile": "textbook"}}, "protocol.profile"),
     ({"simulation": {"timeseries_period_ms": 3.0}}, "simulation.timeseries_period_ms"),
     ({"simulation": {"dtype": "float16"}}, "simulation.dtype"),
+    ({"simulation": {"compile": "aot"}}, "simulation.compile = 'aot' is not for cohorts"),
+    ({"simulation": {"compile": "fast"}}, "simulation.compile must be true, false or one of ['step', 'scan']"),
     ({"reflex": {"gains": 1.0}}, "reflex: unknown field"),
     ({"seed": -3}, "seed"),
 ])

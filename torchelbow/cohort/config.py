@@ -105,8 +105,9 @@ class MuscleSpec:
 class SimulationSpec:
     """Numerics: dtype, ``torch.compile`` (``compile`` of :func:`~torchelbow.sim.rollout.rollout`:
     ``false``, ``true``/``"step"``, cached on disk, or ``"scan"``, faster per step at large batch
-    but built in every process; changes results at round-off, so it is part of the dataset's
-    identity), and the time-series sampling period (ms, a multiple of the model's 2 ms step)."""
+    but built in every process; not ``"aot"``, whose builds are per parameter values: one per shard;
+    changes results at round-off, so it is part of the dataset's identity), and the time-series
+    sampling period (ms, a multiple of the model's 2 ms step)."""
 
     dtype: str = "float64"
     compile: bool | str = False
@@ -319,8 +320,13 @@ def parse_config(data: dict, source: str = "") -> CohortConfig:
         raise CohortConfigError(f"simulation.timeseries_period_ms = {period:g} must be a positive multiple of the "
                                 f"model's timestep {step_ms:g} ms")
     compile = s.get("compile", False)
-    if not (isinstance(compile, bool) or compile in COMPILE_MODES):
-        raise CohortConfigError(f"simulation.compile must be true, false or one of {list(COMPILE_MODES)}, got "
+    cohort_modes = [m for m in COMPILE_MODES if m != "aot"]
+    if compile == "aot":
+        raise CohortConfigError("simulation.compile = 'aot' is not for cohorts: an ahead-of-time build holds its "
+                                "parameter values, so every shard (other patients) would be a new build of about a "
+                                f"minute; use true, false or one of {cohort_modes}")
+    if not (isinstance(compile, bool) or compile in cohort_modes):
+        raise CohortConfigError(f"simulation.compile must be true, false or one of {cohort_modes}, got "
                                 f"{compile!r}")
     simulation = SimulationSpec(dtype, compile, period)
     return CohortConfig(seed, data.get("name", ""), data.get("description", ""), protocol, reflex, muscles,

@@ -22,7 +22,9 @@ the clock are the step's inputs.
 A build is checked against the eager step before it is stored: :data:`VERIFY_STEPS` steps of the
 rollout it was built for, every output compared; a build further from eager than round-off
 (:data:`VERIFY_RTOL`) is refused (the rollout runs eagerly, with a warning), and the largest
-difference is kept beside the package (``<key>.json``). The results equal eager to round-off, not
+difference is kept beside the package (``<key>.json``). A build that fails or is refused leaves
+``<key>.refused.json`` with the reason: later rollouts of that configuration run eagerly at once (and
+say why) instead of spending the build's time again; delete the file to try again. The results equal eager to round-off, not
 bitwise: generated code takes its transcendental functions from other math libraries than eager
 torch does (measured: ``cos`` and ``sin`` of the joint angle 1 ulp apart, a muscle force 1.5e-12 N
 apart after 100 steps of the paper sweep), as with the ``"step"`` and ``"scan"`` engines.
@@ -290,9 +292,37 @@ def _paths(key: str) -> tuple[Path, Path]:
     return d / f"{key}.pt2", d / f"{key}.json"
 
 
+def _refusal_path(key: str) -> Path:
+    """Where a build that failed or was refused records why (so that no later rollout tries it again)."""
+    return aot_dir() / f"{key}.refused.json"
+
+
+def _record_refusal(key: str, reason: str) -> None:
+    path = _refusal_path(key)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"reason": reason, "torch": torch.__version__,
+                                    "when": time.strftime("%Y-%m-%dT%H:%M:%S")}, indent=1))
+    except OSError:  # an unwritable cache: the next rollout tries again
+        pass
+
+
 def find_build(key: str, ctl_state: Any, open_loop: bool, device: torch.device) -> AotStep | None:
     """The stored build of ``key`` for a rollout with this controller state, loaded (``None`` if there
-    is none: the package and its verification record are written last, so a build cut short is none)."""
+    is none: the package and its verification record are written last, so a build cut short is none).
+
+    Raises:
+        AotUnavailable: an earlier build of ``key`` failed or was refused (its reason, and the file
+            to delete to try again).
+    """
+    refusal = _refusal_path(key)
+    if refusal.is_file():
+        try:
+            why = json.loads(refusal.read_text())
+            reason, when = str(why["reason"]), str(why.get("when", "?"))
+        except (OSError, ValueError, KeyError, TypeError):
+            reason, when = "an earlier build failed", "?"
+        raise AotUnavailable(f"{reason} (recorded {when} in {refusal}; delete that file to try the build again)")
     package, meta = _paths(key)
     if not (package.is_file() and meta.is_file()):
         return None
@@ -313,8 +343,19 @@ def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, time
     :data:`VERIFY_STEPS` steps, store it under ``key`` and return it loaded.
 
     Raises:
-        AotUnavailable: the step cannot be exported or compiled (the reason in the message).
+        AotUnavailable: the step cannot be exported or compiled, or differs from eager by more than
+            round-off (the reason in the message; recorded beside the builds, so that later rollouts
+            of this configuration run eagerly at once, see :func:`find_build`).
     """
+    try:
+        return _build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
+    except AotUnavailable as exc:
+        _record_refusal(key, str(exc))
+        raise
+
+
+def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
+           controls: torch.Tensor | None, fields: tuple[str, ...]) -> AotStep:
     layout = _layout(ctl_state, controls is not None)
     carry = [_dense(x) for x in _carry(layout, state, ctl_state, monitor)]
     example = carry + [times[0]] + ([] if controls is None else [_dense(controls[:, 0])])

@@ -251,10 +251,10 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
                          "that requires grad); for gradients use compile='step' or 'scan'")
     try:
         key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls)
+        step = aot.find_build(key, ctl_state, controls is not None, plant.device)
     except aot.AotUnavailable as exc:
         warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
         return None
-    step = aot.find_build(key, ctl_state, controls is not None, plant.device)
     B = state.q.shape[0]
     if step is None:
         _announce_once(("aot", key), "aot", ctl, B, plant.dtype, False, times.shape[0])
