@@ -1,4 +1,5 @@
-"""The loop behind :func:`~torchelbow.sim.rollout.rollout`: one step body, one chunking loop, two engines.
+"""The loop behind :func:`~torchelbow.sim.rollout.rollout`: one step body, one chunking loop, two engines
+(a third, ahead of time, in :mod:`torchelbow.sim.aot`).
 
 * :func:`step_body` — observe → controller (or the given control) → advance, plus the rollout's
   monitor (first non-finite control, joint-range exit). Both engines run exactly this function.
@@ -7,7 +8,9 @@
   ctl_state, monitor, ys)`` for one chunk (``ys``: the recorded fields, each (n, B, ...)):
   :func:`stepwise_chunk` (a Python loop over :func:`kept_step`, each step optionally compiled) and
   :func:`scan_chunk` (one ``scan`` over :func:`step_body`, compiled by ``torch.compile``: the loop
-  runs in generated code; autograd goes through scan's reverse scan).
+  runs in generated code; autograd goes through scan's reverse scan). The ahead-of-time engine's
+  chunk (:func:`torchelbow.sim.aot.aot_chunk`) keeps the same contract, its step :func:`kept_step`
+  exported and compiled.
 """
 
 from __future__ import annotations
