@@ -157,9 +157,11 @@ class _Perturbed:
         state, ctl_state, monitor = aot._uncarry(self.layout, carry)
         state, ctl_state, monitor, rec = engine.kept_step(c["plant"], c["ctl"], state, ctl_state, monitor, t, ctrl,
                                                           c["fields"])
-        rec = list(rec)
+        rec = [x.clone() for x in rec]  # (the state at t is an input, written below)
         rec[-1] = rec[-1] + self.delta
-        return aot._carry(self.layout, state, ctl_state, monitor), rec
+        for old, new in zip(carry, aot._carry(self.layout, state, ctl_state, monitor)):  # in place, as a build
+            old.copy_(new)
+        return rec
 
 
 @pytest.mark.parametrize("delta, ok", [(0.0, True), (1e-13, True), (1e-3, False)])
@@ -258,9 +260,13 @@ def test_an_open_loop_build_matches_eager(tmp_path, monkeypatch, model):
     state = plant.initial_state(torch.linspace(0.4, 1.6, 4, dtype=F64))
     gen = torch.Generator().manual_seed(0)
     controls = torch.rand(4, 150, plant.n_actuators, dtype=F64, generator=gen)
+    given = [x.clone() for x in (state.q, state.qdot, state.act)]
     with torch.no_grad():
         ref = rollout(plant, state, controls)
         res = rollout(plant, state, controls, compile="aot")
+    # the build writes each step's state into its carry: copies, never the rollout's inputs
+    assert all(torch.equal(a, b) for a, b in zip(given, (state.q, state.qdot, state.act)))
+    with torch.no_grad():
         again = rollout(plant, state, controls.flip(1), compile="aot")  # other controls: the same build
         ref_again = rollout(plant, state, controls.flip(1))
     assert len(list((tmp_path / "cache" / "torchelbow-aot").glob("*.pt2"))) == 1

@@ -57,8 +57,8 @@ __all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "AotUnava
 
 log = logging.getLogger("torchelbow")
 
-#: version of the package layout and key; part of every key
-AOT_FORMAT = 1
+#: version of the package layout and key; part of every key (2: the carried state updated in place)
+AOT_FORMAT = 2
 #: steps of the rollout a build is made for that are run eagerly too and compared
 VERIFY_STEPS = 100
 #: the most a verified output may differ from eager, relative to the output's largest magnitude
@@ -248,7 +248,8 @@ def aot_dir() -> Path:
 
 # ----------------------------------------------------------------------------- build, load, run
 class AotStep:
-    """A loaded build: ``step(carry, t, ctrl) -> (carry, recorded)`` on flat tensor lists."""
+    """A loaded build: ``step(carry, t, ctrl) -> recorded`` on flat tensor lists, ``carry`` (the
+    contiguous tensors of :func:`_carry`) updated in place to the next step's state."""
 
     def __init__(self, path: Path, layout: _Layout, device: torch.device, info: dict):
         index = -1 if device.type == "cpu" else (device.index if device.index is not None else torch.cuda.current_device())
@@ -257,11 +258,8 @@ class AotStep:
         self.path = path
         self.info = info
 
-    def __call__(self, carry: list[torch.Tensor], t: torch.Tensor, ctrl: torch.Tensor | None):
-        inputs = carry + [t] if ctrl is None else carry + [t, ctrl]
-        out = self._runner.run(inputs)
-        n = self.layout.n_carry
-        return out[:n], out[n:]
+    def __call__(self, carry: list[torch.Tensor], t: torch.Tensor, ctrl: torch.Tensor | None) -> list[torch.Tensor]:
+        return self._runner.run(carry + [t] if ctrl is None else carry + [t, ctrl])
 
 
 class _StepModule(torch.nn.Module):
@@ -282,9 +280,13 @@ class _StepModule(torch.nn.Module):
         state, ctl_state, monitor = _uncarry(self.layout, carry)
         state, ctl_state, monitor, rec = engine.kept_step(self.plant, self.ctl, state, ctl_state, monitor, t, ctrl,
                                                           self.fields)
-        # row-major carries: the next step's inputs have the strides the build was made for
-        new = [x.contiguous() for x in _carry(self.layout, state, ctl_state, monitor)]
-        return (*new, *rec)
+        # recorded values may be inputs themselves (the state at t): copied before the inputs are written
+        rec = [x.clone() for x in rec]
+        # the next state written into the inputs: the build then updates the reflex delay line's one
+        # new slot in place instead of copying the whole line (17 x 3 x 3 values per trial) every step
+        for old, new in zip(carry, _carry(self.layout, state, ctl_state, monitor)):
+            old.copy_(new)
+        return tuple(rec)
 
 
 def _paths(key: str) -> tuple[Path, Path]:
@@ -394,7 +396,7 @@ def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor
     raise :class:`AotUnavailable` where one differs by more than :data:`VERIFY_RTOL`."""
     n = min(VERIFY_STEPS, times.shape[0])
     rtol = VERIFY_RTOL[carry[0].dtype]
-    eager, compiled = list(carry), list(carry)
+    eager, compiled = list(carry), [x.clone() for x in carry]  # the build updates its carry in place
     worst, bitwise = 0.0, True
     with torch.no_grad():
         for k in range(n):
@@ -403,7 +405,7 @@ def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor
             state, ctl_state, monitor, rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[k], ctrl,
                                                               fields)
             eager = _carry(layout, state, ctl_state, monitor)
-            compiled, rec_c = step(compiled, times[k], ctrl)
+            rec_c = step(compiled, times[k], ctrl)
             for a, b in zip(eager + list(rec), compiled + list(rec_c)):
                 if a.shape != b.shape or a.dtype != b.dtype:
                     raise AotUnavailable(f"the compiled step's outputs differ in shape/dtype from the eager step's "
@@ -428,11 +430,11 @@ def aot_chunk(step: AotStep, plant, ctl, state: PlantState, ctl_state: Any, moni
     """The steps of ``times`` through a loaded build (:func:`~torchelbow.sim.engine.stepwise_chunk`'s
     contract: returns ``(state, ctl_state, monitor, ys)``, ``ys`` the recorded fields (n, B, ...))."""
     layout = step.layout
-    carry = [_dense(x) for x in _carry(layout, state, ctl_state, monitor)]
+    # the build writes each step's state into these: copies, so that the rollout's inputs are left alone
+    carry = [x.clone(memory_format=torch.contiguous_format) for x in _carry(layout, state, ctl_state, monitor)]
     rows: list[list[torch.Tensor]] = []
     for k in range(times.shape[0]):
-        carry, row = step(carry, times[k], None if controls is None else _dense(controls[:, k]))
-        rows.append(row)
+        rows.append(step(carry, times[k], None if controls is None else _dense(controls[:, k])))
     ys = [torch.stack(col, 0) for col in zip(*rows)] if rows and rows[0] else []
     state, ctl_state, monitor = _uncarry(layout, list(carry))
     return state, ctl_state, monitor, ys
