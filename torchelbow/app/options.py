@@ -174,7 +174,7 @@ def add_protocol_options(p: argparse.ArgumentParser, *, velocities: str | None =
         n.add_argument("--compile", choices=("off", "aot", "step", "scan"), default="off",
                        help="torch backend: 'aot' compiles this run's step ahead of time, once per configuration "
                             "on this machine (about a minute; later runs of the same configuration load it in "
-                            "milliseconds and simulate ~8x faster than eagerly); 'step' / 'scan' run through "
+                            "milliseconds and simulate ~10x faster than eagerly); 'step' / 'scan' run through "
                             "torch.compile (built once per machine and cached on disk, seconds to load in each "
                             "process / faster per step, built again in every process) (default off: eager)")
     n.add_argument("--dtype", choices=("float32", "float64"), default="float64", help="default float64")

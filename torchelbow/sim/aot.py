@@ -6,8 +6,8 @@ with ``torch.export`` and compiled by AOTInductor into a shared library, package
 ``<cache_dir()>/torchelbow-aot/<key>.pt2``. A later process finds it by the configuration's
 :func:`fingerprint` and loads it with torch's C++ package loader: no ``torch.compile``, no tracing,
 no Inductor import (those alone cost ~9 s per process for the ``"step"`` engine's cached graphs).
-Each step is then one call into generated C++ (~0.26 ms for the paper's 144 trials, float64, 2
-cores, against ~2.3 ms eagerly).
+Each step is then one call into generated C++ (≈ 90 µs for the benchmark's 108 trials, float64, 2
+cores, against ≈ 1 ms eagerly: ``python -m validate bench --only paper_sweep``).
 
 What a build bakes in, and therefore what the key covers: every value the step reads that is not
 carried from step to step — the plant's buffers and settings, the controller's parameters,
