@@ -6,6 +6,11 @@ shares these. Tests must not modify them; tests that replace plant buffers build
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -72,3 +77,20 @@ def wrap_switches(model) -> list[dict]:
     from validate.parity import wrap_switch_angles
 
     return wrap_switch_angles(model)
+
+
+@pytest.fixture
+def fresh_processes(tmp_path) -> Callable[[str, int], list[dict]]:
+    """``run(code, n=2)``: ``code`` in ``n`` fresh Python processes, one after another, sharing one
+    compile cache (``tmp_path / "cache"``); returns the JSON each printed after ``RESULT ``."""
+    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"), PYTHONWARNINGS="ignore")
+
+    def run(code: str, n: int = 2) -> list[dict]:
+        results = []
+        for _ in range(n):
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            results.append(json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))[7:]))
+        return results
+
+    return run

@@ -227,16 +227,12 @@ print("RESULT " + json.dumps({"inductor_imported": inductor, "torque": res.recor
 """
 
 
-def test_a_build_is_made_once_loaded_by_a_new_process_without_compiling_and_matches_eager(tmp_path):
+def test_a_build_is_made_once_loaded_by_a_new_process_without_compiling_and_matches_eager(tmp_path,
+                                                                                          fresh_processes):
     """The point of the "aot" engine: the first process builds (and verifies) the step, a second
     process with the same cache folder loads it without importing Inductor and gets the same
     results bit for bit; both equal eager to round-off."""
-    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"), PYTHONWARNINGS="ignore")
-    runs = []
-    for _ in range(2):
-        proc = subprocess.run([sys.executable, "-c", _BUILD_CHILD], capture_output=True, text=True, env=env)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        runs.append(json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))[7:]))
+    runs = fresh_processes(_BUILD_CHILD)
     builds = sorted((tmp_path / "cache" / "torchelbow-aot").iterdir())
     assert [p.suffix for p in builds] == [".json", ".pt2"], builds
     info = json.loads(builds[0].read_text())

@@ -283,20 +283,10 @@ print("RESULT " + json.dumps({"hit": counters["inductor"]["fxgraph_cache_hit"],
 """
 
 
-def test_step_engine_is_loaded_from_the_disk_cache_by_a_new_process(tmp_path):
+def test_step_engine_is_loaded_from_the_disk_cache_by_a_new_process(fresh_processes):
     """The point of the "step" engine: a second process with the same cache folder compiles
     nothing (Inductor's FX-graph cache: a hit, no miss) and gets the same torques bit for bit."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "cache"), PYTHONWARNINGS="ignore")
-    runs = []
-    for _ in range(2):
-        proc = subprocess.run([sys.executable, "-c", _STEP_CHILD], capture_output=True, text=True, env=env)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        runs.append(json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))[7:]))
+    runs = fresh_processes(_STEP_CHILD)
     assert runs[0]["miss"] >= 1 and runs[0]["hit"] == 0, runs[0]
     assert runs[1]["miss"] == 0 and runs[1]["hit"] >= 1, runs[1]
     assert runs[1]["torque"] == runs[0]["torque"]

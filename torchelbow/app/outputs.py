@@ -276,19 +276,15 @@ def format_report(an: StretchAnalysis, *, compact: bool | None = None, header: b
     return "\n\n".join(parts)
 
 
-def write_outputs(an: StretchAnalysis, out_dir: Path, *, timeseries: bool = True,
-                  extra: dict[str, object] | None = None,
-                  on_trial: Callable[[int], None] | None = None) -> dict[str, Path]:
-    """Write summary.csv, timeseries.parquet, velocity_dependence.csv, viscous.csv, summary.txt and
-    analysis.json (settings + ``extra``) into ``out_dir``; returns the paths by name. ``on_trial``:
-    see :func:`write_timeseries`."""
+def write_outputs(an: StretchAnalysis, out_dir: Path, *, extra: dict[str, object] | None = None) -> dict[str, Path]:
+    """Write summary.csv, velocity_dependence.csv, viscous.csv, summary.txt and analysis.json
+    (settings + ``extra``) into ``out_dir``; returns the paths by name. ``timeseries.parquet`` is
+    :func:`write_timeseries` (the runs write it on a thread of its own, beside the figures)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"summary": write_summary_csv(an, out_dir / "summary.csv"),
              "velocity_dependence": write_velocity_dependence(an, out_dir / "velocity_dependence.csv"),
              "viscous": write_viscous(an, out_dir / "viscous.csv")}
-    if timeseries:
-        files["timeseries"] = write_timeseries(an, out_dir / "timeseries.parquet", on_trial=on_trial)
     txt = out_dir / "summary.txt"
     txt.write_text(f"Protocol profile: {an.result.profile}\n\n" + format_summary_table(an) + "\n\n"
                    + format_report(an, compact=True, header=False) + "\n")

@@ -85,8 +85,7 @@ def analyze_and_write(result, args: argparse.Namespace, plant, *, out: Path, inf
                 figs, drawn = draw(an, run.path, lambda name: bar.advance())
                 more.update(drawn)
             bar.phase("writing tables" if series is None else "writing timeseries.parquet")
-            files = write_outputs(an, run.path, timeseries=False,
-                                  extra={**info, **more, "figures": [Path(f).name for f in figs]})
+            files = write_outputs(an, run.path, extra={**info, **more, "figures": [Path(f).name for f in figs]})
             if series is not None:
                 files["timeseries"] = series.result()
         bar.advance()

@@ -252,17 +252,12 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
     try:
         key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls)
         step = aot.find_build(key, ctl_state, controls is not None, plant.device)
+        if step is None:
+            _announce_once(("aot", key), "aot", ctl, state.q.shape[0], plant.dtype, False, times.shape[0])
+            step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
     except aot.AotUnavailable as exc:
         warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
         return None
-    B = state.q.shape[0]
-    if step is None:
-        _announce_once(("aot", key), "aot", ctl, B, plant.dtype, False, times.shape[0])
-        try:
-            step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
-        except aot.AotUnavailable as exc:
-            warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
-            return None
     log.debug("ahead-of-time build %s", step.path)
 
     def chunk_fn(*args):
