@@ -65,6 +65,23 @@ def test_the_key_follows_every_value_and_the_batch():
     assert base != _key(_captured([Trial(_params(), 90.0), Trial(_params(), 60.0)], longer))  # a Python float
 
 
+
+def test_small_batches_build_serial_code_whose_key_ignores_the_thread_count(monkeypatch):
+    """Below MIN_BATCH_PER_THREAD trials per thread a build is serial (no OpenMP barriers), so one
+    build serves every thread count; a parallel build's key names its threads."""
+    n = aot.MIN_BATCH_PER_THREAD
+    assert aot.build_threads(1) == aot.build_threads(n - 1) == 1
+    assert aot.build_threads(10**9) == torch.get_num_threads()
+    small = _captured([Trial(_params(), 90.0), Trial(_params(), 60.0)])
+    keys = {}
+    for threads in (1, 2):
+        monkeypatch.setattr(torch, "get_num_threads", lambda t=threads: t)
+        keys[threads] = _key(small)
+        assert aot._inductor_options(2 * n)["cpp.threads"] == threads
+    assert keys[1] == keys[2]
+    monkeypatch.setattr(aot, "MIN_BATCH_PER_THREAD", 1)  # the same batch now builds on the threads it has
+    assert _key(small) != keys[1]
+
 def test_the_key_covers_the_sources_the_step_runs_not_the_cli(monkeypatch, tmp_path):
     """An edit to the step's parts (sim, model, control, and the parts whose code the configuration
     holds) is a new key; an edit to the CLI, the figures or the outputs is not."""

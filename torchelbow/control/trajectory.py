@@ -435,9 +435,10 @@ class RecordedTrajectories:
     """Several recordings, trial ``b`` replaying ``recordings[assignment[b]]`` (each as
     :class:`RecordedTrajectory` would, bit for bit): ``reference(t)`` with ``t`` (..., B).
 
-    All recordings are evaluated in one batched lookup (a padded (G, N) table, one
+    A step's times (``t`` (B,)) are looked up in one batched call (a padded (G, N) table, one
     ``searchsorted`` for every (recording, trial) pair, then each trial's own row), so a sweep over
-    many recorded velocities costs the same per step as one recording. Each segment's start and
+    many recorded velocities costs the same per step as one recording; a grid of times (``t`` (L, B),
+    e.g. a whole rollout's) is searched per recording, each trial's times in its own row only. Each segment's start and
     slope are computed once (the same operations on the same samples as a lookup would do, so
     the same bits): an eager step's lookup is ~25 torch calls instead of ~55.
     """
@@ -524,6 +525,11 @@ class RecordedTrajectories:
             tables = self._tables[key] = self._make_tables(dtype, device)
         return tables
 
+    def _columns(self, device: torch.device) -> list[tuple[int, torch.Tensor]]:
+        """(recording, the trial columns replaying it) for each recording some trial replays."""
+        g = np.asarray(self.assignment)
+        return [(int(k), torch.from_numpy(np.flatnonzero(g == k)).to(device)) for k in np.unique(g)]
+
     def reference(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B = self.batch_size
         if t.shape[-1:] != (B,):
@@ -531,13 +537,16 @@ class RecordedTrajectories:
         c = self._lookup_tables(t.dtype, t.device)
         flat = t.reshape(-1, B)  # (L, B)
         L = flat.shape[0]
-        values = flat.reshape(1, L * B).expand(c.times.shape[0], L * B).contiguous()  # t may be an expanded 0-d
-        pairs = torch.searchsorted(c.times, values, right=True)
-        if L == 1:
-            rows, last_index, offset = c.group, c.last_index, c.offset
-        else:
-            rows, last_index, offset = c.group.repeat(1, L), c.last_index.repeat(L), c.offset.repeat(L)
-        idx = pairs.gather(0, rows).squeeze(0)
+        if L == 1:  # a step: every (recording, trial) pair in one call, then each trial's own row
+            values = flat.reshape(1, B).expand(c.times.shape[0], B).contiguous()  # t may be an expanded 0-d
+            idx = torch.searchsorted(c.times, values, right=True).gather(0, c.group).squeeze(0)
+            last_index, offset = c.last_index, c.offset
+        else:  # a time grid: each trial's times searched in its own recording only (the same indices)
+            idx = torch.empty((L, B), dtype=torch.long, device=t.device)
+            for g, cols in self._columns(t.device):
+                idx[:, cols] = torch.searchsorted(c.times[g], flat.index_select(1, cols).contiguous(), right=True)
+            idx = idx.reshape(L * B)
+            last_index, offset = c.last_index.repeat(L), c.offset.repeat(L)
         idx = torch.minimum(idx.clamp(min=1), last_index) + offset  # into the flat table
         t0, a0, slope = c.segment[idx].reshape(L, B, 3).unbind(-1)
         inside = (flat >= c.first) & (flat <= c.last)

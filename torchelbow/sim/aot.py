@@ -13,7 +13,7 @@ What a build bakes in, and therefore what the key covers: every value the step r
 carried from step to step — the plant's buffers and settings, the controller's parameters,
 trajectories and settings (by value: tensors by their bytes) — plus the batch size, dtype,
 device, recorded fields, the structure and dtypes of the carried state, the versions of torch and
-the libraries the step runs, the CPU's vector ISA, the thread count and the sources of this package's parts
+the libraries the step runs, the CPU's vector ISA, the build's thread count (:func:`build_threads`) and the sources of this package's parts
 that the step runs (``sim``, ``model``, ``control``, and any other part whose classes or functions the
 configuration holds; an edit to the CLI or the figures keeps the builds). A configuration that differs
 in any of these is another build. The carried state (plant state, controller state, monitor) and
@@ -52,7 +52,7 @@ import torch
 from torchelbow.sim import engine
 from torchelbow.sim.state import PlantState
 
-__all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "AotUnavailable", "fingerprint", "aot_dir", "AotStep",
+__all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep",
            "find_build", "build", "aot_chunk"]
 
 log = logging.getLogger("torchelbow")
@@ -65,8 +65,10 @@ VERIFY_STEPS = 100
 #: (at least 1): round-off, not a miscompiled step (float64: measured 1.5e-12 N of ~1e3 N)
 VERIFY_RTOL = {torch.float64: 1e-9, torch.float32: 1e-3}
 #: Inductor options of a build: its defaults (vectorised C++; scalar code measured no faster, 256 vs
-#: 278 µs/step at batch 144 float64, and no closer to eager)
+#: 278 µs/step at batch 144 float64, and no closer to eager), and the thread count of :func:`build_threads`
 AOT_OPTIONS: dict = {}
+#: trials per thread below which a build runs on fewer threads (see :func:`build_threads`)
+MIN_BATCH_PER_THREAD = 128
 
 #: the libraries whose code a step may run, their versions part of every key
 _LIBRARIES = ("torch", "numpy", "mujoco", "pytorch_kinematics")
@@ -205,6 +207,21 @@ def _source_digest(parts: frozenset[str]) -> str:
     return h.hexdigest()
 
 
+def build_threads(batch: int) -> int:
+    """Threads the generated code of a ``batch``-trial build runs on (fixed when it compiles).
+
+    At small batch Inductor runs most of the step's loops on one thread anyway, each followed by an
+    OpenMP barrier that costs more than the parallel loops gain; serial code has none. Measured
+    (float32, 2 cores, 400 steps of the benchmark's throughput controller): 198 µs/step on 2 threads against
+    180 serially at batch 144, but 233 against 430 at batch 512.
+    """
+    return max(1, min(torch.get_num_threads(), batch // MIN_BATCH_PER_THREAD))
+
+
+def _inductor_options(batch: int) -> dict:
+    return {"cpp.threads": build_threads(batch), **AOT_OPTIONS}
+
+
 def _meta(x: torch.Tensor) -> tuple:
     return str(x.dtype), tuple(x.shape), str(x.device)
 
@@ -221,7 +238,7 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     head = {
         "format": AOT_FORMAT, "torch": torch.__version__, "libraries": _versions(),
         "machine": platform.machine(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "threads": torch.get_num_threads(), "options": sorted(AOT_OPTIONS.items()),
+        "options": sorted(_inductor_options(state.q.shape[0]).items()),
         "fields": list(fields), "carry": [_meta(x) for x in _carry(layout, state, ctl_state, monitor)],
         "ctl_state_spec": str(layout.spec), "others": repr(sorted(layout.others.items())),
         "controls": None if controls is None else _meta(controls),
@@ -374,7 +391,7 @@ def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, tim
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_package = Path(tmp) / "step.pt2"
                 torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp_package),
-                                                         inductor_configs=dict(AOT_OPTIONS))
+                                                         inductor_configs=_inductor_options(state.q.shape[0]))
                 step = AotStep(tmp_package, layout, state.q.device, {})
                 info = _verify(step, plant, ctl, layout, carry, times, controls, fields)
                 os.replace(tmp_package, package)
