@@ -52,6 +52,11 @@ def test_stretch_end_to_end(tmp_path, capsys):
         if c not in ("trial", "on_ramp"):
             assert np.isfinite(table.column(c).to_numpy()).all(), c
     assert (table.column("BIClong_force_n").to_numpy() >= 0).all()  # tension
+    # float columns byte-stream split, without a dictionary (nearly all values distinct); trial with one
+    chunk = pq.ParquetFile(out / "timeseries.parquet").metadata.row_group(0)
+    encodings = {name: set(chunk.column(i).encodings) for i, name in enumerate(table.column_names)}
+    assert "BYTE_STREAM_SPLIT" in encodings["angle_deg"] and not any("DICT" in e for e in encodings["angle_deg"])
+    assert any("DICT" in e for e in encodings["trial"])
 
     for name in ("torque_angle.png", "torque_time.png", "excitation.png"):
         assert (out / name).stat().st_size > 10_000
