@@ -169,16 +169,19 @@ class _Perturbed:
     def __init__(self, c, delta: float):
         self.c, self.delta, self.layout = c, delta, aot._layout(c["ctl_state"], False)
 
-    def __call__(self, carry, t, ctrl):
+    def __call__(self, inputs):
         c = self.c
+        carry, k, times, controls, outs = aot._split(self.layout, inputs)
+        j = int(k)
         state, ctl_state, monitor = aot._uncarry(self.layout, carry)
-        state, ctl_state, monitor, rec = engine.kept_step(c["plant"], c["ctl"], state, ctl_state, monitor, t, ctrl,
-                                                          c["fields"])
-        rec = [x.clone() for x in rec]  # (the state at t is an input, written below)
-        rec[-1] = rec[-1] + self.delta
-        for old, new in zip(carry, aot._carry(self.layout, state, ctl_state, monitor)):  # in place, as a build
+        state, ctl_state, monitor, rec = engine.kept_step(c["plant"], c["ctl"], state, ctl_state, monitor, times[j],
+                                                          None, c["fields"])
+        for out, x in zip(outs, rec):  # in place, as a build: the rows, then the state, then the counter
+            out[j] = x
+        outs[-1][j] += self.delta
+        for old, new in zip(carry, aot._carry(self.layout, state, ctl_state, monitor)):
             old.copy_(new)
-        return rec
+        k += 1
 
 
 @pytest.mark.parametrize("delta, ok", [(0.0, True), (1e-13, True), (1e-3, False)])

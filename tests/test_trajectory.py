@@ -305,6 +305,12 @@ def test_recorded_trajectories_replay_each_recording_bit_for_bit(dtype):
         assert torch.equal(theta[:, b], own_theta) and torch.equal(dot[:, b], own_dot), b
     step_theta, step_dot = batched.reference(t[1234])
     assert torch.equal(step_theta, theta[1234]) and torch.equal(step_dot, dot[1234])
+    clock = t[1234, :1].expand(40)  # one clock for the batch (a rollout's): one search per recording
+    assert clock.stride() == (0,)
+    step_theta, step_dot = batched.reference(clock)
+    assert torch.equal(step_theta, theta[1234]) and torch.equal(step_dot, dot[1234])
+    for k in (0, 1500, 2999):  # before, inside and after the recordings
+        assert torch.equal(batched.reference(t[k, :1].expand(40))[0], theta[k])
     assert batched.duration_s().tolist() == [recs[g].time_s[-1] for g in assignment]
     assert batched.peak_speed_deg_s().tolist() == [float(recs[g].peak_speed_deg_s()[0]) for g in assignment]
     assert batched.sources()[len(recs) - 1] == "short"

@@ -436,8 +436,9 @@ class RecordedTrajectories:
     :class:`RecordedTrajectory` would, bit for bit): ``reference(t)`` with ``t`` (..., B).
 
     A step's times (``t`` (B,)) are looked up in one batched call (a padded (G, N) table, one
-    ``searchsorted`` for every (recording, trial) pair, then each trial's own row), so a sweep over
-    many recorded velocities costs the same per step as one recording; a grid of times (``t`` (L, B),
+    ``searchsorted`` for every (recording, trial) pair, then each trial's own row; one per recording
+    where ``t`` is one clock expanded over the batch, as a rollout's is), so a sweep over many
+    recorded velocities costs the same per step as one recording; a grid of times (``t`` (L, B),
     e.g. a whole rollout's) is searched per recording, each trial's times in its own row only. Each segment's start and
     slope are computed once (the same operations on the same samples as a lookup would do, so
     the same bits): an eager step's lookup is ~25 torch calls instead of ~55.
@@ -537,8 +538,14 @@ class RecordedTrajectories:
         c = self._lookup_tables(t.dtype, t.device)
         flat = t.reshape(-1, B)  # (L, B)
         L = flat.shape[0]
-        if L == 1:  # a step: every (recording, trial) pair in one call, then each trial's own row
-            values = flat.reshape(1, B).expand(c.times.shape[0], B).contiguous()  # t may be an expanded 0-d
+        G = c.times.shape[0]
+        if L == 1 and B > 1 and flat.stride(-1) == 0:  # a step on one clock (an expanded 0-d time, a layout
+            # known when traced): each recording searched once, then each trial takes its own's index
+            pairs = torch.searchsorted(c.times, flat[:, :1].expand(G, 1).contiguous(), right=True)
+            idx = pairs.reshape(G).index_select(0, c.group[0])
+            last_index, offset = c.last_index, c.offset
+        elif L == 1:  # a step: every (recording, trial) pair in one call, then each trial's own row
+            values = flat.reshape(1, B).expand(G, B).contiguous()
             idx = torch.searchsorted(c.times, values, right=True).gather(0, c.group).squeeze(0)
             last_index, offset = c.last_index, c.offset
         else:  # a time grid: each trial's times searched in its own recording only (the same indices)

@@ -45,6 +45,7 @@ import time
 import types
 import warnings
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import torch
@@ -52,13 +53,14 @@ import torch
 from torchelbow.sim import engine
 from torchelbow.sim.state import PlantState
 
-__all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep",
-           "find_build", "build", "aot_chunk"]
+__all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "CHUNK_STEPS",
+           "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep", "find_build", "build", "aot_rollout"]
 
 log = logging.getLogger("torchelbow")
 
-#: version of the package layout and key; part of every key (2: the carried state updated in place)
-AOT_FORMAT = 2
+#: version of the package layout and key; part of every key (2: the carried state updated in place;
+#: 3: a step counter, the chunk's times and the recorded rows are inputs too, written in place)
+AOT_FORMAT = 3
 #: steps of the rollout a build is made for that are run eagerly too and compared
 VERIFY_STEPS = 100
 #: the most a verified output may differ from eager, relative to the output's largest magnitude
@@ -264,9 +266,31 @@ def aot_dir() -> Path:
 
 
 # ----------------------------------------------------------------------------- build, load, run
+#: steps per call sequence of a build: its inputs hold this many times (and controls) and recorded rows
+CHUNK_STEPS = engine.DEFAULT_CHUNK_STEPS
+
+
+def _inputs(carry: list[torch.Tensor], k: torch.Tensor, times: torch.Tensor, controls: torch.Tensor | None,
+            outs: list[torch.Tensor]) -> list[torch.Tensor]:
+    """A build's flat inputs: the carry, the step counter ``k`` (0-d long), the chunk's times
+    (:data:`CHUNK_STEPS`,), its controls (CHUNK_STEPS, B, U) if open loop, and one buffer
+    (CHUNK_STEPS, B, ...) per recorded field."""
+    return [*carry, k, times, *([] if controls is None else [controls]), *outs]
+
+
+def _split(layout: _Layout, flat) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor | None,
+                                           list[torch.Tensor]]:
+    """:func:`_inputs` back into ``(carry, k, times, controls, outs)``."""
+    n = layout.n_carry
+    carry, k, times = list(flat[:n]), flat[n], flat[n + 1]
+    controls = flat[n + 2] if layout.open_loop else None
+    return carry, k, times, controls, list(flat[n + 2 + layout.open_loop:])
+
+
 class AotStep:
-    """A loaded build: ``step(carry, t, ctrl) -> recorded`` on flat tensor lists, ``carry`` (the
-    contiguous tensors of :func:`_carry`) updated in place to the next step's state."""
+    """A loaded build: ``step(inputs)`` runs step ``k`` of a chunk on :func:`_inputs`, in place: the
+    carry becomes the next step's state, row ``k`` of each recorded buffer is written and ``k``
+    counts up. ``records``: each recorded field's (shape, dtype) per step."""
 
     def __init__(self, path: Path, layout: _Layout, device: torch.device, info: dict):
         index = -1 if device.type == "cpu" else (device.index if device.index is not None else torch.cuda.current_device())
@@ -274,14 +298,17 @@ class AotStep:
         self.layout = layout
         self.path = path
         self.info = info
+        self.records = [(tuple(shape), getattr(torch, dtype.removeprefix("torch."))) for shape, dtype in
+                        info.get("records", [])]
 
-    def __call__(self, carry: list[torch.Tensor], t: torch.Tensor, ctrl: torch.Tensor | None) -> list[torch.Tensor]:
-        return self._runner.run(carry + [t] if ctrl is None else carry + [t, ctrl])
+    def __call__(self, inputs: list[torch.Tensor]) -> None:
+        self._runner.run(inputs)
 
 
 class _StepModule(torch.nn.Module):
-    """:func:`~torchelbow.sim.engine.kept_step` on flat tensors, for ``torch.export`` (the plant a
-    submodule: its buffers are the package's constants; the controller's tensors are lifted)."""
+    """:func:`~torchelbow.sim.engine.kept_step` on the flat inputs of :func:`_inputs`, for
+    ``torch.export`` (the plant a submodule: its buffers are the package's constants; the
+    controller's tensors are lifted). Returns nothing: it writes its results into its inputs."""
 
     def __init__(self, plant, ctl, layout: _Layout, fields: tuple[str, ...]):
         super().__init__()
@@ -291,19 +318,23 @@ class _StepModule(torch.nn.Module):
         self.fields = fields
 
     def forward(self, *flat: torch.Tensor):
-        n = self.layout.n_carry
-        carry, t = list(flat[:n]), flat[n]
-        ctrl = flat[n + 1] if self.layout.open_loop else None
+        carry, k, times, controls, outs = _split(self.layout, flat)
+        at = k.reshape(1)
+        t = times.index_select(0, at).reshape(())
+        ctrl = None if controls is None else controls.index_select(0, at)[0]
         state, ctl_state, monitor = _uncarry(self.layout, carry)
         state, ctl_state, monitor, rec = engine.kept_step(self.plant, self.ctl, state, ctl_state, monitor, t, ctrl,
                                                           self.fields)
-        # recorded values may be inputs themselves (the state at t): copied before the inputs are written
-        rec = [x.clone() for x in rec]
+        # each recorded value into row k of its buffer: no output tensors to allocate every step, and no
+        # stacking of rows afterwards; written before the state, since a recorded value may be an input
+        for out, x in zip(outs, rec):
+            out.index_copy_(0, at, x.unsqueeze(0))
         # the next state written into the inputs: the build then updates the reflex delay line's one
         # new slot in place instead of copying the whole line (17 x 3 x 3 values per trial) every step
         for old, new in zip(carry, _carry(self.layout, state, ctl_state, monitor)):
             old.copy_(new)
-        return tuple(rec)
+        k.add_(1)
+        return ()
 
 
 def _paths(key: str) -> tuple[Path, Path]:
@@ -356,6 +387,30 @@ def _dense(x: torch.Tensor) -> torch.Tensor:
     return x if x.is_contiguous() else x.contiguous()
 
 
+def _padded(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``x`` (T, ...) as a contiguous (n, ...) copy, its last row repeated past T (rows no step reads)."""
+    out = torch.empty((n, *x.shape[1:]), dtype=x.dtype, device=x.device)
+    m = min(n, x.shape[0])
+    out[:m] = x[:m]
+    out[m:] = x[m - 1]
+    return out
+
+
+def _step_inputs(times: torch.Tensor, controls: torch.Tensor | None, n: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The rollout's times (T,) and controls (B, T, U) as a build reads them: (n,) and (n, B, U), padded to ``n`` steps."""
+    return _padded(times, n), None if controls is None else _padded(controls.movedim(1, 0), n)
+
+
+def _records(plant, ctl, layout: _Layout, carry: list[torch.Tensor], times: torch.Tensor,
+             controls: torch.Tensor | None, fields: tuple[str, ...]) -> list[tuple[tuple[int, ...], torch.dtype]]:
+    """Each recorded field's (shape, dtype) per step: from one eager step."""
+    state, ctl_state, monitor = _uncarry(layout, carry)
+    with torch.no_grad():
+        rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[0],
+                               None if controls is None else _dense(controls[:, 0]), fields)[3]
+    return [(tuple(x.shape), x.dtype) for x in rec]
+
+
 def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
           controls: torch.Tensor | None, fields: tuple[str, ...]) -> AotStep:
     """Export and compile this rollout's step, check it against the eager step on the first
@@ -375,15 +430,19 @@ def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, time
 
 def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
            controls: torch.Tensor | None, fields: tuple[str, ...]) -> AotStep:
+    import torch._inductor  # (binds the local name torch: first, before any use)
+
     layout = _layout(ctl_state, controls is not None)
     carry = [_dense(x) for x in _carry(layout, state, ctl_state, monitor)]
-    example = carry + [times[0]] + ([] if controls is None else [_dense(controls[:, 0])])
+    records = _records(plant, ctl, layout, carry, times, controls, fields)
+    step_times, step_controls = _step_inputs(times, controls, CHUNK_STEPS)
+    outs = [torch.empty((CHUNK_STEPS, *shape), dtype=dtype, device=state.q.device) for shape, dtype in records]
+    example = _inputs([x.clone() for x in carry], torch.zeros((), dtype=torch.long, device=state.q.device),
+                      step_times, step_controls, outs)
     module = _StepModule(plant, ctl, layout, fields)
     package, meta = _paths(key)
     package.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    import torch._inductor
-
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -402,6 +461,7 @@ def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, tim
         raise AotUnavailable(f"the step could not be compiled ahead of time ({type(exc).__name__}: {first})") from exc
     info.update(built_s=time.perf_counter() - t0, torch=torch.__version__, batch=int(state.q.shape[0]),
                 dtype=str(state.q.dtype), device=str(state.q.device), fields=list(fields),
+                records=[[list(shape), str(dtype)] for shape, dtype in records],
                 built=time.strftime("%Y-%m-%dT%H:%M:%S"))
     meta.write_text(json.dumps(info, indent=1))
     return AotStep(package, layout, state.q.device, info)
@@ -411,19 +471,26 @@ def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor
             controls: torch.Tensor | None, fields: tuple[str, ...]) -> dict:
     """Run the first :data:`VERIFY_STEPS` steps both ways from ``carry`` and compare every output;
     raise :class:`AotUnavailable` where one differs by more than :data:`VERIFY_RTOL`."""
-    n = min(VERIFY_STEPS, times.shape[0])
+    n = min(VERIFY_STEPS, CHUNK_STEPS, times.shape[0])
     rtol = VERIFY_RTOL[carry[0].dtype]
+    device = carry[0].device
+    records = _records(plant, ctl, layout, carry, times, controls, fields)
+    outs = [torch.empty((CHUNK_STEPS, *shape), dtype=dtype, device=device) for shape, dtype in records]
+    k = torch.zeros((), dtype=torch.long, device=device)
     eager, compiled = list(carry), [x.clone() for x in carry]  # the build updates its carry in place
+    inputs = _inputs(compiled, k, *_step_inputs(times, controls, CHUNK_STEPS), outs)
     worst, bitwise = 0.0, True
     with torch.no_grad():
-        for k in range(n):
-            ctrl = None if controls is None else _dense(controls[:, k])
+        for j in range(n):
+            ctrl = None if controls is None else _dense(controls[:, j])
             state, ctl_state, monitor = _uncarry(layout, eager)
-            state, ctl_state, monitor, rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[k], ctrl,
+            state, ctl_state, monitor, rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[j], ctrl,
                                                               fields)
             eager = _carry(layout, state, ctl_state, monitor)
-            rec_c = step(compiled, times[k], ctrl)
-            for a, b in zip(eager + list(rec), compiled + list(rec_c)):
+            step(inputs)
+            if int(k) != j + 1:
+                raise AotUnavailable(f"the compiled step counted {int(k)} steps after {j + 1}")
+            for a, b in zip(eager + list(rec), compiled + [o[j] for o in outs]):
                 if a.shape != b.shape or a.dtype != b.dtype:
                     raise AotUnavailable(f"the compiled step's outputs differ in shape/dtype from the eager step's "
                                          f"({tuple(a.shape)} {a.dtype} vs {tuple(b.shape)} {b.dtype})")
@@ -431,27 +498,43 @@ def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor
                     continue
                 bitwise = False
                 if not a.is_floating_point():
-                    raise AotUnavailable(f"the compiled step differs from the eager step at step {k} (a "
+                    raise AotUnavailable(f"the compiled step differs from the eager step at step {j} (a "
                                          f"{a.dtype} output)")
                 diff = float((a.double() - b.double()).abs().nan_to_num(float("inf")).max())
                 scale = max(1.0, float(a.double().abs().max()))
                 if not diff <= rtol * scale:
-                    raise AotUnavailable(f"the compiled step differs from the eager step by {diff:.3g} at step {k} "
+                    raise AotUnavailable(f"the compiled step differs from the eager step by {diff:.3g} at step {j} "
                                          f"(more than round-off, {rtol:g} x {scale:.3g})")
                 worst = max(worst, diff)
     return {"bitwise": bitwise, "verified_steps": n, "max_abs_diff": worst}
 
 
-def aot_chunk(step: AotStep, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
-              controls: torch.Tensor | None, fields: tuple[str, ...]):
-    """The steps of ``times`` through a loaded build (:func:`~torchelbow.sim.engine.stepwise_chunk`'s
-    contract: returns ``(state, ctl_state, monitor, ys)``, ``ys`` the recorded fields (n, B, ...))."""
+def aot_rollout(step: AotStep, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,
+                controls: torch.Tensor | None, fields: tuple[str, ...],
+                progress: Callable[[int, int], None] | None = None):
+    """All steps of ``times`` through a loaded build, :data:`CHUNK_STEPS` per chunk
+    (:func:`~torchelbow.sim.engine.run_chunks`' contract: returns ``(state, ctl_state, monitor, ys)``,
+    ``ys`` the recorded fields (T, B, ...); ``progress(steps_done, T)`` after each chunk).
+
+    The build writes each step's rows straight into the rollout's record (one buffer per field,
+    T rounded up to whole chunks), so nothing is allocated, stacked or concatenated per step."""
     layout = step.layout
+    T = times.shape[0]
+    padded = -(-T // CHUNK_STEPS) * CHUNK_STEPS
+    device = state.q.device
     # the build writes each step's state into these: copies, so that the rollout's inputs are left alone
     carry = [x.clone(memory_format=torch.contiguous_format) for x in _carry(layout, state, ctl_state, monitor)]
-    rows: list[list[torch.Tensor]] = []
-    for k in range(times.shape[0]):
-        rows.append(step(carry, times[k], None if controls is None else _dense(controls[:, k])))
-    ys = [torch.stack(col, 0) for col in zip(*rows)] if rows and rows[0] else []
-    state, ctl_state, monitor = _uncarry(layout, list(carry))
-    return state, ctl_state, monitor, ys
+    step_times, step_controls = _step_inputs(times, controls, padded)
+    outs = [torch.empty((padded, *shape), dtype=dtype, device=device) for shape, dtype in step.records]
+    k = torch.zeros((), dtype=torch.long, device=device)
+    for k0 in range(0, T, CHUNK_STEPS):
+        k.zero_()
+        rows = slice(k0, k0 + CHUNK_STEPS)
+        inputs = _inputs(carry, k, step_times[rows], None if step_controls is None else step_controls[rows],
+                         [o[rows] for o in outs])
+        for _ in range(min(CHUNK_STEPS, T - k0)):
+            step(inputs)
+        if progress is not None:
+            progress(min(T, k0 + CHUNK_STEPS), T)
+    state, ctl_state, monitor = _uncarry(layout, carry)
+    return state, ctl_state, monitor, [o[:T] for o in outs]

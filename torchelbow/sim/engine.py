@@ -8,9 +8,9 @@
   ctl_state, monitor, ys)`` for one chunk (``ys``: the recorded fields, each (n, B, ...)):
   :func:`stepwise_chunk` (a Python loop over :func:`kept_step`, each step optionally compiled) and
   :func:`scan_chunk` (one ``scan`` over :func:`step_body`, compiled by ``torch.compile``: the loop
-  runs in generated code; autograd goes through scan's reverse scan). The ahead-of-time engine's
-  chunk (:func:`torchelbow.sim.aot.aot_chunk`) keeps the same contract, its step :func:`kept_step`
-  exported and compiled.
+  runs in generated code; autograd goes through scan's reverse scan). The ahead-of-time engine
+  (:func:`torchelbow.sim.aot.aot_rollout`) keeps :func:`run_chunks`' contract, its step :func:`kept_step`
+  exported and compiled, writing each step's rows into the rollout's record in place.
 """
 
 from __future__ import annotations

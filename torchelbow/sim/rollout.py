@@ -260,12 +260,8 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
         return None
     log.debug("ahead-of-time build %s", step.path)
 
-    def chunk_fn(*args):
-        return aot.aot_chunk(step, *args)
-
     with torch.no_grad(), _compiled.no_cyclic_gc():  # not torch._dynamo's settings: nothing is traced here
-        return engine.run_chunks(chunk_fn, plant, ctl, state, ctl_state, monitor, times, controls, fields,
-                                 engine.DEFAULT_CHUNK_STEPS, False, progress)
+        return aot.aot_rollout(step, plant, ctl, state, ctl_state, monitor, times, controls, fields, progress)
 
 
 def _run_scan(plant, ctl, state, ctl_state, monitor, times, controls, fields, checkpoint_every, progress):
