@@ -6,8 +6,9 @@ with ``torch.export`` and compiled by AOTInductor into a shared library, package
 ``<cache_dir()>/torchelbow-aot/<key>.pt2``. A later process finds it by the configuration's
 :func:`fingerprint` and loads it with torch's C++ package loader: no ``torch.compile``, no tracing,
 no Inductor import (those alone cost ~9 s per process for the ``"step"`` engine's cached graphs).
-Each step is then one call into generated C++ (≈ 90 µs for the benchmark's 108 trials, float64, 2
-cores, against ≈ 1 ms eagerly: ``python -m validate bench --only paper_sweep``).
+Each step is then one call into generated C++ that writes its results into its inputs (≈ 190 µs for
+the benchmark's 108 trials, float64, on a slow hour of a 2-core machine, against ≈ 3.2 ms eagerly:
+``python -m validate bench --only paper_sweep``).
 
 What a build bakes in, and therefore what the key covers: every value the step reads that is not
 carried from step to step — the plant's buffers and settings, the controller's parameters,
@@ -44,8 +45,8 @@ import tempfile
 import time
 import types
 import warnings
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -379,6 +380,8 @@ def find_build(key: str, ctl_state: Any, open_loop: bool, device: torch.device) 
     try:
         info = json.loads(meta.read_text())
     except (OSError, ValueError):
+        return None
+    if not isinstance(info, dict) or "records" not in info:  # not a record this version writes: build again
         return None
     return AotStep(package, _layout(ctl_state, open_loop), device, info)
 
