@@ -365,6 +365,34 @@ def test_compiled_and_checkpointed_losses_match_eager(generator):
         assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
 
 
+def test_the_loss_rollouts_stop_after_the_ramps_with_the_same_numbers(generator):
+    """The loss' rollouts end at the first step after the last ramp (``run_stretch(stop_after_ramp=
+    True)``): the hold after it is not simulated, and the loss and its gradient are bit for bit
+    those of the whole stretch (every step before the cut is the same; the loss reads the ramps only)."""
+    ref = _generate(generator, [1.8, 0.25])
+    loss = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                       passive=generator.passive)
+    x = torch.tensor([[2.2, 0.2], [1.4, 0.3]], dtype=torch.float64, requires_grad=True)
+    out = {}
+    for whole in (False, True):
+        res = loss.simulate(x, whole=whole)
+        value = loss.rmse_from(res)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        out[whole] = res, value.detach(), grad
+    (cut, v_cut, g_cut), (full, v_full, g_full) = out[False], out[True]
+    T = cut.record.q.shape[1]
+    assert T < full.record.q.shape[1]
+    on_ramp = full.on_ramp
+    last = int(on_ramp.any(dim=0).nonzero().max())
+    assert T == last + 2  # the ramps and the one sample after them, off every ramp
+    assert bool(full.on_ramp[:, :T].eq(cut.on_ramp).all()) and not bool(cut.on_ramp[:, -1].any())
+    assert torch.equal(cut.record.q, full.record.q[:, :T])
+    assert torch.equal(cut.record.motor_torque, full.record.motor_torque[:, :T])
+    assert int(cut.n_steps.max()) == T
+    assert torch.equal(v_cut, v_full) and v_cut.min() > 0.1
+    assert torch.equal(g_cut, g_full) and bool((g_cut.abs() > 1e-3).all())
+
+
 def test_grid_rmse_against_numpy(generator):
     """``grid_rmse`` (fit.json's ``rmse_grid_nm``): the simulated T_s on the ramp (``reflex_curves``)
     and the reference, both interpolated with numpy at the grid angles inside the reference's and

@@ -423,8 +423,9 @@ class StretchLoss:
             velocities = refs
         trajectory = None if self.trajectories is None else self._trajectory(1)
         with torch.no_grad():
+            # the terms read the ramps only (and the loss' rollouts end after them, see simulate)
             off = run_stretch([Trial(spasticity_preset("none"), v, "reflex-off") for v in velocities],
-                              self.run_protocol, plant=self.plant, trajectory=trajectory)
+                              self.run_protocol, plant=self.plant, trajectory=trajectory, stop_after_ramp=True)
             terms, _, _ = reflex_torque_terms(off, plant=self.plant, trajectory=trajectory)
         return PassiveTerms(terms, tuple(sorted(set(velocities))))
 
@@ -474,13 +475,16 @@ class StretchLoss:
             return protocol
         return replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(len(self.curves))))
 
-    def simulate(self, values: torch.Tensor, *, compile: bool | None = None):
+    def simulate(self, values: torch.Tensor, *, compile: bool | None = None, whole: bool = False):
         """Run the S × C trials; returns the StretchResult (trial index = s * C + c).
-        ``compile`` overrides the loss' setting for this call."""
+        ``compile`` overrides the loss' setting for this call. The rollouts end at the first step
+        after the ramps (``run_stretch(stop_after_ramp=True)``): the loss reads nothing later, and
+        the steps before are those of the whole stretch (``whole=True`` runs the hold after too)."""
         S = values.shape[0]
         return run_stretch(self._trials(values), self._protocol_for(values, self.run_protocol), plant=self.plant,
                            trajectory=self._trajectory(S), compile=self.compile if compile is None else compile,
-                           checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS)
+                           checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS,
+                           stop_after_ramp=not whole)
 
     def reflex_torque(self, result) -> torch.Tensor:
         """``T_s`` (B, T) of a :meth:`simulate` result: THE reflex torque of the analysis

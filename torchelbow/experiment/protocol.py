@@ -748,7 +748,8 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
                 drive: Callable[[Observation], torch.Tensor] | None = None,
                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
                 compile: bool | str = False, checkpoint_every: int | None = None,
-                record: Sequence[str] | None = None, progress: ProgressCallback | None = None) -> StretchResult:
+                record: Sequence[str] | None = None, progress: ProgressCallback | None = None,
+                stop_after_ramp: bool = False) -> StretchResult:
     """Run all ``trials`` as one batch and return their records.
 
     Every option is checked, and the work estimated, before any simulation (:func:`validate_stretch`).
@@ -775,6 +776,10 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
             time at large batch; the :class:`StretchResult` properties need ``q``, ``qdot`` and
             ``motor_torque``, the analysis also ``qacc``, the excitation plots ``ctrl``.
         progress: ``progress(steps_done, n_steps)`` called by the simulator as it goes.
+        stop_after_ramp: end the batch at the first step after the last trial's ramp (the first
+            sample off every ``on_ramp``), the last step a reader of the ramps needs (a fit's loss):
+            the hold after it is not simulated, and every step before is the same as in the whole
+            stretch (a causal system); ``n_steps`` is cut to match.
     """
     protocol = protocol or StretchProtocol()
     if not isinstance(protocol, StretchProtocol):
@@ -812,6 +817,10 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
         ramp_end = trajectory.duration_s(plant.dtype, plant.device).expand(B)
     else:
         ramp_starts, ramp_end = _ramp_bounds(reference, times, n_steps.to(reference.device))
+    if stop_after_ramp:
+        # the first sample at or after the latest ramp end is off every trial's ramp (see on_ramp)
+        T = min(T, int((times < ramp_end.max().to(times.device)).sum()) + 1)
+        times, reference, n_steps = times[:T], reference[:T], n_steps.clamp(max=T)
 
     theta0, _ = trajectory.reference(torch.zeros(B, dtype=plant.dtype, device=plant.device))
     q0 = clinical_deg_to_joint_rad(theta0)
