@@ -8,7 +8,8 @@
   and divergence (``FitDivergedError`` with the last good parameters; the CLI exits 1 and writes
   no ``fit.json``).
 
-Cost. Everything runs on a short protocol (80°→130°, 0.1 s holds; 518 steps at 60 °/s) with two
+Cost. Everything runs on a short protocol (80°→130°, 0.1 s holds; 518 steps at 60 °/s, of which a
+loss' rollouts run the 468 up to the first step after the ramp) with two
 velocities (60, 90 °/s) and one parameter set per evaluation, i.e. a batch of 2 trials. The
 rollouts are compiled (``compile=True``): one compilation per session (≈ 40–60 s on a 2-core CPU,
 shared with the end-to-end CLI test; batch sizes are dynamic),
@@ -344,7 +345,7 @@ def test_options_are_checked_before_any_simulation(monkeypatch, make, message):
 def test_compiled_and_checkpointed_losses_match_eager(generator):
     """The loss and its gradient are the same numbers whether the rollout runs eagerly, as one
     compiled scan (``compile=True``, the generator's graph), or under gradient checkpointing
-    (``checkpoint_every``), eager or compiled (two compiled chunks of 259 of the 518 steps, which
+    (``checkpoint_every``), eager or compiled (two compiled chunks, 259 + 209 of the loss' 468 steps, which
     backward recomputes through the compiled chunk): float64 round-off of a different operation
     order, measured ≤ 1e-12 N·m."""
     ref = _generate(generator, [1.8, 0.25])

@@ -53,7 +53,9 @@ machine: it is stored in the on-disk compile cache and loaded by later processes
 Python-float settings of the trajectory (e.g. ``hold_before_s``) are constants of a build; with a
 fitted delay, every change of the delay's whole number of plant steps (2 ms) changes the delay
 line's length and builds again. ``compile="scan"`` builds the whole rollout as one scan instead
-(faster per step, built again in every process).
+(faster per step, built again in every process). The loss' rollouts (and its reflexes-off runs) end
+at the first step after the last ramp (``run_stretch(stop_after_ramp=True)``): the loss reads the
+ramps only, and the steps before are the whole stretch's, bit for bit.
 """
 
 from __future__ import annotations
