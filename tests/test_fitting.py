@@ -386,7 +386,7 @@ def test_the_loss_rollouts_stop_after_the_ramps_with_the_same_numbers(generator)
     on_ramp = full.on_ramp
     last = int(on_ramp.any(dim=0).nonzero().max())
     assert T == last + 2  # the ramps and the one sample after them, off every ramp
-    assert bool(full.on_ramp[:, :T].eq(cut.on_ramp).all()) and not bool(cut.on_ramp[:, -1].any())
+    assert bool(on_ramp[:, :T].eq(cut.on_ramp).all()) and not bool(cut.on_ramp[:, -1].any())
     assert torch.equal(cut.record.q, full.record.q[:, :T])
     assert torch.equal(cut.record.motor_torque, full.record.motor_torque[:, :T])
     assert int(cut.n_steps.max()) == T

@@ -820,7 +820,7 @@ def run_stretch(trials: Sequence[Trial], protocol: StretchProtocol | None = None
     if stop_after_ramp:
         # the first sample at or after the latest ramp end is off every trial's ramp (see on_ramp)
         T = min(T, int((times < ramp_end.max().to(times.device)).sum()) + 1)
-        times, reference, n_steps = times[:T], reference[:T], n_steps.clamp(max=T)
+        reference, n_steps = reference[:T], n_steps.clamp(max=T)
 
     theta0, _ = trajectory.reference(torch.zeros(B, dtype=plant.dtype, device=plant.device))
     q0 = clinical_deg_to_joint_rad(theta0)
