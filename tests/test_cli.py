@@ -369,7 +369,8 @@ FIT = ["fit", "--reference", MCPHERSON, "--velocity", "90"]
 @pytest.mark.parametrize("extra, words", [
     (["--initial", "gain=50"], ["--initial", "gain=50", "[0"]),
     (["--reflex-period-ms", "3"], ["--reflex-period-ms"]),
-    (["--checkpoint-every", "0"], ["--checkpoint-every"]),
+    (["--checkpoint-every", "0", "--compile", "step"], ["--checkpoint-every"]),
+    (["--checkpoint-every", "50"], ["--checkpoint-every", "--compile aot", "forward mode"]),
     (["--start-angle", "160", "--end-angle", "80"], ["--start-angle", "--end-angle"]),
 ], ids=lambda v: " ".join(v) if isinstance(v, list) and v and v[0].startswith("--") else None)
 def test_fit_options_refused_before_work(tmp_path, extra, words):

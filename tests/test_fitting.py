@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import types
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -322,6 +323,8 @@ def _no_simulation(*args, **kwargs):
                         {"lambda": 0.3}), "unknown parameter(s) ['lambda']"),
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
                          checkpoint_every=0), "checkpoint_every must be a whole number of plant steps ≥ 1"),
+    (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
+                         compile="aot", checkpoint_every=50), "compile='aot' computes them by forward mode"),
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
                          StretchProtocol(start_deg=160.0, end_deg=80.0)), "start_deg (160.0) must be smaller than end_deg"),
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
@@ -364,6 +367,38 @@ def test_compiled_and_checkpointed_losses_match_eager(generator):
     for key in ("compiled", "checkpointed", "compiled_checkpointed"):
         assert out[key][0] == pytest.approx(value, rel=1e-9, abs=1e-12), key
         assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
+
+
+def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(generator, tmp_path, monkeypatch):
+    """``compile="aot"``: the gradient by forward mode through an ahead-of-time build of the step's
+    tangent (``torchelbow.sim.aot_jvp``; the parameters' replicas in one batch) is autograd's through
+    the eager rollouts, to float64 round-off, for two parameter sets and again for other values from
+    the same build (the parameters are the build's inputs, not its constants). The build was checked
+    with random tangents of the state and the parameters as well as the rollout's own."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    ref = _generate(generator, [1.8, 0.25])
+
+    def value_and_grad(compile, values):
+        loss = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                           compile=compile, passive=generator.passive)
+        x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
+        value = loss(x)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        return value.detach(), grad
+
+    for values in ([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]]):
+        v_ref, g_ref = value_and_grad(False, values)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager forward mode
+            v_aot, g_aot = value_and_grad("aot", values)
+        assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
+        torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
+    builds = sorted((tmp_path / "cache" / "torchelbow-aot").glob("*.json"))
+    assert len(builds) == 1, builds  # one build for both sets of values, no refusal record
+    info = json.loads(builds[0].read_text())
+    assert info["forward_mode"] and info["slots"] > 0
+    assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
 
 
 def test_the_loss_rollouts_stop_after_the_ramps_with_the_same_numbers(generator):

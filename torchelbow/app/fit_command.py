@@ -70,10 +70,13 @@ def register(subparsers) -> None:
     o.add_argument("--seed", type=int, default=None, help=f"seed of the restarts (default {defaults['seed']})")
     engine = o.add_mutually_exclusive_group()  # --no-compile and an engine contradict each other
     engine.add_argument("--no-compile", action="store_true", help="run the rollouts eagerly (no torch.compile)")
-    engine.add_argument("--compile", choices=("step", "scan"), default="step",
-                        help="the compiled engine: step (each step one graph, built once per machine and cached on "
-                             "disk; default) or scan (the whole rollout one graph: faster per step, built again in "
-                             "every process)")
+    engine.add_argument("--compile", choices=("aot", "step", "scan"), default="aot",
+                        help="the compiled engine: aot (default: the gradient by forward mode, one tangent per "
+                             "fitted parameter, through an ahead-of-time build of the step and its tangent, built "
+                             "once per machine and fit layout and loaded in milliseconds; best for a few "
+                             "parameters), step (reverse mode, each step one graph, built once per machine and "
+                             "cached on disk) or scan (reverse mode, the whole rollout one graph: faster per step, "
+                             "built again in every process)")
     o.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
                    help="gradient checkpointing every STEPS plant steps, ≥ 1 (less memory, more compute)")
     add_protocol_options(f, velocities=None, backend=False, profile_default=PROFILE_DEFAULT)
@@ -149,6 +152,9 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"give one --velocity per --reference (got {len(args.reference)} references and "
                        f"{len(args.velocity)} velocities)")
     curves = [fitting.load_reference_csv(path, v) for path, v in zip(args.reference, args.velocity)]
+    if args.checkpoint_every is not None and not args.no_compile and args.compile == "aot":
+        raise CLIError("--checkpoint-every applies to gradients by autograd (--compile step or scan, or --no-compile); "
+                       "--compile aot (the default) takes them by forward mode, which keeps no graph to checkpoint")
     trajectories = None
     if args.trajectory is not None:
         from torchelbow.control.trajectory import RecordedTrajectory
@@ -178,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: {loss.n_excluded} of {loss.n_used + loss.n_excluded} reference points lie outside the "
               f"stretch range [{protocol.start_deg:g}, {protocol.end_deg:g}] deg and are not fitted")
     if not args.no_compile and not args.no_progress:
-        print(f"torchelbow: compiled rollouts (torch.compile, {args.compile}): the first iteration takes longest "
+        how = "ahead of time, forward mode" if args.compile == "aot" else f"torch.compile, {args.compile}"
+        print(f"torchelbow: compiled rollouts ({how}): the first iteration takes longest "
               "(it builds them, or loads them from the compile cache)", file=sys.stderr)
     info = {**run_info(args), "profile": describe_profile(protocol)}
     try:

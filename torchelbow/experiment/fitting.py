@@ -53,7 +53,12 @@ machine: it is stored in the on-disk compile cache and loaded by later processes
 Python-float settings of the trajectory (e.g. ``hold_before_s``) are constants of a build; with a
 fitted delay, every change of the delay's whole number of plant steps (2 ms) changes the delay
 line's length and builds again. ``compile="scan"`` builds the whole rollout as one scan instead
-(faster per step, built again in every process). The loss' rollouts (and its reflexes-off runs) end
+(faster per step, built again in every process). ``compile="aot"`` takes the gradient by forward
+mode instead of autograd (:meth:`StretchLoss.rmse_and_jacobian`: one tangent per fitted parameter,
+the parameter sets run as that many replicas in one batch) through an ahead-of-time build of the
+step and its tangent (:mod:`torchelbow.sim.aot_jvp`) whose inputs are the fitted parameters: one
+build per machine and fit layout serves every value, and a later process loads it in milliseconds;
+no graph is kept and nothing runs backward, so it is the fastest for a few parameters. The loss' rollouts (and its reflexes-off runs) end
 at the first step after the last ramp (``run_stretch(stop_after_ramp=True)``): the loss reads the
 ramps only, and the steps before are the whole stretch's, bit for bit.
 """
@@ -311,7 +316,8 @@ class StretchLoss:
     ``__call__(values)`` with ``values`` (S, P) (S parameter sets, columns = ``parameters``) returns
     the per-set RMSE (S,) in N·m. Builds S × len(curves) trials and runs them as one batch.
     ``compile``/``checkpoint_every`` are passed to the rollout (compile pays off after a few
-    iterations; checkpointing trades recomputation for memory in long or large fits).
+    iterations; checkpointing trades recomputation for memory in long or large fits); with
+    ``compile="aot"`` the gradient is taken by forward mode (:meth:`rmse_and_jacobian`).
     ``passive``: reflexes-off terms to reuse (see :class:`PassiveTerms`); by default computed here
     at ``v_0 = min(baseline_velocity_deg_s, lowest reference velocity)`` — the analysis' rule, the
     sweep's lowest velocity — and at every reference velocity.
@@ -329,6 +335,9 @@ class StretchLoss:
         if not (math.isfinite(baseline_velocity_deg_s) and baseline_velocity_deg_s > 0):
             raise ValueError(f"baseline_velocity_deg_s must be > 0 deg/s, got {baseline_velocity_deg_s}")
         compile_mode(compile)  # a bad value fails here, naming the allowed ones
+        if compile == "aot" and checkpoint_every is not None:
+            raise ValueError("checkpoint_every applies to gradients by autograd (compile=False, 'step' or 'scan'); "
+                             "compile='aot' computes them by forward mode, which keeps no graph to checkpoint")
         self.compile = compile
         self.checkpoint_every = checkpoint_every
         if not curves:
@@ -551,9 +560,45 @@ class StretchLoss:
         err = (self.predict_from(result) - self.ref_reflex) * self.weights
         return safe_sqrt(err.pow(2).sum(dim=(1, 2)) / self.n_used)
 
+    def rmse_and_jacobian(self, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-set RMSE (S,) and its Jacobian (S, P) in the values, by forward mode: the S sets run
+        as P replicas, replica ``p`` carrying the tangent of value ``p`` (``torch.autograd.forward_ad``),
+        in one batch of P × S × C trials; with ``compile="aot"`` through a forward-mode build
+        (:mod:`torchelbow.sim.aot_jvp`), else eagerly. No graph is kept, nothing runs backward."""
+        from torch.autograd import forward_ad
+
+        S, P = values.shape
+        values = values.detach()
+        eye = torch.eye(P, dtype=values.dtype, device=values.device)
+        with torch.no_grad(), forward_ad.dual_level():
+            dual = forward_ad.make_dual(values.repeat(P, 1), eye.repeat_interleave(S, dim=0))
+            primal, tangent = forward_ad.unpack_dual(self.rmse_from(self.simulate(dual)))
+        return primal[:S].clone(), tangent.reshape(P, S).T.contiguous()
+
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
-        """Per-set RMSE (S,) in N·m over all used reference points of all curves."""
+        """Per-set RMSE (S,) in N·m over all used reference points of all curves (differentiable in
+        ``values``: by autograd through the rollouts, or with ``compile="aot"`` by forward mode,
+        :meth:`rmse_and_jacobian`)."""
+        if self.compile == "aot":
+            # (computed outside the autograd node: a custom Function's forward turns forward mode off)
+            rmse, jacobian = self.rmse_and_jacobian(values)
+            return _ForwardModeRMSE.apply(values, rmse, jacobian)
         return self.rmse_from(self.simulate(values))
+
+
+class _ForwardModeRMSE(torch.autograd.Function):
+    """An RMSE (S,) and its Jacobian (S, P) from :meth:`StretchLoss.rmse_and_jacobian` as an
+    autograd node of the values: the RMSE forward, ``grad · J`` backward."""
+
+    @staticmethod
+    def forward(ctx, values: torch.Tensor, rmse: torch.Tensor, jacobian: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(jacobian)
+        return rmse.clone()
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (jacobian,) = ctx.saved_tensors
+        return grad.unsqueeze(1) * jacobian, None, None
 
 
 def safe_sqrt(x: torch.Tensor) -> torch.Tensor:

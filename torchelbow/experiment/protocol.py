@@ -57,7 +57,7 @@ from torchelbow.conventions import (
     resolve_device,
     step_time_s,
 )
-from torchelbow.sim.plant import ElbowPlant
+from torchelbow.sim.plant import ElbowPlant, gather_ctrl
 from torchelbow.control.reflex import (
     DEFAULT_REFLEX_MUSCLES,
     PAPER_NORMALIZERS,
@@ -338,9 +338,10 @@ class StretchController:
         self.reflex = reflex
         model = plant.model
         self.n_actuators = model.n_actuators
-        self.muscle_ids = torch.as_tensor(model.muscles.actuator_ids, device=plant.device)
+        self.n_muscles = model.n_muscles
+        self.actuator_rows = torch.as_tensor(model.actuator_rows, device=plant.device)
+        self._zero_row = model.has_other_actuators
         self.motor_id = int(model.motors.actuator_ids[0])
-        self._motor_index = torch.tensor([self.motor_id], device=plant.device)
         self.motor_scale = float(model.motors.gear[0] * model.motors.gain[0])
 
     def initial_state(self, batch_size: int, dtype: torch.dtype, device):
@@ -351,11 +352,11 @@ class StretchController:
         robot_state, reflex_state = state
         torque, robot_state = self.robot(obs, robot_state)
         B = obs.q.shape[0]
-        ctrl = torch.zeros(B, self.n_actuators, dtype=obs.q.dtype, device=obs.q.device)
         if self.reflex is not None:
             excitation, reflex_state = self.reflex(obs, reflex_state)
-            ctrl = ctrl.index_copy(1, self.muscle_ids, excitation)
-        ctrl = ctrl.index_copy(1, self._motor_index, (torque / self.motor_scale).unsqueeze(1))
+        else:
+            excitation = torch.zeros(B, self.n_muscles, dtype=obs.q.dtype, device=obs.q.device)
+        ctrl = gather_ctrl(excitation, (torque / self.motor_scale).unsqueeze(1), self.actuator_rows, self._zero_row)
         return ctrl, (robot_state, reflex_state)
 
 

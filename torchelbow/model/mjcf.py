@@ -165,6 +165,21 @@ class ElbowModel:
     def n_actuators(self) -> int:
         return len(self.actuator_names)
 
+    @property
+    def actuator_rows(self) -> np.ndarray:
+        """(U,) each actuator's row in [muscles (M); motors (K); zero]: row M + K for an actuator that is
+        neither (its force and control are 0)."""
+        M, K = len(self.muscles.actuator_ids), len(self.motors.actuator_ids)
+        rows = np.full(self.n_actuators, M + K, dtype=np.int64)
+        rows[np.asarray(self.muscles.actuator_ids, dtype=np.int64)] = np.arange(M)
+        rows[np.asarray(self.motors.actuator_ids, dtype=np.int64)] = M + np.arange(K)
+        return rows
+
+    @property
+    def has_other_actuators(self) -> bool:
+        """Whether an actuator is neither a muscle nor a motor (it takes the zero row of :attr:`actuator_rows`)."""
+        return bool((self.actuator_rows == self.n_muscles + len(self.motors.actuator_ids)).any())
+
 
 def _name(m: mujoco.MjModel, obj: mujoco.mjtObj, i: int) -> str:
     return mujoco.mj_id2name(m, obj, i) or f"#{i}"

@@ -54,7 +54,7 @@ import torch
 from torchelbow.sim import engine
 from torchelbow.sim.state import PlantState
 
-__all__ = ["AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "CHUNK_STEPS",
+__all__ = ["is_dual", "AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "CHUNK_STEPS",
            "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep", "find_build", "build", "aot_rollout"]
 
 log = logging.getLogger("torchelbow")
@@ -134,15 +134,25 @@ class _FingerprintPickler(pickle.Pickler):
     hashing), and only code from :data:`_KNOWN_CODE`. ``modules`` collects the modules of the classes
     and functions it meets."""
 
-    def __init__(self, file, modules: set[str]):
+    def __init__(self, file, modules: set[str], slots: list[torch.Tensor] | None = None):
         super().__init__(file, protocol=5)
         self.modules = modules
+        # forward-mode dual tensors (values with a tangent) met, in order: a build's inputs, keyed
+        # by their layout only (see torchelbow.sim.aot_jvp); None: a dual is keyed by its primal's bytes
+        self.slots = slots
         # no memo: which equal values share one object (a tuple of names held by the model and the plant,
         # or copies made by torch.export) changes the memo's back-references, not the configuration
         self.fast = True
 
     def persistent_id(self, obj):
         if isinstance(obj, torch.Tensor):
+            if self.slots is not None and is_dual(obj):
+                at = next((i for i, y in enumerate(self.slots) if y is obj), None)
+                if at is None:
+                    at = len(self.slots)
+                    self.slots.append(obj)
+                return ("slot", at, str(obj.dtype), tuple(obj.shape), tuple(obj.stride()), obj.storage_offset(),
+                        obj.device.type)
             x = obj.detach()
             data = x.cpu().contiguous()
             if data.dtype == torch.bool:
@@ -164,10 +174,18 @@ class _FingerprintPickler(pickle.Pickler):
         return NotImplemented
 
 
-def _digest(obj: Any, modules: set[str]) -> str:
-    """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler` (the modules of its code added to ``modules``)."""
+def is_dual(x: torch.Tensor) -> bool:
+    """Whether ``x`` carries a forward-mode tangent (``torch.autograd.forward_ad``, current level)."""
+    from torch.autograd import forward_ad
+
+    return forward_ad.unpack_dual(x).tangent is not None
+
+
+def _digest(obj: Any, modules: set[str], slots: list[torch.Tensor] | None = None) -> str:
+    """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler` (the modules of its code added to
+    ``modules``; dual tensors collected in ``slots`` when given)."""
     buf = io.BytesIO()
-    _FingerprintPickler(buf, modules).dump(obj)
+    _FingerprintPickler(buf, modules, slots).dump(obj)
     return hashlib.sha256(buf.getvalue()).hexdigest()
 
 
@@ -230,8 +248,10 @@ def _meta(x: torch.Tensor) -> tuple:
 
 
 def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: tuple[str, ...],
-                controls: torch.Tensor | None) -> str:
+                controls: torch.Tensor | None, slots: list[torch.Tensor] | None = None) -> str:
     """The key of this rollout's ahead-of-time build (hex SHA-256); see the module docstring.
+    With ``slots`` (a list), the configuration's dual tensors are collected in it and keyed by
+    their layout, not their values (a forward-mode build, :mod:`torchelbow.sim.aot_jvp`).
 
     Raises:
         AotUnavailable: the configuration cannot be pickled, or holds code from outside this
@@ -248,7 +268,9 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     }
     modules: set[str] = set()
     try:
-        body = _digest((plant, ctl), modules)
+        body = _digest((plant, ctl), modules, slots)
+        if slots:  # a forward-mode build (its inputs differ): keyed apart from a plain one
+            head["forward_mode"] = len(slots)
         # the sources of the step's own parts and of every part whose code the configuration holds
         parts = frozenset(_STEP_PARTS) | {p for p in map(_part, modules) if p is not None}
         head["source"] = _source_digest(parts)

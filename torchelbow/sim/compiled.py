@@ -11,7 +11,8 @@ Three compiled engines (:data:`COMPILE_MODES`):
 * ``"aot"`` (:mod:`torchelbow.sim.aot`, rollouts without gradients): the step compiled ahead of time
   by AOTInductor into a shared library, one build per configuration (values included) and machine
   (about a minute), stored in :func:`cache_dir` and loaded by later processes in milliseconds,
-  without ``torch.compile``.
+  without ``torch.compile``. A configuration holding forward-mode dual tensors (a fit's parameters,
+  :mod:`torchelbow.sim.aot_jvp`) is built with their tangents, the duals as the build's inputs.
 
 Nothing here changes process-wide settings for longer than a compiled call: the Inductor
 decompositions the scan needs are handed to this module's own Inductor backend (not written into
@@ -231,14 +232,17 @@ def _said_where_the_cache_is() -> bool:
     return True
 
 
-def announce_build(engine: str, kind: str, batch: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
+def announce_build(engine: str, kind: str, batch: int, dtype: torch.dtype, grad: bool, steps: int,
+                   forward_mode: bool = False) -> None:
     """Log (``logging.getLogger("torchelbow")``, INFO) that a compiled rollout is being built or
     loaded: ``engine`` ``"step"`` (one graph per dtype, grad mode, batch size, structure and recorded
-    fields, stored in :func:`cache_dir`), ``"aot"`` (one build per configuration) or ``"scan"`` (built in every process, then serving every
+    fields, stored in :func:`cache_dir`), ``"aot"`` (one build per configuration; ``forward_mode``: with
+    forward-mode tangents) or ``"scan"`` (built in every process, then serving every
     batch size ≥ 2 and every length of that process; a batch of one builds its own)."""
     _said_where_the_cache_is()
     what = (f"{kind}, batch {batch}, {str(dtype).replace('torch.', '')}, "
-            f"{'with gradients' if grad else 'no gradients'}, {steps} steps")
+            f"{'with gradients' if grad else 'forward-mode tangents' if forward_mode else 'no gradients'}, "
+            f"{steps} steps")
     if engine == "step":
         log.info("building the compiled rollout step (%s), or loading it from the cache: tens of seconds the first "
                  "time on this machine (longer on a busy CPU), seconds once cached", what)

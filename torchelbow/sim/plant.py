@@ -21,7 +21,7 @@ from torchelbow.sim.muscle import (ActivationConstants, MuscleConstants, activat
 from torchelbow.sim.paths import MusclePaths
 from torchelbow.sim.state import Observation, PlantState
 
-__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl"]
+__all__ = ["ElbowPlant", "StepResult", "check_state", "check_ctrl", "gather_ctrl"]
 
 
 class StepResult(NamedTuple):
@@ -96,6 +96,20 @@ def check_ctrl(ctrl: torch.Tensor, batch: int, *, n_actuators: int, dtype: torch
         raise TypeError(f"{name} is {ctrl.dtype} on {ctrl.device}; the plant is {dtype} on {device}")
     if not bool(torch.isfinite(ctrl).all()):
         raise ValueError(f"{name} contains NaN or inf")
+
+
+def gather_ctrl(excitation: torch.Tensor, motor: torch.Tensor, actuator_rows: torch.Tensor,
+                zero_row: bool) -> torch.Tensor:
+    """MuJoCo ``ctrl`` (B, U) from muscle excitations (B, M) and motor controls (B, K): column u is
+    column ``actuator_rows[u]`` of [excitation | motor | 0] (:attr:`ElbowModel.actuator_rows`; the zero
+    column only where ``zero_row``, an actuator that is neither).
+
+    A gather from one concatenation rather than a scatter into zeros: the same values, and forward-mode
+    tangents survive Inductor (``index_copy`` into a zero tensor loses them there, torch 2.13)."""
+    parts = [excitation, motor]
+    if zero_row:
+        parts.append(excitation.new_zeros(excitation.shape[0], 1))
+    return torch.cat(parts, 1).index_select(1, actuator_rows)
 
 
 def _t(x, dtype, device) -> torch.Tensor:
@@ -182,11 +196,8 @@ class ElbowPlant(torch.nn.Module):
         self.register_buffer("motor_ctrl_index", torch.as_tensor(mot.actuator_ids, device=device), persistent=False)
         self.register_buffer("muscle_tendon", torch.as_tensor(mus.tendon_ids, device=device), persistent=False)
         self._tendon_identity = list(np.asarray(mus.tendon_ids).tolist()) == list(range(len(model.tendons)))
-        rows = np.full(self.n_actuators, len(mus.actuator_ids) + len(mot.actuator_ids), dtype=np.int64)
-        rows[np.asarray(mus.actuator_ids, dtype=np.int64)] = np.arange(len(mus.actuator_ids))
-        rows[np.asarray(mot.actuator_ids, dtype=np.int64)] = len(mus.actuator_ids) + np.arange(len(mot.actuator_ids))
-        self.register_buffer("actuator_rows", torch.as_tensor(rows, device=device), persistent=False)
-        self._actuator_zero_row = bool((rows == len(mus.actuator_ids) + len(mot.actuator_ids)).any())
+        self.register_buffer("actuator_rows", torch.as_tensor(model.actuator_rows, device=device), persistent=False)
+        self._actuator_zero_row = model.has_other_actuators
         self.inertia = jnt.inertia
         self.damping = jnt.damping
         self.stiffness = jnt.stiffness
@@ -347,13 +358,10 @@ class ElbowPlant(torch.nn.Module):
         controls (B,) or (B, K); missing parts are zero."""
         ref = excitation if excitation is not None else motor
         B = batch_size if ref is None else ref.shape[0]
-        ctrl = torch.zeros(B, self.n_actuators, dtype=self.dtype, device=self.device)
-        if excitation is not None:
-            ctrl = ctrl.index_copy(1, self.muscle_ctrl_index, excitation.to(ctrl))
-        if motor is not None:
-            motor = motor.to(ctrl)
-            ctrl = ctrl.index_copy(1, self.motor_ctrl_index, motor.reshape(B, -1))
-        return ctrl
+        like = dict(dtype=self.dtype, device=self.device)
+        excitation = torch.zeros(B, self.n_muscles, **like) if excitation is None else excitation.to(**like)
+        motor = torch.zeros(B, len(self.motor_ctrl_index), **like) if motor is None else motor.to(**like).reshape(B, -1)
+        return gather_ctrl(excitation, motor, self.actuator_rows, self._actuator_zero_row)
 
     # ------------------------------------------------------------------ dynamics
     # The step computes batch-last: per-muscle quantities are (M, B) tensors (batch innermost, so

@@ -209,10 +209,12 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
 _BUILT: set[tuple] = set()  # the builds this process has announced (the log line)
 
 
-def _announce_once(key: tuple, engine: str, ctl, B: int, dtype: torch.dtype, grad: bool, steps: int) -> None:
+def _announce_once(key: tuple, engine: str, ctl, B: int, dtype: torch.dtype, grad: bool, steps: int,
+                   forward_mode: bool = False) -> None:
     """Log a build of ``engine`` the first time this process runs a rollout of build ``key``."""
     if key not in _BUILT:
-        _compiled.announce_build(engine, "closed loop" if ctl is not None else "open loop", B, dtype, grad, steps)
+        _compiled.announce_build(engine, "closed loop" if ctl is not None else "open loop", B, dtype, grad, steps,
+                                 forward_mode)
         _BUILT.add(key)
 
 
@@ -249,18 +251,31 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
     if engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0], first_ctrl):
         raise ValueError("compile='aot' runs rollouts without gradients (under torch.no_grad(), or with nothing "
                          "that requires grad); for gradients use compile='step' or 'scan'")
+    from torchelbow.sim import aot_jvp
+
+    slots: list[torch.Tensor] = []  # the configuration's forward-mode dual tensors (tangents to carry)
     try:
-        key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls)
+        key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls, slots)
+        forward_mode = bool(slots) or aot_jvp.has_duals(aot._carry(aot._layout(ctl_state, False), state, ctl_state,
+                                                                   monitor))
+        if forward_mode and controls is not None:
+            raise aot.AotUnavailable("forward-mode (dual) rollouts are built for closed loops only")
         step = aot.find_build(key, ctl_state, controls is not None, plant.device)
         if step is None:
-            _announce_once(("aot", key), "aot", ctl, state.q.shape[0], plant.dtype, False, times.shape[0])
-            step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
+            _announce_once(("aot", key), "aot", ctl, state.q.shape[0], plant.dtype, False, times.shape[0],
+                           forward_mode)
+            if forward_mode:
+                step = aot_jvp.build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots)
+            else:
+                step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
     except aot.AotUnavailable as exc:
         warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
         return None
     log.debug("ahead-of-time build %s", step.path)
 
     with torch.no_grad(), _compiled.no_cyclic_gc():  # not torch._dynamo's settings: nothing is traced here
+        if forward_mode:
+            return aot_jvp.jvp_rollout(step, plant, ctl, state, ctl_state, monitor, times, fields, slots, progress)
         return aot.aot_rollout(step, plant, ctl, state, ctl_state, monitor, times, controls, fields, progress)
 
 
