@@ -23,8 +23,8 @@ reaches its RMSE in a fifth of CMA-ES's time" can be decided; its RMSE at the gr
 time is reported too, ``rmse_at_gradient_wall_nm``, and when it first reached the gradient fit's RMSE,
 ``s_to_gradient_rmse``), each generation's population evaluated as one
 batch through the loss (no gradient).
-Both include their own ``torch.compile`` (``--compile step``, the default, or ``scan``; ``--no-compile``
-for eager). ``--budget evals`` instead gives CMA-ES as many
+Both include their own ``torch.compile`` (``--compile step``, the default, ``scan``, or ``aot``: the
+gradient by forward mode; ``--no-compile`` for eager). ``--budget evals`` instead gives CMA-ES as many
 simulated parameter sets as the gradient fit used (each gradient evaluation of ``R`` restarts
 counts ``R``; a backward costs ≈ 2× a forward, so this favours CMA-ES in time).
 
@@ -304,9 +304,9 @@ def main(argv=None) -> int:
                         "(median, min, max, std of RMSE and wall time) is printed; overrides --seed")
     engine = p.add_mutually_exclusive_group()  # --no-compile and an engine contradict each other
     engine.add_argument("--no-compile", action="store_true", help="eager rollouts")
-    engine.add_argument("--compile", choices=("step", "scan"), default="step",
+    engine.add_argument("--compile", choices=("step", "scan", "aot"), default="step",
                         help="the gradient fit's compiled engine (rollout's compile=): step (cached on disk, the "
-                             "default) or scan")
+                             "default), scan, or aot (the gradient by forward mode: one tangent per parameter)")
     p.add_argument("--cma-compile", choices=("step", "scan"), default="scan",
                    help="CMA-ES's compiled engine (default scan: faster for its large no-grad batches)")
     p.add_argument("--progress", action="store_true", help="progress bar of the gradient fit")
