@@ -515,23 +515,34 @@ def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor
             step(inputs)
             if int(k) != j + 1:
                 raise AotUnavailable(f"the compiled step counted {int(k)} steps after {j + 1}")
-            for a, b in zip(eager + list(rec), compiled + [o[j] for o in outs]):
-                if a.shape != b.shape or a.dtype != b.dtype:
-                    raise AotUnavailable(f"the compiled step's outputs differ in shape/dtype from the eager step's "
-                                         f"({tuple(a.shape)} {a.dtype} vs {tuple(b.shape)} {b.dtype})")
-                if torch.equal(a, b):
-                    continue
-                bitwise = False
-                if not a.is_floating_point():
-                    raise AotUnavailable(f"the compiled step differs from the eager step at step {j} (a "
-                                         f"{a.dtype} output)")
-                diff = float((a.double() - b.double()).abs().nan_to_num(float("inf")).max())
-                scale = max(1.0, float(a.double().abs().max()))
-                if not diff <= rtol * scale:
-                    raise AotUnavailable(f"the compiled step differs from the eager step by {diff:.3g} at step {j} "
-                                         f"(more than round-off, {rtol:g} x {scale:.3g})")
-                worst = max(worst, diff)
+            diff, same = _compare_outputs(eager + list(rec), compiled + [o[j] for o in outs], j, rtol)
+            worst, bitwise = max(worst, diff), bitwise and same
     return {"bitwise": bitwise, "verified_steps": n, "max_abs_diff": worst}
+
+
+def _compare_outputs(eager: list[torch.Tensor], compiled: list[torch.Tensor], step: int, rtol: float,
+                    what: str = "step") -> tuple[float, bool]:
+    """Step ``step``'s outputs of a build against the eager step's, pair by pair: the largest
+    difference and whether all were equal bit for bit. Raises :class:`AotUnavailable` where a pair
+    differs in shape or dtype, a non-floating pair differs at all, or a floating one by more than
+    ``rtol`` × max(1, its largest eager magnitude) (``what`` names the build in the message)."""
+    worst, bitwise = 0.0, True
+    for a, b in zip(eager, compiled):
+        if a.shape != b.shape or a.dtype != b.dtype:
+            raise AotUnavailable(f"the compiled {what}'s outputs differ in shape/dtype from the eager step's "
+                                 f"({tuple(a.shape)} {a.dtype} vs {tuple(b.shape)} {b.dtype})")
+        if torch.equal(a, b):
+            continue
+        bitwise = False
+        if not a.is_floating_point():
+            raise AotUnavailable(f"the compiled {what} differs from the eager step at step {step} (a {a.dtype} output)")
+        diff = float((a.double() - b.double()).abs().nan_to_num(float("inf")).max())
+        scale = max(1.0, float(a.double().abs().max()))
+        if not diff <= rtol * scale:
+            raise AotUnavailable(f"the compiled {what} differs from the eager step by {diff:.3g} at step {step} "
+                                 f"(more than round-off, {rtol:g} x {scale:.3g})")
+        worst = max(worst, diff)
+    return worst, bitwise
 
 
 def aot_rollout(step: AotStep, plant, ctl, state: PlantState, ctl_state: Any, monitor, times: torch.Tensor,

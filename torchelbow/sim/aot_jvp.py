@@ -54,6 +54,14 @@ def has_duals(tensors) -> bool:
     return any(isinstance(x, torch.Tensor) and aot.is_dual(x) for x in tensors)
 
 
+def _with_tangents(layout: "_Layout", carry: list[torch.Tensor], d_carry: list[torch.Tensor]) -> list[torch.Tensor]:
+    """``carry`` with its floating entries made dual tensors of tangents ``d_carry`` (current level)."""
+    full = list(carry)
+    for i, dx in zip(layout.floating, d_carry):
+        full[i] = forward_ad.make_dual(carry[i], dx)
+    return full
+
+
 def _primal(x: torch.Tensor) -> torch.Tensor:
     return forward_ad.unpack_dual(x).primal
 
@@ -149,9 +157,7 @@ def _traced_step(plant, rebuild: _Rebuild, layout: _Layout, fields: tuple[str, .
 
         # forward mode of the caller's level (torch.func.jvp cannot nest in it); make_fx records the
         # tangent computations as plain operations
-        full = list(carry)
-        for i, dx in zip(layout.floating, d_carry):
-            full[i] = forward_ad.make_dual(carry[i], dx)
+        full = _with_tangents(layout, carry, d_carry)
         ctl = rebuild([forward_ad.make_dual(x, dx) for x, dx in zip(slots, d_slots)])
         state, ctl_state, monitor = aot._uncarry(base, full)
         state, ctl_state, monitor, rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, t, None, fields)
@@ -178,16 +184,16 @@ def _traced_step(plant, rebuild: _Rebuild, layout: _Layout, fields: tuple[str, .
 
 
 # ----------------------------------------------------------------------------- build, verify, run
-def _start(plant, ctl, state, ctl_state, monitor, fields, slots):
-    """The pieces of a forward-mode rollout: its layout, carry (primal, tangents), slots."""
+def _start(state, ctl_state, monitor):
+    """The pieces of a forward-mode rollout: its layout and carry (primals, the floating entries' tangents)."""
     base = aot._layout(ctl_state, False)
-    carry = [aot._dense(_primal(x)) for x in aot._carry(base, state, ctl_state, monitor)]
-    d_carry = [aot._dense(_tangent(x)) for x, p in zip(aot._carry(base, state, ctl_state, monitor), carry)
-               if p.is_floating_point()]
+    full = aot._carry(base, state, ctl_state, monitor)
+    carry = [aot._dense(_primal(x)) for x in full]
+    d_carry = [aot._dense(_tangent(x)) for x, p in zip(full, carry) if p.is_floating_point()]
     return base, carry, d_carry
 
 
-def _records(plant, ctl, base, carry, d_carry, layout_floating, times, fields):
+def _records(plant, ctl, base, carry, times, fields):
     """Each recorded field's (shape, dtype) per step, from one eager step (floating fields only)."""
     with torch.no_grad():
         state, ctl_state, monitor = aot._uncarry(base, carry)
@@ -220,9 +226,9 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
     import torch._inductor  # (binds the local name torch: first, before any use)
     from torch.fx.experimental.proxy_tensor import make_fx
 
-    base, carry, d_carry = _start(plant, ctl, state, ctl_state, monitor, fields, slots)
+    base, carry, d_carry = _start(state, ctl_state, monitor)
     layout = _Layout(base, carry, len(slots), len(fields))
-    records = _records(plant, ctl, base, carry, d_carry, layout.floating, times, fields)
+    records = _records(plant, ctl, base, carry, times, fields)
     n = aot.CHUNK_STEPS
     dev = state.q.device
     step_times = aot._padded(times, n)
@@ -308,9 +314,7 @@ def _compare(step: aot.AotStep, plant, ctl, layout: _Layout, carry, d_carry, slo
     base = layout.base
     with torch.no_grad():
         for j in range(n):
-            full = list(e_carry)
-            for i, dx in zip(layout.floating, e_tan):
-                full[i] = forward_ad.make_dual(e_carry[i], dx)
+            full = _with_tangents(layout, e_carry, e_tan)
             state, ctl_state, monitor = aot._uncarry(base, full)
             state, ctl_state, monitor, rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[j], None,
                                                               fields)
@@ -322,21 +326,7 @@ def _compare(step: aot.AotStep, plant, ctl, layout: _Layout, carry, d_carry, slo
                 raise aot.AotUnavailable(f"the compiled step counted {int(k)} steps after {j + 1}")
             eager = e_carry + e_tan + [_primal(x) for x in rec] + [_tangent(x) for x in rec]
             compiled = c_carry + c_tan + [o[j] for o in outs] + [o[j] for o in d_outs]
-            for a, b in zip(eager, compiled):
-                if a.shape != b.shape or a.dtype != b.dtype:
-                    raise aot.AotUnavailable(f"the compiled forward-mode step's outputs differ in shape/dtype from "
-                                             f"eager ({tuple(a.shape)} {a.dtype} vs {tuple(b.shape)} {b.dtype})")
-                if torch.equal(a, b):
-                    continue
-                if not a.is_floating_point():
-                    raise aot.AotUnavailable(f"the compiled forward-mode step differs from eager at step {j} (a "
-                                             f"{a.dtype} output)")
-                diff = float((a.double() - b.double()).abs().nan_to_num(float("inf")).max())
-                scale = max(1.0, float(a.double().abs().max()))
-                if not diff <= rtol * scale:
-                    raise aot.AotUnavailable(f"the compiled forward-mode step differs from eager by {diff:.3g} at "
-                                             f"step {j} (more than round-off, {rtol:g} x {scale:.3g})")
-                worst = max(worst, diff)
+            worst = max(worst, aot._compare_outputs(eager, compiled, j, rtol, "forward-mode step")[0])
     return {"steps": n, "worst": worst}
 
 
@@ -346,7 +336,7 @@ def jvp_rollout(step: aot.AotStep, plant, ctl, state: PlantState, ctl_state: Any
     """All steps of ``times`` through a loaded forward-mode build: ``(state, ctl_state, monitor, ys)``
     as :func:`torchelbow.sim.aot.aot_rollout` returns them, each floating value a dual tensor of the
     current forward-AD level (primal and tangent from the build)."""
-    base, carry, d_carry = _start(plant, ctl, state, ctl_state, monitor, fields, slots)
+    base, carry, d_carry = _start(state, ctl_state, monitor)
     carry = [x.clone() for x in carry]
     d_carry = [x.clone() for x in d_carry]
     layout = _Layout(base, carry, len(slots), len(fields))
@@ -369,9 +359,6 @@ def jvp_rollout(step: aot.AotStep, plant, ctl, state: PlantState, ctl_state: Any
             step(inputs)
         if progress is not None:
             progress(min(T, k0 + N), T)
-    full = list(carry)
-    for i, dx in zip(layout.floating, d_carry):
-        full[i] = forward_ad.make_dual(carry[i], dx)
-    state, ctl_state, monitor = aot._uncarry(base, full)
+    state, ctl_state, monitor = aot._uncarry(base, _with_tangents(layout, carry, d_carry))
     ys = [forward_ad.make_dual(o[:T], d[:T]) for o, d in zip(outs, d_outs)]
     return state, ctl_state, monitor, ys
