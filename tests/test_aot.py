@@ -66,6 +66,23 @@ def test_the_key_follows_every_value_and_the_batch():
 
 
 
+def test_a_rollout_with_tangents_is_keyed_apart_from_a_plain_one():
+    """A forward-mode rollout (dual tensors in its configuration, or only in its starting state) is a
+    build of other inputs: its key differs from the plain rollout's."""
+    from torch.autograd import forward_ad
+
+    c = _captured([Trial(_params(), 90.0), Trial(_params(), 60.0)])
+    plain = _key(c)
+    with forward_ad.dual_level():
+        state = c["state"]._replace(q=forward_ad.make_dual(c["state"].q, torch.ones_like(c["state"].q)))
+        slots = []
+        dual_state = aot.fingerprint(c["plant"], c["ctl"], state, c["ctl_state"], c["monitor"], c["fields"],
+                                     c["controls"], slots)
+        assert slots == [] and aot.is_forward_mode(slots, state, c["ctl_state"], c["monitor"])
+    assert dual_state != plain
+    assert not aot.is_forward_mode([], c["state"], c["ctl_state"], c["monitor"])
+
+
 def test_small_batches_build_serial_code_whose_key_ignores_the_thread_count(monkeypatch):
     """Below MIN_BATCH_PER_THREAD trials per thread a build is serial (no OpenMP barriers), so one
     build serves every thread count; a parallel build's key names its threads."""

@@ -54,7 +54,7 @@ import torch
 from torchelbow.sim import engine
 from torchelbow.sim.state import PlantState
 
-__all__ = ["is_dual", "AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "CHUNK_STEPS",
+__all__ = ["is_dual", "is_forward_mode", "AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "CHUNK_STEPS",
            "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep", "find_build", "build", "aot_rollout"]
 
 log = logging.getLogger("torchelbow")
@@ -181,6 +181,13 @@ def is_dual(x: torch.Tensor) -> bool:
     return forward_ad.unpack_dual(x).tangent is not None
 
 
+def is_forward_mode(slots: list[torch.Tensor], state: PlantState, ctl_state: Any, monitor) -> bool:
+    """Whether a rollout carries forward-mode tangents: dual tensors in its configuration (``slots``,
+    collected by :func:`fingerprint`) or in its starting carry."""
+    return bool(slots) or any(isinstance(x, torch.Tensor) and is_dual(x)
+                              for x in _carry(_layout(ctl_state, False), state, ctl_state, monitor))
+
+
 def _digest(obj: Any, modules: set[str], slots: list[torch.Tensor] | None = None) -> str:
     """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler` (the modules of its code added to
     ``modules``; dual tensors collected in ``slots`` when given)."""
@@ -269,8 +276,8 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     modules: set[str] = set()
     try:
         body = _digest((plant, ctl), modules, slots)
-        if slots:  # a forward-mode build (its inputs differ): keyed apart from a plain one
-            head["forward_mode"] = len(slots)
+        if slots is not None and is_forward_mode(slots, state, ctl_state, monitor):
+            head["forward_mode"] = len(slots)  # a forward-mode build (its inputs differ): keyed apart from a plain one
         # the sources of the step's own parts and of every part whose code the configuration holds
         parts = frozenset(_STEP_PARTS) | {p for p in map(_part, modules) if p is not None}
         head["source"] = _source_digest(parts)

@@ -46,12 +46,7 @@ from torch.autograd import forward_ad
 from torchelbow.sim import aot, engine
 from torchelbow.sim.state import PlantState
 
-__all__ = ["has_duals", "build", "jvp_rollout"]
-
-
-def has_duals(tensors) -> bool:
-    """Whether any of ``tensors`` carries a forward-mode tangent."""
-    return any(isinstance(x, torch.Tensor) and aot.is_dual(x) for x in tensors)
+__all__ = ["build", "jvp_rollout"]
 
 
 def _with_tangents(layout: "_Layout", carry: list[torch.Tensor], d_carry: list[torch.Tensor]) -> list[torch.Tensor]:

@@ -256,8 +256,7 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
     slots: list[torch.Tensor] = []  # the configuration's forward-mode dual tensors (tangents to carry)
     try:
         key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls, slots)
-        forward_mode = bool(slots) or aot_jvp.has_duals(aot._carry(aot._layout(ctl_state, False), state, ctl_state,
-                                                                   monitor))
+        forward_mode = aot.is_forward_mode(slots, state, ctl_state, monitor)
         if forward_mode and controls is not None:
             raise aot.AotUnavailable("forward-mode (dual) rollouts are built for closed loops only")
         step = aot.find_build(key, ctl_state, controls is not None, plant.device)
