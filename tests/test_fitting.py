@@ -374,30 +374,52 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(generator, tmp_path
     tangent (``torchelbow.sim.aot_jvp``; the parameters' replicas in one batch) is autograd's through
     the eager rollouts, to float64 round-off, for two parameter sets and again for other values from
     the same build (the parameters are the build's inputs, not its constants). The build was checked
-    with random tangents of the state and the parameters as well as the rollout's own."""
+    with random tangents of the state and the parameters as well as the rollout's own. The loss'
+    reflexes-off runs go through a plain build of their own, and its rollouts without gradient
+    (``grid_rmse``, ``reflex_curves``; here three sets, more than the build's two: two groups, the
+    last padded) through the forward-mode build: both equal to the eager loss' to round-off, and
+    no third build."""
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
     ref = _generate(generator, [1.8, 0.25])
+    eager = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                        passive=generator.passive)
+    aot = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
+                      compile="aot", baseline_velocity_deg_s=60.0)  # its own reflexes-off runs
 
-    def value_and_grad(compile, values):
-        loss = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
-                           compile=compile, passive=generator.passive)
+    def value_and_grad(loss, values):
         x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
         value = loss(x)
         (grad,) = torch.autograd.grad(value.sum(), x)
         return value.detach(), grad
 
-    for values in ([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]]):
-        v_ref, g_ref = value_and_grad(False, values)
-        with warnings.catch_warnings():
-            warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager forward mode
-            v_aot, g_aot = value_and_grad("aot", values)
-        assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
-        torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
-        torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
-    builds = sorted((tmp_path / "cache" / "torchelbow-aot").glob("*.json"))
-    assert len(builds) == 1, builds  # one build for both sets of values, no refusal record
-    info = json.loads(builds[0].read_text())
-    assert info["forward_mode"] and info["slots"] > 0
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager
+        for values in ([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]]):
+            v_ref, g_ref = value_and_grad(eager, values)
+            v_aot, g_aot = value_and_grad(aot, values)
+            assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
+            torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
+            torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
+        sets = torch.tensor([[1.8, 0.25], [2.0, 0.35], [3.0, 0.1]], dtype=torch.float64)
+        grid, curves = aot.grid_rmse(sets), aot.reflex_curves(sets)
+    mine, theirs = aot.passive.terms.baseline, generator.passive.terms.baseline
+    np.testing.assert_allclose(mine.torque_nm, theirs.torque_nm, rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(mine.angle_deg.shape, theirs.angle_deg.shape)
+    for name in ("viscous_damping_nm_s_per_rad", "effective_inertia_kg_m2"):
+        assert getattr(aot.passive.terms, name) == pytest.approx(getattr(generator.passive.terms, name), rel=1e-9)
+    grid_ref = eager.grid_rmse(sets)
+    # the generating set fits but for the reference's interpolation between its points; the others do not
+    assert float(grid_ref[0]) < 0.05 and bool((grid_ref[1:] > 0.5).all()), grid_ref
+    torch.testing.assert_close(grid, grid_ref, rtol=1e-9, atol=1e-9)
+    curves_ref = eager.reflex_curves(sets)
+    assert len(curves) == len(curves_ref) == 3 * len(VELOCITIES)
+    for (a, t), (a_ref, t_ref) in zip(curves, curves_ref):
+        np.testing.assert_allclose(a, a_ref, rtol=1e-12)
+        np.testing.assert_allclose(t, t_ref, rtol=1e-9, atol=1e-9)
+    builds = [json.loads(f.read_text()) for f in sorted((tmp_path / "cache" / "torchelbow-aot").glob("*.json"))]
+    assert sorted(bool(b.get("forward_mode")) for b in builds) == [False, True], builds  # no refusal either
+    (info,) = [b for b in builds if b.get("forward_mode")]
+    assert info["slots"] > 0
     assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
 
 

@@ -80,6 +80,7 @@ from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.analysis import ReflexTorqueTerms
 from torchelbow.experiment.protocol import (
     StretchProtocol,
+    StretchResult,
     Trial,
     calibrate_passive_compensation,
     protocol_profile,
@@ -401,6 +402,8 @@ class StretchLoss:
         validate_stretch(self._trials(one), self._protocol_for(one), self.plant, trajectory=self._trajectory(1),
                          record=LOSS_RECORD_FIELDS)
         self._resolved_protocol: StretchProtocol | None = None
+        #: parameter sets of the forward-mode build this loss has run (compile="aot"), else None
+        self._forward_mode_sets: int | None = None
 
     @property
     def passive(self) -> PassiveTerms:
@@ -433,10 +436,15 @@ class StretchLoss:
         else:  # one run per curve: on its trajectory, or the protocol's ramp at its velocity
             velocities = refs
         trajectory = None if self.trajectories is None else self._trajectory(1)
+        # with compile="aot" the runs go through a plain ahead-of-time build too: their values are
+        # fixed, so one build serves every fit of this protocol and these velocities (the 10 °/s
+        # baseline, ≈ 4400 steps, is the loss' longest run: ≈ 9 s eagerly, ≈ 0.2 s built)
+        engine = "aot" if self.compile == "aot" else False
         with torch.no_grad():
             # the terms read the ramps only (and the loss' rollouts end after them, see simulate)
             off = run_stretch([Trial(spasticity_preset("none"), v, "reflex-off") for v in velocities],
-                              self.run_protocol, plant=self.plant, trajectory=trajectory, stop_after_ramp=True)
+                              self.run_protocol, plant=self.plant, trajectory=trajectory, stop_after_ramp=True,
+                              compile=engine)
             terms, _, _ = reflex_torque_terms(off, plant=self.plant, trajectory=trajectory)
         return PassiveTerms(terms, tuple(sorted(set(velocities))))
 
@@ -504,18 +512,44 @@ class StretchLoss:
 
         return reflex_torque(result, self.passive.terms)
 
-    def reflex_curves(self, values: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Simulated ``T_s`` vs angle on the ramp, per trial (parameter set-major), for plotting.
+    def _runs_without_gradient(self, values: torch.Tensor) -> list[tuple[StretchResult, int]]:
+        """The S × C trials of ``values`` (S, P) run without gradient, as ``(result, n)`` pairs, in
+        order: the first ``n × C`` trials of each result are the next ``n`` sets.
 
-        Runs eagerly even with ``compile=True``: a no-grad rollout would need its own compilation
-        (tens of seconds), far more than one eager forward run."""
-        with torch.no_grad():
-            res = self.simulate(values, compile=False)
-            series = self.reflex_torque(res)
+        Through the loss' own forward-mode build when it has one (``compile="aot"`` after an
+        evaluation, no fitted delay): the sets in groups of that build's number of sets (the last
+        group padded with its last set), run as in :meth:`rmse_and_jacobian` and their tangents
+        dropped — ≈ 0.1 s a group instead of seconds eagerly, equal to eager to round-off (the
+        build's verification). A fitted delay's whole steps are a build's constant, so another
+        delay could need a new build: such losses, and every other, run once eagerly, as a no-grad
+        rollout would otherwise need its own compilation (tens of seconds)."""
+        from torch.autograd import forward_ad
+
+        values = values.detach()
+        S = self._forward_mode_sets
+        if S is None or any(p.fields == ("delay_s",) for p in self.parameters):
+            with torch.no_grad():
+                return [(self.simulate(values, compile=False), values.shape[0])]
+        runs = []
+        for group in values.split(S):
+            n = group.shape[0]
+            padded = torch.cat([group, group[-1:].expand(S - n, -1)])
+            with torch.no_grad(), forward_ad.dual_level():
+                res = self._simulate_replicas(padded)
+            runs.append((res, n))  # out of the dual level: its tensors are plain again
+        return runs
+
+    def reflex_curves(self, values: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Simulated ``T_s`` vs angle on the ramp, per trial (parameter set-major), for plotting
+        (rollouts without gradient: see :meth:`_runs_without_gradient`)."""
         out = []
-        for b in range(series.shape[0]):
-            m = res.on_ramp[b]
-            out.append((res.angle_deg[b][m].cpu().numpy(), series[b][m].cpu().numpy()))
+        C = len(self.curves)
+        for res, n in self._runs_without_gradient(values):
+            with torch.no_grad():
+                series = self.reflex_torque(res)
+            for b in range(n * C):
+                m = res.on_ramp[b]
+                out.append((res.angle_deg[b][m].cpu().numpy(), series[b][m].cpu().numpy()))
         return out
 
     def predict(self, values: torch.Tensor) -> torch.Tensor:
@@ -538,7 +572,8 @@ class StretchLoss:
         reference linearly interpolated on its (angle-sorted) points, at the grid angles that lie
         inside both the reference's angle range and the stretch (default grid :data:`RMSE_GRID_DEG`:
         100 angles evenly spaced over 81–148°, the McPherson curve's range). A score that does not
-        depend on where a reference happens to have its points. Eager rollouts (one forward)."""
+        depend on where a reference happens to have its points. Rollouts without gradient (see
+        :meth:`_runs_without_gradient`)."""
         grid = np.asarray(RMSE_GRID_DEG if grid_deg is None else grid_deg, dtype=np.float64)
         lo, hi = self.protocol.start_deg, self.protocol.end_deg
         inside = [(grid >= max(c.angle_deg[0], lo)) & (grid <= min(c.angle_deg[-1], hi)) for c in self.curves]
@@ -549,9 +584,9 @@ class StretchLoss:
         ref = np.stack([np.interp(grid, c.angle_deg, c.torque_nm) for c in self.curves])
         w = np.stack(inside).astype(np.float64)
         dt, dev = self.plant.dtype, self.plant.device
+        angles = torch.as_tensor(ang, dtype=dt, device=dev)
         with torch.no_grad():
-            res = self.simulate(values.detach(), compile=False)
-            sim = self._at_angles(res, torch.as_tensor(ang, dtype=dt, device=dev))
+            sim = torch.cat([self._at_angles(res, angles)[:n] for res, n in self._runs_without_gradient(values)])
             err = (sim - torch.as_tensor(ref, dtype=dt, device=dev)) * torch.as_tensor(w, dtype=dt, device=dev)
             return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / n)
 
@@ -568,12 +603,20 @@ class StretchLoss:
         from torch.autograd import forward_ad
 
         S, P = values.shape
-        values = values.detach()
-        eye = torch.eye(P, dtype=values.dtype, device=values.device)
         with torch.no_grad(), forward_ad.dual_level():
-            dual = forward_ad.make_dual(values.repeat(P, 1), eye.repeat_interleave(S, dim=0))
-            primal, tangent = forward_ad.unpack_dual(self.rmse_from(self.simulate(dual)))
+            primal, tangent = forward_ad.unpack_dual(self.rmse_from(self._simulate_replicas(values.detach())))
+        if self.compile == "aot":
+            self._forward_mode_sets = S  # the build now exists: rollouts without gradient reuse it
         return primal[:S].clone(), tangent.reshape(P, S).T.contiguous()
+
+    def _simulate_replicas(self, values: torch.Tensor):
+        """:meth:`simulate` of ``values`` (S, P) as P replicas, replica ``p`` carrying the tangent of
+        value ``p``: P × S × C trials (index ``(p * S + s) * C + c``). Inside a forward-AD dual level."""
+        from torch.autograd import forward_ad
+
+        S, P = values.shape
+        eye = torch.eye(P, dtype=values.dtype, device=values.device)
+        return self.simulate(forward_ad.make_dual(values.repeat(P, 1), eye.repeat_interleave(S, dim=0)))
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves (differentiable in
