@@ -106,7 +106,7 @@ def test_all_paths_run_the_same_stretch(quick):
     # float64 everywhere: MuJoCo vs torch parity is ~1e-11 N·m on a ±30 N·m trace (tests/test_protocol.py)
     assert c["mujoco_vs_torch_all_in_range_max_abs_nm"] <= 1e-9
     assert c["mujoco_batch_vs_torch_all_in_range_max_abs_nm"] <= 1e-9
-    assert c["compiled_float64_vs_eager_float64_max_abs_nm"] <= 1e-9
+    assert c["step_float64_vs_eager_float64_max_abs_nm"] <= 1e-9  # the quick run's compiled variant
     # float32: round-off of a 30 N·m torque through a closed loop; the 50 °/s ramp ends on the step
     # grid (5.06 N·m apart there with a float32 clock; tests/test_protocol.py measures the rest)
     assert c["eager_float32_vs_eager_float64_max_abs_nm"] <= 1e-2

@@ -55,6 +55,9 @@ SHORT = StretchProtocol(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_a
 #: the CLI's fit runs the physiological profile by default; with the step ramp it is SHORT's settings
 SHORT_ARGS = ["--start-angle", "80", "--end-angle", "130", "--hold-before-s", "0.1", "--hold-after-s", "0.1",
               "--ramp", "step", "--no-progress"]
+#: the protocol the CLI runs with SHORT_ARGS
+CLI_PROTOCOL = StretchProtocol.physiological(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1,
+                                             ramp="step")
 VELOCITIES = (60.0, 90.0)
 ANGLES = np.arange(84.0, 129.0, 2.0)  # 23 reference angles inside the stretch
 MCPHERSON = Path(__file__).resolve().parents[1] / "assets" / "mcpherson2019_reflex_torque.csv"
@@ -369,7 +372,19 @@ def test_compiled_and_checkpointed_losses_match_eager(generator):
         assert out[key][1] == pytest.approx(grad, rel=1e-9, abs=1e-12), key
 
 
-def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(generator, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def fit_cache(tmp_path_factory) -> Path:
+    """One compile cache for the forward-mode test and the CLI's fit below: both run the CLI test's
+    configuration, so the two builds it needs are made once."""
+    return tmp_path_factory.mktemp("fit_cache")
+
+
+def _cli_curves() -> list[ReferenceCurve]:
+    """The references of :func:`test_cli_fit_end_to_end`, in its order."""
+    return [load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)]
+
+
+def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypatch):
     """``compile="aot"``: the gradient by forward mode through an ahead-of-time build of the step's
     tangent (``torchelbow.sim.aot_jvp``; the parameters' replicas in one batch) is autograd's through
     the eager rollouts, to float64 round-off, for two parameter sets and again for other values from
@@ -378,13 +393,10 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(generator, tmp_path
     reflexes-off runs go through a plain build of their own, and its rollouts without gradient
     (``grid_rmse``, ``reflex_curves``; here three sets, more than the build's two: two groups, the
     last padded) through the forward-mode build: both equal to the eager loss' to round-off, and
-    no third build."""
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
-    ref = _generate(generator, [1.8, 0.25])
-    eager = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
-                        passive=generator.passive)
-    aot = StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT, plant=generator.plant,
-                      compile="aot", baseline_velocity_deg_s=60.0)  # its own reflexes-off runs
+    no third build. (The configuration is the CLI test's, whose fit then loads both builds.)"""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(fit_cache))
+    args = (_cli_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), CLI_PROTOCOL)
+    eager, aot = StretchLoss(*args), StretchLoss(*args, compile="aot")
 
     def value_and_grad(loss, values):
         x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
@@ -402,24 +414,24 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(generator, tmp_path
             torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
         sets = torch.tensor([[1.8, 0.25], [2.0, 0.35], [3.0, 0.1]], dtype=torch.float64)
         grid, curves = aot.grid_rmse(sets), aot.reflex_curves(sets)
-    mine, theirs = aot.passive.terms.baseline, generator.passive.terms.baseline
+    mine, theirs = aot.passive.terms.baseline, eager.passive.terms.baseline
     np.testing.assert_allclose(mine.torque_nm, theirs.torque_nm, rtol=1e-10, atol=1e-10)
     np.testing.assert_array_equal(mine.angle_deg.shape, theirs.angle_deg.shape)
     for name in ("viscous_damping_nm_s_per_rad", "effective_inertia_kg_m2"):
-        assert getattr(aot.passive.terms, name) == pytest.approx(getattr(generator.passive.terms, name), rel=1e-9)
+        assert getattr(aot.passive.terms, name) == pytest.approx(getattr(eager.passive.terms, name), rel=1e-9)
     grid_ref = eager.grid_rmse(sets)
-    # the generating set fits but for the reference's interpolation between its points; the others do not
-    assert float(grid_ref[0]) < 0.05 and bool((grid_ref[1:] > 0.5).all()), grid_ref
+    assert bool((grid_ref > 0.05).all()) and len(set(grid_ref.tolist())) == 3, grid_ref  # three different fits
     torch.testing.assert_close(grid, grid_ref, rtol=1e-9, atol=1e-9)
     curves_ref = eager.reflex_curves(sets)
-    assert len(curves) == len(curves_ref) == 3 * len(VELOCITIES)
+    assert len(curves) == len(curves_ref) == 3 * 2
     for (a, t), (a_ref, t_ref) in zip(curves, curves_ref):
+        assert a.size > 100
         np.testing.assert_allclose(a, a_ref, rtol=1e-12)
         np.testing.assert_allclose(t, t_ref, rtol=1e-9, atol=1e-9)
-    builds = [json.loads(f.read_text()) for f in sorted((tmp_path / "cache" / "torchelbow-aot").glob("*.json"))]
+    builds = [json.loads(f.read_text()) for f in sorted((fit_cache / "torchelbow-aot").glob("*.json"))]
     assert sorted(bool(b.get("forward_mode")) for b in builds) == [False, True], builds  # no refusal either
     (info,) = [b for b in builds if b.get("forward_mode")]
-    assert info["slots"] > 0
+    assert info["slots"] > 0 and info["batch"] == 2 * 2 * 2  # parameters × sets × curves
     assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
 
 
@@ -532,16 +544,21 @@ def test_cli_diverged_exits_1_without_fit_json(tmp_path, capsys, monkeypatch, ge
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-def test_cli_fit_end_to_end(tmp_path, capsys):
-    """``torchelbow fit`` on the short protocol: two references (so the batch size, 2, is the one
-    compiled above), two L-BFGS iterations."""
+def test_cli_fit_end_to_end(tmp_path, capsys, fit_cache, monkeypatch):
+    """``torchelbow fit`` on the short protocol: two references, two restarts, two L-BFGS
+    iterations, the forward-mode default. It needs two builds, the reflexes-off runs' and the
+    forward-mode one (loaded when the forward-mode test above made them), and no other: the runs
+    after the fit go through the forward-mode build."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(fit_cache))
     out = tmp_path / "fit"
     rc = main(["fit", "--reference", str(MCPHERSON), "--velocity", "90", "--reference", str(MCPHERSON),
-               "--velocity", "60", "--model", "length", "--iterations", "2", "--restarts", "1",
+               "--velocity", "60", "--model", "length", "--iterations", "2", "--restarts", "2",
                "--initial", "gain=2,threshold=0.2", *SHORT_ARGS, "--out", str(out)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert "lie outside the stretch range" in captured.out  # McPherson points beyond 130° / before 80°
+    builds = sorted(p.name for p in (fit_cache / "torchelbow-aot").glob("*.json"))
+    assert len(builds) == 2, builds
     doc = json.loads((out / "fit.json").read_text())
     assert {"params", "rmse_nm", "initial_rmse_nm", "iterations", "wall_s"} <= set(doc)
     assert set(doc["params"]) == {"gain", "threshold"} and doc["iterations"] <= 2
@@ -551,11 +568,8 @@ def test_cli_fit_end_to_end(tmp_path, capsys):
     assert (out / "fit.png").stat().st_size > 10_000
     # the reported RMSEs are the loss at the reported parameters and at the start, recomputed here
     # independently (eager rollouts, a fresh loss with its own reflexes-off runs)
-    protocol = StretchProtocol.physiological(start_deg=80.0, end_deg=130.0, hold_before_s=0.1, hold_after_s=0.1,
-                                             ramp="step")  # what the CLI ran
     assert doc["profile"] == "physiological"
-    check = StretchLoss([load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)],
-                        default_fit_parameters("length"), spasticity_preset("length", 0.0), protocol)
+    check = StretchLoss(_cli_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), CLI_PROTOCOL)
     with torch.no_grad():
         rmse = check(torch.tensor([[doc["params"]["gain"], doc["params"]["threshold"]], [2.0, 0.2]],
                                   dtype=torch.float64))

@@ -140,7 +140,7 @@ class BenchConfig:
 
 DEFAULT = BenchConfig()
 QUICK = BenchConfig(velocities=(90.0, 60.0), models=("hybrid",), gains=(2.0,), repeats=1,
-                    variants=("eager_float64", "eager_float32", "compiled_float64"),
+                    variants=("eager_float64", "eager_float32", "step_float64"),
                     throughput_batches=(1, 4), throughput_steps=60, throughput_sim_steps=200, throughput_min_steps=10,
                     backward_batch=2, backward_steps=60, backward_variants=("eager_float64",), backward_hold_before_s=0.0,
                     memory_batch=2, memory_steps=60, checkpoint_every=20, memory_mode="eager",

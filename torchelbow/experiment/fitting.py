@@ -589,7 +589,7 @@ class StretchLoss:
         dt, dev = self.plant.dtype, self.plant.device
         angles = torch.as_tensor(ang, dtype=dt, device=dev)
         with torch.no_grad():
-            sim = torch.cat([self._at_angles(res, angles)[:n] for res, n in self._runs_without_gradient(values)])
+            sim = torch.cat([self._at_angles(res, angles)[:k] for res, k in self._runs_without_gradient(values)])
             err = (sim - torch.as_tensor(ref, dtype=dt, device=dev)) * torch.as_tensor(w, dtype=dt, device=dev)
             return torch.sqrt(err.pow(2).sum(dim=(1, 2)) / n)
 
