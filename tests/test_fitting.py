@@ -47,6 +47,7 @@ from torchelbow.experiment.fitting import (
     safe_sqrt,
 )
 from torchelbow.experiment.protocol import StretchProtocol
+from torchelbow.sim.rollout import AotFallbackWarning
 from torchelbow.experiment.reference import read_angle_torque_csv
 from torchelbow.control.reflex import spasticity_preset
 
@@ -433,6 +434,43 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     (info,) = [b for b in builds if b.get("forward_mode")]
     assert info["slots"] > 0 and info["batch"] == 2 * 2 * 2  # parameters × sets × curves
     assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
+
+
+def test_without_its_forward_mode_build_the_loss_takes_autograd_gradients(generator, tmp_path, monkeypatch):
+    """``compile="aot"`` where the forward-mode step cannot be built (here: a build that fails, as
+    without a C++ compiler): the loss says so once and takes its gradients by autograd through eager
+    rollouts — the eager loss' numbers bit for bit — instead of running forward mode eagerly (≈ 20×
+    the cost per evaluation); the runs after a fit stay eager too."""
+    from torchelbow.sim import aot, aot_jvp
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+
+    def no_compiler(*args, **kwargs):
+        raise aot.AotUnavailable("the forward-mode step could not be compiled ahead of time (test: no compiler)")
+
+    monkeypatch.setattr(aot_jvp, "build", no_compiler)
+    ref = _generate(generator, [1.8, 0.25])
+    make = lambda compile: StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT,  # noqa: E731
+                                       plant=generator.plant, compile=compile, passive=generator.passive)
+    eager, loss = make(False), make("aot")
+
+    def value_and_grad(loss, values):
+        x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
+        value = loss(x)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        return value.detach(), grad
+
+    values = [[2.2, 0.2], [1.4, 0.3]]
+    with pytest.warns(AotFallbackWarning, match=r"test: no compiler.*by autograd through eager rollouts"):
+        v, g = value_and_grad(loss, values)
+    v_ref, g_ref = value_and_grad(eager, values)
+    assert torch.equal(v, v_ref) and torch.equal(g, g_ref) and bool((g_ref.abs() > 1e-3).all())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", AotFallbackWarning)  # said once: the loss does not try again
+        v2, g2 = value_and_grad(loss, values)
+        assert torch.equal(v2, v_ref) and torch.equal(g2, g_ref)
+        assert torch.equal(loss.grid_rmse(torch.tensor(values, dtype=torch.float64)),
+                           eager.grid_rmse(torch.tensor(values, dtype=torch.float64)))
 
 
 def test_the_loss_rollouts_stop_after_the_ramps_with_the_same_numbers(generator):

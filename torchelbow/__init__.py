@@ -50,11 +50,12 @@ from torchelbow.experiment.protocol import (
 from torchelbow.model.mjcf import ElbowModel, ModelError
 from torchelbow.sim.load import load_model
 from torchelbow.sim.plant import ElbowPlant, StepResult
-from torchelbow.sim.rollout import Controller, LimitWarning, Record, rollout
+from torchelbow.sim.rollout import AotFallbackWarning, Controller, LimitWarning, Record, rollout
 from torchelbow.sim.state import Observation, PlantState
 
 __all__ = [
     "analyze",
+    "AotFallbackWarning",
     "calibrate_passive_compensation",
     "ConditionedReflexLaw",
     "Controller",

@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -79,6 +80,7 @@ import numpy as np
 import torch
 
 from torchelbow.sim.compiled import compile_mode
+from torchelbow.sim.rollout import AotFallbackWarning
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.analysis import ReflexTorqueTerms
 from torchelbow.experiment.protocol import (
@@ -407,6 +409,8 @@ class StretchLoss:
         self._resolved_protocol: StretchProtocol | None = None
         #: parameter sets of the forward-mode build this loss has run (compile="aot"), else None
         self._forward_mode_sets: int | None = None
+        #: compile="aot" could not build or load the forward-mode step: gradients by eager autograd
+        self._forward_mode_unavailable = False
 
     @property
     def passive(self) -> PassiveTerms:
@@ -625,11 +629,21 @@ class StretchLoss:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves (differentiable in
         ``values``: by autograd through the rollouts, or with ``compile="aot"`` by forward mode,
         :meth:`rmse_and_jacobian`)."""
-        if self.compile == "aot":
-            # (computed outside the autograd node: a custom Function's forward turns forward mode off)
-            rmse, jacobian = self.rmse_and_jacobian(values)
-            return _ForwardModeRMSE.apply(values, rmse, jacobian)
-        return self.rmse_from(self.simulate(values))
+        if self.compile == "aot" and not self._forward_mode_unavailable:
+            self.passive  # its own runs first: a fallback of their build is theirs, not forward mode's
+            try:
+                with warnings.catch_warnings():
+                    # forward mode without its build runs eagerly at ≈ 20× the cost of an eager
+                    # autograd evaluation (55 s vs 2.7 s for the McPherson fit): stop before it does
+                    warnings.simplefilter("error", AotFallbackWarning)
+                    # (outside the autograd node: a custom Function's forward turns forward mode off)
+                    rmse, jacobian = self.rmse_and_jacobian(values)
+                return _ForwardModeRMSE.apply(values, rmse, jacobian)
+            except AotFallbackWarning as exc:
+                self._forward_mode_unavailable = True
+                warnings.warn(f"{exc}; the loss takes its gradients by autograd through eager rollouts instead "
+                              "(eager forward mode costs ≈ 20× more per evaluation)", AotFallbackWarning, stacklevel=2)
+        return self.rmse_from(self.simulate(values, compile=False if self._forward_mode_unavailable else None))
 
 
 class _ForwardModeRMSE(torch.autograd.Function):

@@ -28,7 +28,7 @@ from torchelbow.sim.state import Observation, PlantState
 from torchelbow.conventions import joint_rad_to_clinical_deg
 
 __all__ = ["Controller", "Record", "RECORD_FIELDS", "ProgressFn", "rollout", "as_controller",
-           "check_record_fields", "stack_record", "LimitWarning", "MAX_STEPS", "check_n_steps"]
+           "check_record_fields", "stack_record", "LimitWarning", "AotFallbackWarning", "MAX_STEPS", "check_n_steps"]
 
 #: ``progress(steps_done, n_steps)``, called by :func:`rollout` after each chunk of steps
 ProgressFn = Callable[[int, int], None]
@@ -38,6 +38,11 @@ MAX_STEPS = 20_000_000
 
 class LimitWarning(UserWarning):
     """A rollout left the joint range, where MuJoCo's soft joint limit would act (not modelled)."""
+
+
+class AotFallbackWarning(UserWarning):
+    """``compile="aot"`` could not build (or was refused) this rollout's step: it runs eagerly; the
+    message says why."""
 
 
 @runtime_checkable
@@ -268,7 +273,7 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
             else:
                 step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
     except aot.AotUnavailable as exc:
-        warnings.warn(f"compile='aot': {exc}; running eagerly", stacklevel=3)
+        warnings.warn(f"compile='aot': {exc}; running eagerly", AotFallbackWarning, stacklevel=3)
         return None
     log.debug("ahead-of-time build %s", step.path)
 
