@@ -32,6 +32,14 @@ def myo_sim_elbow_xml() -> Path | None:
     return path if path.is_file() else None
 
 
+def pytest_configure(config) -> None:
+    """Under pytest-xdist (the README's test command runs ``-n auto``), each worker takes its share
+    of the cores: every worker's torch thread pool on all of them would oversubscribe the machine."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(workers)))
+
+
 @pytest.fixture(scope="session")
 def myo_sim_xml() -> Path:
     """Path of the original myo_sim elbow MJCF; skips the test when myo_sim is not installed."""
