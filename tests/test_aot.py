@@ -245,6 +245,42 @@ def test_a_failed_build_is_recorded_and_not_tried_again(tmp_path, monkeypatch):
     assert torch.equal(again.record.motor_torque, ref.record.motor_torque)
 
 
+def test_without_a_stored_build_aot_build_false_builds_nothing(tmp_path, monkeypatch):
+    """``aot_build=False`` only loads: without a stored build the rollout raises
+    :class:`AotBuildMissing` (``aot_fallback=False``) or runs eagerly after saying so (the default),
+    and never builds; ``aot_fallback=False`` raises where a build was refused before."""
+    from torchelbow.backends.simulator import TorchSimulator
+    from torchelbow.sim.rollout import AotBuildMissing, AotFallbackWarning, AotUnavailable
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+
+    def no_build(*args):
+        raise AssertionError("built")
+
+    monkeypatch.setattr(aot, "_build", no_build)
+    trials = [Trial(_params(), 90.0), Trial(_params(), 60.0)]
+
+    plant = ElbowPlant(gravity=SHORT.gravity, dtype=F64)
+
+    def run(**options):
+        sim = TorchSimulator(plant, compile="aot", **options)
+        return run_stretch(trials, SHORT, simulator=sim, plant=plant, record=("q", "motor_torque"))
+
+    with torch.no_grad():
+        ref = run_stretch(trials, SHORT, record=("q", "motor_torque"))
+        with pytest.raises(AotBuildMissing, match=r"no stored build of this configuration in .*torchelbow-aot"):
+            run(aot_build=False, aot_fallback=False)
+        with pytest.warns(AotFallbackWarning, match=r"no stored build .*\(aot_build=False\); running eagerly"):
+            eager = run(aot_build=False)
+        assert torch.equal(eager.record.motor_torque, ref.record.motor_torque)
+        monkeypatch.setattr(aot, "_build", lambda *a: (_ for _ in ()).throw(aot.AotUnavailable("test: refused")))
+        with pytest.warns(AotFallbackWarning, match="test: refused"):
+            run()  # the refusal is recorded
+        with pytest.raises(AotUnavailable, match=r"test: refused \(recorded") as caught:
+            run(aot_fallback=False)
+        assert not isinstance(caught.value, AotBuildMissing)
+
+
 # ----------------------------------------------------------------------------- one real build
 _BUILD_CHILD = """
 import json, sys, torch

@@ -21,6 +21,7 @@ handful of examples here (measured: 4 examples ≈ 60 s + 4 × 12 s compiled, �
 from __future__ import annotations
 
 import json
+import logging
 import math
 import types
 import warnings
@@ -385,7 +386,7 @@ def _cli_curves() -> list[ReferenceCurve]:
     return [load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)]
 
 
-def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypatch):
+def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypatch, caplog):
     """``compile="aot"``: the gradient by forward mode through an ahead-of-time build of the step's
     tangent (``torchelbow.sim.aot_jvp``; the parameters' replicas in one batch) is autograd's through
     the eager rollouts, to float64 round-off, for two parameter sets and again for other values from
@@ -394,8 +395,26 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     reflexes-off runs go through a plain build of their own, and its rollouts without gradient
     (``grid_rmse``, ``reflex_curves``; here three sets, more than the build's two: two groups, the
     last padded) through the forward-mode build: both equal to the eager loss' to round-off, and
-    no third build. (The configuration is the CLI test's, whose fit then loads both builds.)"""
+    no third build. The cache starts empty, so the reflexes-off runs' build is made by a child
+    process while this one builds the forward-mode step: this process builds only the latter.
+    (The configuration is the CLI test's, whose fit then loads both builds.)"""
+    from torchelbow.sim import aot as sim_aot, aot_jvp
+
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(fit_cache))
+    built = []  # the builds made in this process, by module
+
+    def counted(module):
+        original = module.build
+
+        def build(*args, **kwargs):
+            built.append(module.__name__)
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(module, "build", build)
+
+    counted(sim_aot)
+    counted(aot_jvp)
+    caplog.set_level(logging.INFO, logger="torchelbow")
     args = (_cli_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), CLI_PROTOCOL)
     eager, aot = StretchLoss(*args), StretchLoss(*args, compile="aot")
 
@@ -407,14 +426,19 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
 
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager
-        for values in ([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]]):
+        for i, values in enumerate(([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]])):
             v_ref, g_ref = value_and_grad(eager, values)
             v_aot, g_aot = value_and_grad(aot, values)
             assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
             torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
             torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
+            if i == 0:  # the first evaluation: the forward-mode build here, the other one beside it
+                assert built == ["torchelbow.sim.aot_jvp"], built
+                children = [r for r in caplog.records if "in a second process" in r.getMessage()]
+                assert len(children) == 1 and aot._passive_build is None and aot._passive is not None
         sets = torch.tensor([[1.8, 0.25], [2.0, 0.35], [3.0, 0.1]], dtype=torch.float64)
         grid, curves = aot.grid_rmse(sets), aot.reflex_curves(sets)
+    assert built == ["torchelbow.sim.aot_jvp"], built  # nothing more built here
     mine, theirs = aot.passive.terms.baseline, eager.passive.terms.baseline
     np.testing.assert_allclose(mine.torque_nm, theirs.torque_nm, rtol=1e-10, atol=1e-10)
     np.testing.assert_array_equal(mine.angle_deg.shape, theirs.angle_deg.shape)

@@ -375,9 +375,10 @@ def test_published_profile_replays_the_recordings_and_agrees_with_mujoco(plant):
     assert a.reference_deg[0, : int(a.n_steps[0])].max().item() == pytest.approx(160.5, abs=0.3)
 
 
-def test_simulator_contract_and_progress(plant):
+def test_simulator_contract_and_progress(plant, plants):
     """Both simulators implement one contract; run_stretch(simulator=...) takes either (the names
-    are shorthands, backend= an alias), and progress reaches the MuJoCo backend's rollout."""
+    are shorthands, backend= an alias), and progress reaches the MuJoCo backend's rollout. A torch
+    simulator whose plant's gravity is not the protocol's is refused."""
     from torchelbow.backends.mujoco import MujocoElbow
     from torchelbow.backends.simulator import Simulator, TorchSimulator
 
@@ -395,6 +396,8 @@ def test_simulator_contract_and_progress(plant):
         run_stretch(trials, proto, plant=plant, simulator="torch", backend="mujoco")
     with pytest.raises(TypeError, match=r"simulator must be 'torch', 'mujoco' or a Simulator"):
         run_stretch(trials, proto, plant=plant, simulator=object())
+    with pytest.raises(ValueError, match=r"the simulator's plant has gravity True, the protocol False"):
+        run_stretch(trials, proto, plant=plant, simulator=TorchSimulator(plants[True]))
 
 
 @pytest.mark.parametrize("profile", ["step", "published", "physiological"])

@@ -50,15 +50,19 @@ class Simulator(Protocol):
 
 class TorchSimulator:
     """The torch plant as a :class:`Simulator`: :func:`~torchelbow.sim.rollout.rollout` with this
-    simulator's ``compile`` (``False``, ``True``/``"step"`` or ``"scan"``) and ``checkpoint_every`` settings."""
+    simulator's ``compile`` (``False``, ``True``/``"step"``, ``"scan"`` or ``"aot"``), ``checkpoint_every``,
+    ``aot_fallback`` and ``aot_build`` settings (see there)."""
 
     name = "torch"
 
-    def __init__(self, plant, *, compile: bool | str = False, checkpoint_every: int | None = None):
+    def __init__(self, plant, *, compile: bool | str = False, checkpoint_every: int | None = None,
+                 aot_fallback: bool = True, aot_build: bool = True):
         self.plant = plant
         compile_mode(compile)  # a bad value fails here, naming the allowed ones
         self.compile = compile
         self.checkpoint_every = checkpoint_every
+        self.aot_fallback = bool(aot_fallback)
+        self.aot_build = bool(aot_build)
         self.model = plant.model
         self.timestep = float(plant.timestep)
         self.dtype = plant.dtype
@@ -73,4 +77,4 @@ class TorchSimulator:
         extra = {} if progress is None else {"progress": progress}
         return rollout(self.plant, initial_state, controls, controller=controller, n_steps=n_steps,
                        start_time=start_time, compile=self.compile, checkpoint_every=self.checkpoint_every,
-                       record=record, **extra)
+                       record=record, aot_fallback=self.aot_fallback, aot_build=self.aot_build, **extra)

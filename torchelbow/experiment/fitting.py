@@ -68,7 +68,13 @@ ramps only, and the steps before are the whole stretch's, bit for bit.
 
 from __future__ import annotations
 
+import logging
 import math
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -80,7 +86,8 @@ import numpy as np
 import torch
 
 from torchelbow.sim.compiled import compile_mode
-from torchelbow.sim.rollout import AotFallbackWarning
+from torchelbow.backends.simulator import TorchSimulator
+from torchelbow.sim.rollout import AotBuildMissing, AotFallbackWarning, AotUnavailable
 from torchelbow.sim.plant import ElbowPlant
 from torchelbow.experiment.analysis import ReflexTorqueTerms
 from torchelbow.experiment.protocol import (
@@ -115,6 +122,8 @@ __all__ = [
     "fit_reflex",
     "interpolate_on_ramp",
 ]
+
+log = logging.getLogger(__name__)
 
 #: the angle grid of ``rmse_grid_nm`` (issue 12): 100 angles evenly spaced over 81–148°
 RMSE_GRID_DEG: np.ndarray = np.linspace(81.0, 148.0, 100)
@@ -178,6 +187,11 @@ class FitParameter:
             if not (self.lower <= lo < hi <= self.upper):
                 raise ValueError(f"fit parameter {self.name}: restart_range {self.restart_range} must be an "
                                  f"interval inside [{self.lower}, {self.upper}]")
+
+    @property
+    def is_delay(self) -> bool:
+        """Whether this parameter is the reflex delay (a protocol setting, not a ReflexParams field)."""
+        return self.fields == ("delay_s",)
 
     @property
     def restart_bounds(self) -> tuple[float, float]:
@@ -411,13 +425,41 @@ class StretchLoss:
         self._forward_mode_sets: int | None = None
         #: compile="aot" could not build or load the forward-mode step: gradients by eager autograd
         self._forward_mode_unavailable = False
+        #: the child process building the reflexes-off runs' step (see _start_passive_build), if any
+        self._passive_build: _ChildBuild | None = None
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_passive_build"] = None  # a process handle; the child is this process' helper
+        return state
 
     @property
     def passive(self) -> PassiveTerms:
         """The reflexes-off terms (computed on first use: constructing a loss simulates nothing)."""
         if self._passive is None:
+            if self._passive_build is not None:  # its build is being made beside this process: wait
+                self._passive_build.wait()
+                self._passive_build = None
             self._passive = self._passive_terms(self._baseline_velocity_deg_s)
         return self._passive
+
+    def _start_passive_build(self) -> None:
+        """With ``compile="aot"``, before the first forward-mode evaluation: where the reflexes-off
+        runs have no stored build, start making it in a child process (:class:`_ChildBuild`) while
+        this one builds the forward-mode step; :attr:`passive` waits for it and then loads it.
+        Each build is mostly one thread (Inductor's lowering, then g++), so on two cores a first
+        fit takes about the longer build instead of both. Where the build is stored, the terms are
+        computed here at once (≈ 0.2 s: a child would cost seconds of imports); where it was
+        refused, or with one core, nothing is started and :attr:`passive` proceeds as without."""
+        if self._passive is not None or self._passive_build is not None or self.compile != "aot":
+            return
+        try:
+            self._passive = self._passive_terms(self._baseline_velocity_deg_s, aot_build=False)
+        except AotBuildMissing:
+            if (os.cpu_count() or 1) > 1:
+                self._passive_build = _ChildBuild.start(self)
+        except AotUnavailable:  # refused before: the terms run eagerly when needed, saying why
+            pass
 
     @property
     def run_protocol(self) -> StretchProtocol:
@@ -430,11 +472,14 @@ class StretchLoss:
             self._resolved_protocol = p
         return self._resolved_protocol
 
-    def _passive_terms(self, velocity: float) -> PassiveTerms:
+    def _passive_terms(self, velocity: float, *, aot_build: bool = True) -> PassiveTerms:
         """Reflexes-off runs → :class:`PassiveTerms`, exactly as the analysis computes them
         (:func:`~torchelbow.experiment.analysis.reflex_torque_terms`): at every reference velocity
         (on each curve's trajectory when given) and, for the decomposition on the protocol's ramp,
-        at ``v_0`` (the lowest velocity of the runs is the baseline's, the analysis' rule)."""
+        at ``v_0`` (the lowest velocity of the runs is the baseline's, the analysis' rule).
+        ``aot_build=False`` (with ``compile="aot"``): only a stored build is used; without one
+        :class:`~torchelbow.sim.aot.AotUnavailable` is raised (:class:`~torchelbow.sim.aot.AotBuildMissing`
+        where none is stored)."""
         from torchelbow.experiment.analysis import reflex_torque_terms
 
         refs = [c.velocity_deg_s for c in self.curves]
@@ -446,12 +491,13 @@ class StretchLoss:
         # with compile="aot" the runs go through a plain ahead-of-time build too: their values are
         # fixed, so one build serves every fit of this protocol and these velocities (the 10 °/s
         # baseline, ≈ 4400 steps, is the loss' longest run: ≈ 9 s eagerly, ≈ 0.2 s built)
-        engine = "aot" if self.compile == "aot" else False
+        sim = TorchSimulator(self.plant, compile="aot" if self.compile == "aot" else False,
+                             aot_fallback=aot_build, aot_build=aot_build)
         with torch.no_grad():
             # the terms read the ramps only (and the loss' rollouts end after them, see simulate)
             off = run_stretch([Trial(spasticity_preset("none"), v, "reflex-off") for v in velocities],
                               self.run_protocol, plant=self.plant, trajectory=trajectory, stop_after_ramp=True,
-                              compile=engine)
+                              simulator=sim)
             terms, _, _ = reflex_torque_terms(off, plant=self.plant, trajectory=trajectory)
         return PassiveTerms(terms, tuple(sorted(set(velocities))))
 
@@ -473,7 +519,7 @@ class StretchLoss:
         fields = {k: v.expand(S, self.n_reflex).clone() for k, v in base.items()}
         delay = None
         for j, p in enumerate(self.parameters):
-            if p.fields == ("delay_s",):
+            if p.is_delay:
                 delay = values[:, j]
                 continue
             for f in p.fields:
@@ -501,15 +547,19 @@ class StretchLoss:
             return protocol
         return replace(protocol, reflex=replace(protocol.reflex, delay_s=delay.repeat_interleave(len(self.curves))))
 
-    def simulate(self, values: torch.Tensor, *, compile: bool | None = None, whole: bool = False):
+    def simulate(self, values: torch.Tensor, *, compile: bool | str | None = None, whole: bool = False,
+                 aot_fallback: bool = True):
         """Run the S × C trials; returns the StretchResult (trial index = s * C + c).
-        ``compile`` overrides the loss' setting for this call. The rollouts end at the first step
+        ``compile`` overrides the loss' setting for this call; ``aot_fallback=False`` raises
+        :class:`~torchelbow.sim.aot.AotUnavailable` where an ``"aot"`` build cannot be made or
+        loaded, instead of running eagerly. The rollouts end at the first step
         after the ramps (``run_stretch(stop_after_ramp=True)``): the loss reads nothing later, and
         the steps before are those of the whole stretch (``whole=True`` runs the hold after too)."""
         S = values.shape[0]
+        sim = TorchSimulator(self.plant, compile=self.compile if compile is None else compile,
+                             checkpoint_every=self.checkpoint_every, aot_fallback=aot_fallback)
         return run_stretch(self._trials(values), self._protocol_for(values, self.run_protocol), plant=self.plant,
-                           trajectory=self._trajectory(S), compile=self.compile if compile is None else compile,
-                           checkpoint_every=self.checkpoint_every, record=LOSS_RECORD_FIELDS,
+                           trajectory=self._trajectory(S), simulator=sim, record=LOSS_RECORD_FIELDS,
                            stop_after_ramp=not whole)
 
     def reflex_torque(self, result) -> torch.Tensor:
@@ -534,7 +584,7 @@ class StretchLoss:
 
         values = values.detach()
         S = self._forward_mode_sets
-        if S is None or any(p.fields == ("delay_s",) for p in self.parameters):
+        if S is None or any(p.is_delay for p in self.parameters):
             with torch.no_grad():
                 return [(self.simulate(values, compile=False), values.shape[0])]
         runs = []
@@ -607,42 +657,53 @@ class StretchLoss:
         as P replicas, replica ``p`` carrying the tangent of value ``p`` (``torch.autograd.forward_ad``),
         in one batch of P × S × C trials; with ``compile="aot"`` through a forward-mode build
         (:mod:`torchelbow.sim.aot_jvp`), else eagerly. No graph is kept, nothing runs backward."""
+        if self.compile == "aot":
+            try:
+                return self._forward_mode(values, compile="aot")
+            except AotUnavailable as exc:
+                warnings.warn(f"compile='aot': {exc}; running eagerly", AotFallbackWarning, stacklevel=2)
+        return self._forward_mode(values, compile=False)
+
+    def _forward_mode(self, values: torch.Tensor, compile: bool | str) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`rmse_and_jacobian` through the ``compile`` engine; with ``"aot"``, raises
+        :class:`~torchelbow.sim.aot.AotUnavailable` where its build cannot be made or loaded."""
         from torch.autograd import forward_ad
 
         S, P = values.shape
         with torch.no_grad(), forward_ad.dual_level():
-            primal, tangent = forward_ad.unpack_dual(self.rmse_from(self._simulate_replicas(values.detach())))
-        if self.compile == "aot":
-            self._forward_mode_sets = S  # the build now exists: rollouts without gradient reuse it
+            result = self._simulate_replicas(values.detach(), compile=compile, aot_fallback=False)
+            primal, tangent = forward_ad.unpack_dual(self.rmse_from(result))
+        if compile == "aot":
+            self._forward_mode_sets = S  # the build exists: rollouts without gradient reuse it
         return primal[:S].clone(), tangent.reshape(P, S).T.contiguous()
 
-    def _simulate_replicas(self, values: torch.Tensor):
+    def _simulate_replicas(self, values: torch.Tensor, **options):
         """:meth:`simulate` of ``values`` (S, P) as P replicas, replica ``p`` carrying the tangent of
         value ``p``: P × S × C trials (index ``(p * S + s) * C + c``). Inside a forward-AD dual level."""
         from torch.autograd import forward_ad
 
         S, P = values.shape
         eye = torch.eye(P, dtype=values.dtype, device=values.device)
-        return self.simulate(forward_ad.make_dual(values.repeat(P, 1), eye.repeat_interleave(S, dim=0)))
+        return self.simulate(forward_ad.make_dual(values.repeat(P, 1), eye.repeat_interleave(S, dim=0)), **options)
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves (differentiable in
         ``values``: by autograd through the rollouts, or with ``compile="aot"`` by forward mode,
         :meth:`rmse_and_jacobian`)."""
         if self.compile == "aot" and not self._forward_mode_unavailable:
-            self.passive  # its own runs first: a fallback of their build is theirs, not forward mode's
+            self._start_passive_build()
             try:
-                with warnings.catch_warnings():
-                    # forward mode without its build runs eagerly at ≈ 20× the cost of an eager
-                    # autograd evaluation (55 s vs 2.7 s for the McPherson fit): stop before it does
-                    warnings.simplefilter("error", AotFallbackWarning)
-                    # (outside the autograd node: a custom Function's forward turns forward mode off)
-                    rmse, jacobian = self.rmse_and_jacobian(values)
-                return _ForwardModeRMSE.apply(values, rmse, jacobian)
-            except AotFallbackWarning as exc:
+                # (outside the autograd node: a custom Function's forward turns forward mode off)
+                rmse, jacobian = self._forward_mode(values, compile="aot")
+            except AotUnavailable as exc:
+                # forward mode without its build runs eagerly at ≈ 20× the cost of an eager autograd
+                # evaluation (55 s vs 2.7 s for the McPherson fit): autograd instead, from now on
                 self._forward_mode_unavailable = True
-                warnings.warn(f"{exc}; the loss takes its gradients by autograd through eager rollouts instead "
-                              "(eager forward mode costs ≈ 20× more per evaluation)", AotFallbackWarning, stacklevel=2)
+                warnings.warn(f"compile='aot': {exc}; the loss takes its gradients by autograd through eager "
+                              "rollouts instead (eager forward mode costs ≈ 20× more per evaluation)",
+                              AotFallbackWarning, stacklevel=2)
+            else:
+                return _ForwardModeRMSE.apply(values, rmse, jacobian)
         return self.rmse_from(self.simulate(values, compile=False if self._forward_mode_unavailable else None))
 
 
@@ -659,6 +720,63 @@ class _ForwardModeRMSE(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         (jacobian,) = ctx.saved_tensors
         return grad.unsqueeze(1) * jacobian, None, None
+
+
+class _ChildBuild:
+    """A child process that runs a loss' reflexes-off runs once, so that their ahead-of-time build
+    is made beside the parent's own build; the parent then loads it. Best effort: where the child
+    cannot start or fails, the parent's runs build as without it (the child's reason logged at
+    DEBUG). A plain ``python -c`` process, not ``multiprocessing``: spawning would import the
+    parent's ``__main__`` again, which a user's unguarded script cannot bear."""
+
+    def __init__(self, proc: subprocess.Popen, folder: Path):
+        self._proc = proc
+        self._folder = folder
+
+    @classmethod
+    def start(cls, loss: StretchLoss) -> _ChildBuild | None:
+        import shutil
+
+        folder = Path(tempfile.mkdtemp(prefix="torchelbow-passive-build-"))
+        spec = folder / "loss.pkl"
+        try:
+            spec.write_bytes(pickle.dumps(loss))
+            # the parent's import path, so that the child imports this same torchelbow
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+            code = "import sys; from torchelbow.experiment.fitting import _run_child_build; _run_child_build(sys.argv[1])"
+            with open(folder / "stderr.txt", "wb") as err:
+                proc = subprocess.Popen([sys.executable, "-c", code, str(spec)], stdin=subprocess.DEVNULL,
+                                        stdout=subprocess.DEVNULL, stderr=err, env=env)
+        except Exception as exc:  # pickling raises many types; so does starting a process
+            log.debug("the reflexes-off runs build here: no child process (%s: %s)", type(exc).__name__, exc)
+            shutil.rmtree(folder, ignore_errors=True)
+            return None
+        log.info("building the reflexes-off runs' ahead-of-time step in a second process (pid %d), beside this one's",
+                 proc.pid)
+        return cls(proc, folder)
+
+    def wait(self) -> None:
+        """Wait for the child (killed if the wait is interrupted) and remove its files."""
+        import shutil
+
+        try:
+            self._proc.wait()
+        except BaseException:
+            self._proc.kill()
+            raise
+        finally:
+            if self._proc.returncode not in (None, 0):
+                tail = (self._folder / "stderr.txt").read_text(errors="replace")[-2000:]
+                log.debug("the child building the reflexes-off runs' step ended with status %s: %s",
+                          self._proc.returncode, tail)
+            shutil.rmtree(self._folder, ignore_errors=True)
+
+
+def _run_child_build(spec: str) -> None:
+    """The child of :class:`_ChildBuild`: the pickled loss' reflexes-off runs (their build stored)."""
+    with open(spec, "rb") as f:
+        loss = pickle.load(f)
+    loss._passive_terms(loss._baseline_velocity_deg_s)
 
 
 def safe_sqrt(x: torch.Tensor) -> torch.Tensor:
@@ -886,7 +1004,7 @@ def hand_picked_values(parameters: Sequence[FitParameter], protocol: StretchProt
     is none of these or the value lies outside its bounds."""
     out = []
     for p in parameters:
-        if p.fields == ("delay_s",):
+        if p.is_delay:
             v = float(torch.as_tensor((protocol or StretchProtocol()).reflex.delay_s).detach().reshape(-1)[0])
         elif all(f in _GAIN_FIELDS for f in p.fields):
             v = gain

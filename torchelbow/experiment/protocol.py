@@ -739,6 +739,9 @@ def _resolve_simulator(simulator, plant: ElbowPlant, protocol: StretchProtocol, 
     if abs(float(simulator.timestep) - float(plant.timestep)) > 1e-15:
         raise ValueError(f"the simulator's timestep ({simulator.timestep} s) differs from the plant's "
                          f"({plant.timestep} s)")
+    own = getattr(simulator, "plant", None)  # a TorchSimulator steps its own plant
+    if isinstance(own, ElbowPlant) and own.gravity_on != protocol.gravity:
+        raise ValueError(f"the simulator's plant has gravity {own.gravity_on}, the protocol {protocol.gravity}")
     return simulator
 
 

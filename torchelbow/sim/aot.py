@@ -86,6 +86,10 @@ class AotUnavailable(Exception):
     """This rollout cannot use an ahead-of-time build (the reason is the message)."""
 
 
+class AotBuildMissing(AotUnavailable):
+    """No build of this configuration is stored, and the rollout was asked not to make one."""
+
+
 class _Layout(NamedTuple):
     """How a rollout's carried values become the step's flat inputs and outputs."""
 

@@ -23,12 +23,13 @@ import torch
 
 from torchelbow.sim import compiled as _compiled
 from torchelbow.sim import engine
+from torchelbow.sim.aot import AotBuildMissing, AotUnavailable
 from torchelbow.sim.record import RECORD_FIELDS, Record, check_record_fields, stack_record
 from torchelbow.sim.state import Observation, PlantState
 from torchelbow.conventions import joint_rad_to_clinical_deg
 
 __all__ = ["Controller", "Record", "RECORD_FIELDS", "ProgressFn", "rollout", "as_controller",
-           "check_record_fields", "stack_record", "LimitWarning", "AotFallbackWarning", "MAX_STEPS", "check_n_steps"]
+           "check_record_fields", "stack_record", "LimitWarning", "AotFallbackWarning", "AotUnavailable", "AotBuildMissing", "MAX_STEPS", "check_n_steps"]
 
 #: ``progress(steps_done, n_steps)``, called by :func:`rollout` after each chunk of steps
 ProgressFn = Callable[[int, int], None]
@@ -96,7 +97,7 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
             controller: Controller | Callable[[Observation], torch.Tensor] | None = None,
             n_steps: int | None = None, start_time: float = 0.0, compile: bool | str = False,
             checkpoint_every: int | None = None, record: Sequence[str] | None = None,
-            progress: ProgressFn | None = None) -> Record:
+            progress: ProgressFn | None = None, aot_fallback: bool = True, aot_build: bool = True) -> Record:
     """Run the torch plant for ``T`` steps.
 
     Args:
@@ -128,6 +129,13 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
             backward and recompute the steps in between (memory ∝ T / checkpoint_every instead of T).
         record: the :data:`RECORD_FIELDS` to record (default all); the others are ``None`` in the
             :class:`Record`. Recording less saves memory and time at large batch.
+        aot_fallback: with ``compile="aot"``, where this configuration's build cannot be made or
+            loaded: ``True`` runs the rollout eagerly after an :class:`AotFallbackWarning` saying why;
+            ``False`` raises :class:`~torchelbow.sim.aot.AotUnavailable` instead (for a caller
+            with a better fallback than eager, e.g. a forward-mode fit's autograd).
+        aot_build: with ``compile="aot"``: ``False`` only loads a stored build; a configuration
+            without one is unavailable (:class:`~torchelbow.sim.aot.AotBuildMissing`, handled as
+            ``aot_fallback`` says), and nothing is built.
         progress: ``progress(steps_done, n_steps)`` called after each chunk of steps (every
             ``checkpoint_every`` steps, else every :data:`~torchelbow.sim.engine.DEFAULT_CHUNK_STEPS`
             steps eagerly and once at the end compiled); its last call has ``steps_done == n_steps``.
@@ -140,6 +148,9 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
         ValueError/TypeError: bad shapes, dtypes (float32/float64 only), NaN/inf in the state or
             controls, ``n_steps`` outside its range, or a controller output that is not finite
             (named with its step).
+        AotUnavailable: ``compile="aot"`` with ``aot_fallback=False``, and no build can be made or
+            loaded (the reason in the message; :class:`~torchelbow.sim.aot.AotBuildMissing` where
+            ``aot_build=False`` and none is stored).
     """
     mode = _compiled.compile_mode(compile)
     plant.check_state(initial_state)
@@ -175,7 +186,8 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     monitor = engine.initial_monitor(plant, initial_state)
     run = None
     if mode == "aot":
-        run = _run_aot(plant, ctl, initial_state, ctl_state, monitor, times, controls, fields, progress)
+        run = _run_aot(plant, ctl, initial_state, ctl_state, monitor, times, controls, fields, progress,
+                       fallback=aot_fallback, build=aot_build)
         mode = None  # None: no build to use, eager
     if mode == "scan":
         try:
@@ -247,9 +259,11 @@ def _run_stepwise(plant, ctl, state, ctl_state, monitor, times, controls, fields
                                  context)
 
 
-def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, progress):
-    """The ``"aot"`` engine: the stored build of this configuration, or a new one; ``None`` (after a
-    warning saying why) where the configuration cannot be built (the rollout then runs eagerly)."""
+def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, progress, *, fallback: bool = True,
+             build: bool = True):
+    """The ``"aot"`` engine: the stored build of this configuration, or a new one (``build``);
+    where there is none, ``None`` after a warning saying why (the rollout then runs eagerly), or
+    with ``fallback=False`` :class:`AotUnavailable` raised."""
     from torchelbow.sim import aot
 
     first_ctrl = None if controls is None else controls[:, 0]
@@ -265,6 +279,8 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
         if forward_mode and controls is not None:
             raise aot.AotUnavailable("forward-mode (dual) rollouts are built for closed loops only")
         step = aot.find_build(key, ctl_state, controls is not None, plant.device)
+        if step is None and not build:
+            raise AotBuildMissing(f"no stored build of this configuration in {aot.aot_dir()} (aot_build=False)")
         if step is None:
             _announce_once(("aot", key), "aot", ctl, state.q.shape[0], plant.dtype, False, times.shape[0],
                            forward_mode)
@@ -273,6 +289,8 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
             else:
                 step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
     except aot.AotUnavailable as exc:
+        if not fallback:
+            raise
         warnings.warn(f"compile='aot': {exc}; running eagerly", AotFallbackWarning, stacklevel=3)
         return None
     log.debug("ahead-of-time build %s", step.path)
