@@ -59,7 +59,8 @@ the parameter sets run as that many replicas in one batch) through an ahead-of-t
 step and its tangent (:mod:`torchelbow.sim.aot_jvp`) whose inputs are the fitted parameters: one
 build per machine and fit layout serves every value, and a later process loads it in milliseconds;
 no graph is kept and nothing runs backward, so it is the fastest for a few parameters. With it the
-reflexes-off runs go through a plain ahead-of-time build (their values are fixed), and
+reflexes-off runs go through a plain ahead-of-time build (their values are fixed; on a first fit a
+child process makes it beside the forward-mode build), and
 :meth:`StretchLoss.grid_rmse` and :meth:`StretchLoss.reflex_curves` after an evaluation through the
 forward-mode build (tangents dropped). The loss' rollouts (and its reflexes-off runs) end
 at the first step after the last ramp (``run_stretch(stop_after_ramp=True)``): the loss reads the
