@@ -470,3 +470,28 @@ def test_stretch_with_reflexes_off_runs_on_its_defaults(tmp_path, capsys):
     rows = read_csv_rows(out / "summary.csv")
     assert [(r["model"], float(r["velocity_deg_s"])) for r in rows] == [("none", 60.0)]
     assert all(float(r[g]) == 0.0 for r in rows for g in ("gain_length", "gain_velocity", "gain_force"))
+
+
+def test_torch_s_own_deprecation_warnings_are_not_passed_on(monkeypatch):
+    """The CLI passes on every warning of a simulation (``torchelbow: warning: …``) but those that
+    torch's own code raises about torch's own deprecated APIs (``--compile step`` made torch.jit
+    say so once per graph): the user can do nothing about them. Everything else still reaches them."""
+    import argparse
+    import warnings
+
+    from torchelbow.app import run as app_run
+    from torchelbow.experiment import protocol
+
+    def noisy_run_stretch(*args, **kwargs):
+        warnings.warn_explicit("`torch.jit.script_method` is deprecated", DeprecationWarning, "_script.py", 365,
+                               module="torch.jit._script")
+        warnings.warn_explicit("a deprecation of ours", DeprecationWarning, "protocol.py", 1,
+                               module="torchelbow.experiment.protocol")
+        warnings.warn("3 of 4 rollouts left the joint range", UserWarning)
+        return "result"
+
+    monkeypatch.setattr(protocol, "run_stretch", noisy_run_stretch)
+    args = argparse.Namespace(no_progress=True, compile="off", backend="torch")
+    result, _, caught = app_run.simulate([], None, args, None, None, None)
+    assert result == "result"
+    assert caught == ["a deprecation of ours", "3 of 4 rollouts left the joint range"]

@@ -48,6 +48,9 @@ def simulate(trials, protocol, args: argparse.Namespace, plant, dtype, device, t
     with torch.no_grad(), warnings.catch_warnings(record=True) as caught, \
             StepBar(f"simulating {len(trials)} trials ({args.backend})", enabled=not args.no_progress) as bar:
         warnings.simplefilter("always")
+        # torch's compile machinery calling torch's own deprecated APIs (e.g. torch.jit.script_method,
+        # once per graph with --compile step) is nothing a user can act on
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch(\.|$)")
         compile = False if args.compile == "off" else args.compile  # only "off" with --backend mujoco (options)
         result = run_stretch(trials, protocol, simulator=args.backend, plant=plant, trajectory=trajectory, law=law,
                              dtype=dtype, device=device, progress=bar, compile=compile)
