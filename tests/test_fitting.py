@@ -497,6 +497,22 @@ def test_without_its_forward_mode_build_the_loss_takes_autograd_gradients(genera
                            eager.grid_rmse(torch.tensor(values, dtype=torch.float64)))
 
 
+def test_a_child_build_that_fails_or_cannot_start_leaves_the_work_to_the_parent(caplog):
+    """The child that builds a loss' reflexes-off runs is best effort: one that fails is reported
+    at DEBUG with its error, one that cannot be started (an unpicklable loss) is not started, and
+    neither leaves files behind; the loss then runs them itself (``StretchLoss.passive``)."""
+    caplog.set_level(logging.DEBUG, logger="torchelbow")
+    # pickles, but is no loss: the child fails on it
+    child = fitting._ChildBuild.start(types.SimpleNamespace(_baseline_velocity_deg_s=10.0))
+    assert child is not None and child._folder.is_dir()
+    child.wait()
+    assert child._proc.returncode != 0 and not child._folder.exists()
+    (failed,) = [r.getMessage() for r in caplog.records if "ended with status" in r.getMessage()]
+    assert "_passive_terms" in failed  # the child's own error, from its stderr
+    assert fitting._ChildBuild.start(types.SimpleNamespace(f=lambda: 0)) is None
+    assert any("no child process" in r.getMessage() for r in caplog.records)
+
+
 def test_the_loss_rollouts_stop_after_the_ramps_with_the_same_numbers(generator):
     """The loss' rollouts end at the first step after the last ramp (``run_stretch(stop_after_ramp=
     True)``): the hold after it is not simulated, and the loss and its gradient are bit for bit

@@ -731,8 +731,13 @@ class _ChildBuild:
     parent's ``__main__`` again, which a user's unguarded script cannot bear."""
 
     def __init__(self, proc: subprocess.Popen, folder: Path):
+        import shutil
+        import weakref
+
         self._proc = proc
         self._folder = folder
+        # its files go with it even if nothing waits for the child (an error before the terms are needed)
+        self._cleanup = weakref.finalize(self, shutil.rmtree, folder, True)
 
     @classmethod
     def start(cls, loss: StretchLoss) -> _ChildBuild | None:
@@ -758,8 +763,6 @@ class _ChildBuild:
 
     def wait(self) -> None:
         """Wait for the child (killed if the wait is interrupted) and remove its files."""
-        import shutil
-
         try:
             self._proc.wait()
         except BaseException:
@@ -770,7 +773,7 @@ class _ChildBuild:
                 tail = (self._folder / "stderr.txt").read_text(errors="replace")[-2000:]
                 log.debug("the child building the reflexes-off runs' step ended with status %s: %s",
                           self._proc.returncode, tail)
-            shutil.rmtree(self._folder, ignore_errors=True)
+            self._cleanup()
 
 
 def _run_child_build(spec: str) -> None:
