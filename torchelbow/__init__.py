@@ -50,7 +50,8 @@ from torchelbow.experiment.protocol import (
 from torchelbow.model.mjcf import ElbowModel, ModelError
 from torchelbow.sim.load import load_model
 from torchelbow.sim.plant import ElbowPlant, StepResult
-from torchelbow.sim.rollout import AotBuildMissing, AotFallbackWarning, AotUnavailable, Controller, LimitWarning, Record, rollout
+from torchelbow.sim.rollout import (AotBuildMissing, AotFallbackWarning, AotUnavailable, Controller, LimitWarning,
+                                    Record, rollout)
 from torchelbow.sim.state import Observation, PlantState
 
 __all__ = [

@@ -22,7 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 
 from torchelbow.sim import compiled as _compiled
-from torchelbow.sim import engine
+from torchelbow.sim import aot, engine
 from torchelbow.sim.aot import AotBuildMissing, AotUnavailable
 from torchelbow.sim.record import RECORD_FIELDS, Record, check_record_fields, stack_record
 from torchelbow.sim.state import Observation, PlantState
@@ -264,8 +264,6 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
     """The ``"aot"`` engine: the stored build of this configuration, or a new one (``build``);
     where there is none, ``None`` after a warning saying why (the rollout then runs eagerly), or
     with ``fallback=False`` :class:`AotUnavailable` raised."""
-    from torchelbow.sim import aot
-
     first_ctrl = None if controls is None else controls[:, 0]
     if engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0], first_ctrl):
         raise ValueError("compile='aot' runs rollouts without gradients (under torch.no_grad(), or with nothing "
@@ -277,7 +275,7 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
         key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls, slots)
         forward_mode = aot.is_forward_mode(slots, state, ctl_state, monitor)
         if forward_mode and controls is not None:
-            raise aot.AotUnavailable("forward-mode (dual) rollouts are built for closed loops only")
+            raise AotUnavailable("forward-mode (dual) rollouts are built for closed loops only")
         step = aot.find_build(key, ctl_state, controls is not None, plant.device)
         if step is None and not build:
             raise AotBuildMissing(f"no stored build of this configuration in {aot.aot_dir()} (aot_build=False)")
@@ -288,7 +286,7 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
                 step = aot_jvp.build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots)
             else:
                 step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
-    except aot.AotUnavailable as exc:
+    except AotUnavailable as exc:
         if not fallback:
             raise
         warnings.warn(f"compile='aot': {exc}; running eagerly", AotFallbackWarning, stacklevel=3)
