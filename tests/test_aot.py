@@ -156,12 +156,31 @@ def test_code_from_outside_the_package_is_not_built_and_runs_eagerly():
     assert torch.equal(res.record.motor_torque, ref.record.motor_torque)
 
 
-def test_aot_refuses_gradients_by_name(model):
+def test_gradients_aot_does_not_build_run_eagerly_saying_why(model):
+    """Differentiable rollouts are built for closed loops whose controller holds what requires grad
+    (``torchelbow.sim.aot_vjp``); open-loop controls that require grad, or a plant buffer that does,
+    run eagerly after a warning naming the reason (``aot_fallback=False``: raised), with eager's
+    gradients, and nothing is built."""
+    from torchelbow.sim.rollout import AotFallbackWarning, AotUnavailable
+
     plant = ElbowPlant(model, dtype=F64)
     state = plant.initial_state(0.5, batch_size=2)
-    controls = torch.zeros(2, 3, plant.n_actuators, dtype=F64, requires_grad=True)
-    with pytest.raises(ValueError, match=r"compile='aot' runs rollouts without gradients.*'step' or 'scan'"):
-        rollout(plant, state, controls, compile="aot")
+    controls = torch.full((2, 3, plant.n_actuators), 0.2, dtype=F64, requires_grad=True)
+    (ref,) = torch.autograd.grad(rollout(plant, state, controls).q.sum(), controls)
+    with pytest.warns(AotFallbackWarning, match=r"differentiable rollouts are built for closed loops only.*eagerly"):
+        res = rollout(plant, state, controls, compile="aot")
+    (grad,) = torch.autograd.grad(res.q.sum(), controls)
+    assert torch.equal(grad, ref) and float(grad.abs().max()) > 0
+    with pytest.raises(AotUnavailable, match=r"closed loops only"):
+        rollout(plant, state, controls, compile="aot", aot_fallback=False)
+    grad_plant = ElbowPlant(model, gravity=SHORT.gravity, dtype=F64)
+    grad_plant.fpmax.requires_grad_(True)
+    trials = [Trial(_params(), 90.0)]
+    with pytest.warns(AotFallbackWarning, match=r"tensors outside the controller .* require grad.*eagerly"):
+        res = run_stretch(trials, SHORT, plant=grad_plant, compile="aot", record=("q", "motor_torque"))
+    (grad,) = torch.autograd.grad(res.record.motor_torque.sum(), grad_plant.fpmax)
+    ref = run_stretch(trials, SHORT, plant=grad_plant, record=("q", "motor_torque"))
+    assert torch.equal(grad, torch.autograd.grad(ref.record.motor_torque.sum(), grad_plant.fpmax)[0])
 
 
 def test_compile_names_the_aot_engine(model):

@@ -460,6 +460,62 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
 
 
+def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypatch):
+    """``compile="aot"`` with more parameters than ``FORWARD_MODE_MAX_PARAMETERS`` (lowered here to 1):
+    the gradient by reverse mode through the build pair with gradients (``torchelbow.sim.aot_vjp``:
+    each rollout one autograd node, its backward the adjoint build) is autograd's through the eager
+    rollouts, to float64 round-off, for two value sets and again for other values from the same pair
+    (the parameters are its inputs). A no-grad evaluation and the rollouts without gradient
+    (``grid_rmse``: three sets, two groups) run the pair's forward step: equal to eager to round-off,
+    and nothing else is built. The pair's record says both builds were checked."""
+    from torchelbow.sim import aot as sim_aot, aot_jvp, aot_vjp
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(fit_cache))
+    monkeypatch.setattr(fitting, "FORWARD_MODE_MAX_PARAMETERS", 1)
+    built = []  # the builds made in this process, by module
+
+    for module in (sim_aot, aot_jvp, aot_vjp):
+        def build(*args, _original=module.build, _name=module.__name__, **kwargs):
+            built.append(_name)
+            return _original(*args, **kwargs)
+
+        monkeypatch.setattr(module, "build", build)
+    args = (_cli_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), CLI_PROTOCOL)
+    eager, aot = StretchLoss(*args), StretchLoss(*args, compile="aot")
+
+    def value_and_grad(loss, values):
+        x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
+        value = loss(x)
+        (grad,) = torch.autograd.grad(value.sum(), x)
+        return value.detach(), grad
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager
+        for values in ([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]]):
+            v_ref, g_ref = value_and_grad(eager, values)
+            v_aot, g_aot = value_and_grad(aot, values)
+            assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
+            torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
+            torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
+        x = torch.tensor([[1.7, 0.22], [2.1, 0.33]], dtype=torch.float64)
+        with torch.no_grad():
+            v_plain = aot(x)
+            v_ref = eager(x)
+        assert not v_plain.requires_grad
+        torch.testing.assert_close(v_plain, v_ref, rtol=1e-10, atol=1e-12)
+        sets = torch.tensor([[1.8, 0.25], [2.0, 0.35], [3.0, 0.1]], dtype=torch.float64)
+        grid = aot.grid_rmse(sets)
+    assert built.count("torchelbow.sim.aot_vjp") == 1 and "torchelbow.sim.aot_jvp" not in built, built
+    grid_ref = eager.grid_rmse(sets)
+    assert bool((grid_ref > 0.05).all()) and len(set(grid_ref.tolist())) == 3, grid_ref
+    torch.testing.assert_close(grid, grid_ref, rtol=1e-9, atol=1e-9)
+    builds = [json.loads(f.read_text()) for f in sorted((fit_cache / "torchelbow-aot").glob("*.json"))]
+    (info,) = [b for b in builds if b.get("reverse_mode")]
+    assert info["slots"] > 0 and info["batch"] == 2 * 2  # sets × curves: the values are not replicated
+    assert info["verified_steps"] > 0 and 0 <= info["max_abs_diff"] < 1e-9
+    assert len(list((fit_cache / "torchelbow-aot").glob("*.adjoint.pt2"))) == 1
+
+
 def test_without_its_forward_mode_build_the_loss_takes_autograd_gradients(generator, tmp_path, monkeypatch):
     """``compile="aot"`` where the forward-mode step cannot be built (here: a build that fails, as
     without a C++ compiler): the loss says so once and takes its gradients by autograd through eager

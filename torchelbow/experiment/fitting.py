@@ -120,6 +120,7 @@ __all__ = [
     "check_initial",
     "hand_picked_values",
     "RMSE_GRID_DEG",
+    "FORWARD_MODE_MAX_PARAMETERS",
     "fit_reflex",
     "interpolate_on_ramp",
 ]
@@ -135,6 +136,10 @@ _GAIN_FIELDS = ("gain_length", "gain_velocity", "gain_force")
 #: keeps a fit's backward from storing every muscle's series at every step
 LOSS_RECORD_FIELDS = ("time", "q", "qdot", "qacc", "motor_torque")
 _THRESHOLD_FIELDS = ("threshold_length", "threshold_velocity", "threshold_force")
+#: with ``compile="aot"``, the most fitted values whose gradient is taken by forward mode (one pass
+#: per value, :meth:`StretchLoss.rmse_and_jacobian`); more go by reverse mode through a build pair
+#: with gradients (:mod:`torchelbow.sim.aot_vjp`: one forward and one adjoint pass for any number)
+FORWARD_MODE_MAX_PARAMETERS = 4
 
 
 @dataclass(frozen=True)
@@ -338,7 +343,9 @@ class StretchLoss:
     the per-set RMSE (S,) in N·m. Builds S × len(curves) trials and runs them as one batch.
     ``compile``/``checkpoint_every`` are passed to the rollout (compile pays off after a few
     iterations; checkpointing trades recomputation for memory in long or large fits); with
-    ``compile="aot"`` the gradient is taken by forward mode (:meth:`rmse_and_jacobian`).
+    ``compile="aot"`` the gradient is taken through ahead-of-time builds: by forward mode
+    (:meth:`rmse_and_jacobian`) for up to :data:`FORWARD_MODE_MAX_PARAMETERS` parameters, else by
+    reverse mode (:mod:`torchelbow.sim.aot_vjp`).
     ``passive``: reflexes-off terms to reuse (see :class:`PassiveTerms`); by default computed here
     at ``v_0 = min(baseline_velocity_deg_s, lowest reference velocity)`` — the analysis' rule, the
     sweep's lowest velocity — and at every reference velocity.
@@ -424,8 +431,10 @@ class StretchLoss:
         self._resolved_protocol: StretchProtocol | None = None
         #: parameter sets of the forward-mode build this loss has run (compile="aot"), else None
         self._forward_mode_sets: int | None = None
-        #: compile="aot" could not build or load the forward-mode step: gradients by eager autograd
-        self._forward_mode_unavailable = False
+        #: parameter sets of the build pair with gradients this loss has run (compile="aot"), else None
+        self._reverse_mode_sets: int | None = None
+        #: compile="aot" could not build or load its gradient's build: gradients by eager autograd
+        self._aot_gradient_unavailable = False
         #: the child process building the reflexes-off runs' step (see _start_passive_build), if any
         self._passive_build: _ChildBuild | None = None
 
@@ -584,7 +593,7 @@ class StretchLoss:
         from torch.autograd import forward_ad
 
         values = values.detach()
-        S = self._forward_mode_sets
+        S = self._forward_mode_sets or self._reverse_mode_sets
         if S is None or any(p.is_delay for p in self.parameters):
             with torch.no_grad():
                 return [(self.simulate(values, compile=False), values.shape[0])]
@@ -592,8 +601,13 @@ class StretchLoss:
         for group in values.split(S):
             n = group.shape[0]
             padded = torch.cat([group, group[-1:].expand(S - n, -1)])
-            with torch.no_grad(), forward_ad.dual_level():
-                res = self._simulate_replicas(padded)
+            if self._forward_mode_sets is not None:
+                with torch.no_grad(), forward_ad.dual_level():
+                    res = self._simulate_replicas(padded)
+            else:  # the build pair's forward step (its inputs are values that require grad); no backward
+                with torch.enable_grad():
+                    res = self.simulate(padded.requires_grad_(True), aot_fallback=False)
+                res = replace(res, record=res.record.detach())
             runs.append((res, n))  # out of the dual level: its tensors are plain again
         return runs
 
@@ -678,6 +692,19 @@ class StretchLoss:
             self._forward_mode_sets = S  # the build exists: rollouts without gradient reuse it
         return primal[:S].clone(), tangent.reshape(P, S).T.contiguous()
 
+    def _reverse_mode(self, values: torch.Tensor) -> torch.Tensor:
+        """:meth:`__call__` through the build pair with gradients (``compile="aot"``, reverse mode):
+        the values' rollouts are one autograd node each way. Runs the pair even where no gradient
+        is asked for (``torch.no_grad()``, values that do not require grad), the result then
+        detached: a plain build would be keyed by the values, one build per evaluation. Raises
+        :class:`~torchelbow.sim.aot.AotUnavailable` where the pair cannot be built or loaded."""
+        wanted = torch.is_grad_enabled() and values.requires_grad
+        with torch.enable_grad():
+            rmse = self.rmse_from(self.simulate(values if wanted else values.detach().requires_grad_(True),
+                                                aot_fallback=False))
+        self._reverse_mode_sets = values.shape[0]  # the pair exists: rollouts without gradient reuse it
+        return rmse if wanted else rmse.detach()
+
     def _simulate_replicas(self, values: torch.Tensor, **options):
         """:meth:`simulate` of ``values`` (S, P) as P replicas, replica ``p`` carrying the tangent of
         value ``p``: P × S × C trials (index ``(p * S + s) * C + c``). Inside a forward-AD dual level."""
@@ -691,21 +718,24 @@ class StretchLoss:
         """Per-set RMSE (S,) in N·m over all used reference points of all curves (differentiable in
         ``values``: by autograd through the rollouts, or with ``compile="aot"`` by forward mode,
         :meth:`rmse_and_jacobian`)."""
-        if self.compile == "aot" and not self._forward_mode_unavailable:
+        if self.compile == "aot" and not self._aot_gradient_unavailable:
             self._start_passive_build()
+            reverse = len(self.parameters) > FORWARD_MODE_MAX_PARAMETERS
             try:
+                if reverse:
+                    return self._reverse_mode(values)
                 # (outside the autograd node: a custom Function's forward turns forward mode off)
                 rmse, jacobian = self._forward_mode(values, compile="aot")
             except AotUnavailable as exc:
                 # forward mode without its build runs eagerly at ≈ 20× the cost of an eager autograd
                 # evaluation (55 s vs 2.7 s for the McPherson fit): autograd instead, from now on
-                self._forward_mode_unavailable = True
+                self._aot_gradient_unavailable = True
+                why = "" if reverse else " (eager forward mode costs ≈ 20× more per evaluation)"
                 warnings.warn(f"compile='aot': {exc}; the loss takes its gradients by autograd through eager "
-                              "rollouts instead (eager forward mode costs ≈ 20× more per evaluation)",
-                              AotFallbackWarning, stacklevel=2)
+                              f"rollouts instead{why}", AotFallbackWarning, stacklevel=2)
             else:
                 return _ForwardModeRMSE.apply(values, rmse, jacobian)
-        return self.rmse_from(self.simulate(values, compile=False if self._forward_mode_unavailable else None))
+        return self.rmse_from(self.simulate(values, compile=False if self._aot_gradient_unavailable else None))
 
 
 class _ForwardModeRMSE(torch.autograd.Function):

@@ -138,19 +138,22 @@ class _FingerprintPickler(pickle.Pickler):
     hashing), and only code from :data:`_KNOWN_CODE`. ``modules`` collects the modules of the classes
     and functions it meets."""
 
-    def __init__(self, file, modules: set[str], slots: list[torch.Tensor] | None = None):
+    def __init__(self, file, modules: set[str], slots: list[torch.Tensor] | None = None,
+                 is_slot: Callable[[torch.Tensor], bool] | None = None):
         super().__init__(file, protocol=5)
         self.modules = modules
-        # forward-mode dual tensors (values with a tangent) met, in order: a build's inputs, keyed
-        # by their layout only (see torchelbow.sim.aot_jvp); None: a dual is keyed by its primal's bytes
+        # the tensors ``is_slot`` picks (default forward-mode duals: values with a tangent) met, in
+        # order: a build's inputs, keyed by their layout only (see torchelbow.sim.aot_jvp and
+        # aot_vjp); None: every tensor is keyed by its (primal's) bytes
         self.slots = slots
+        self.is_slot = is_slot or is_dual
         # no memo: which equal values share one object (a tuple of names held by the model and the plant,
         # or copies made by torch.export) changes the memo's back-references, not the configuration
         self.fast = True
 
     def persistent_id(self, obj):
         if isinstance(obj, torch.Tensor):
-            if self.slots is not None and is_dual(obj):
+            if self.slots is not None and self.is_slot(obj):
                 at = next((i for i, y in enumerate(self.slots) if y is obj), None)
                 if at is None:
                     at = len(self.slots)
@@ -192,11 +195,12 @@ def is_forward_mode(slots: list[torch.Tensor], state: PlantState, ctl_state: Any
                               for x in _carry(_layout(ctl_state, False), state, ctl_state, monitor))
 
 
-def _digest(obj: Any, modules: set[str], slots: list[torch.Tensor] | None = None) -> str:
+def _digest(obj: Any, modules: set[str], slots: list[torch.Tensor] | None = None,
+            is_slot: Callable[[torch.Tensor], bool] | None = None) -> str:
     """SHA-256 of ``obj`` pickled by :class:`_FingerprintPickler` (the modules of its code added to
-    ``modules``; dual tensors collected in ``slots`` when given)."""
+    ``modules``; the tensors ``is_slot`` picks, default dual tensors, collected in ``slots`` when given)."""
     buf = io.BytesIO()
-    _FingerprintPickler(buf, modules, slots).dump(obj)
+    _FingerprintPickler(buf, modules, slots, is_slot).dump(obj)
     return hashlib.sha256(buf.getvalue()).hexdigest()
 
 
@@ -259,10 +263,13 @@ def _meta(x: torch.Tensor) -> tuple:
 
 
 def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: tuple[str, ...],
-                controls: torch.Tensor | None, slots: list[torch.Tensor] | None = None) -> str:
+                controls: torch.Tensor | None, slots: list[torch.Tensor] | None = None, *,
+                reverse: bool = False) -> str:
     """The key of this rollout's ahead-of-time build (hex SHA-256); see the module docstring.
     With ``slots`` (a list), the configuration's dual tensors are collected in it and keyed by
-    their layout, not their values (a forward-mode build, :mod:`torchelbow.sim.aot_jvp`).
+    their layout, not their values (a forward-mode build, :mod:`torchelbow.sim.aot_jvp`); with
+    ``reverse`` too, its tensors that require grad instead (a build pair with gradients,
+    :mod:`torchelbow.sim.aot_vjp`).
 
     Raises:
         AotUnavailable: the configuration cannot be pickled, or holds code from outside this
@@ -279,8 +286,10 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     }
     modules: set[str] = set()
     try:
-        body = _digest((plant, ctl), modules, slots)
-        if slots is not None and is_forward_mode(slots, state, ctl_state, monitor):
+        body = _digest((plant, ctl), modules, slots, (lambda x: x.requires_grad) if reverse else None)
+        if reverse:
+            head["reverse_mode"] = len(slots or ())  # a build pair with gradients: inputs of its own
+        elif slots is not None and is_forward_mode(slots, state, ctl_state, monitor):
             head["forward_mode"] = len(slots)  # a forward-mode build (its inputs differ): keyed apart from a plain one
         # the sources of the step's own parts and of every part whose code the configuration holds
         parts = frozenset(_STEP_PARTS) | {p for p in map(_part, modules) if p is not None}

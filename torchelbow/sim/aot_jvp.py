@@ -74,11 +74,13 @@ class _RefPickler(pickle.Pickler):
     def __init__(self, file, slots: list[torch.Tensor]):
         super().__init__(file, protocol=5)
         self.slot_ids = {id(x): i for i, x in enumerate(slots)}
+        self.used: set[int] = set()
         self.constants: list[torch.Tensor] = []
 
     def persistent_id(self, obj):
         if isinstance(obj, torch.Tensor):
             if id(obj) in self.slot_ids:
+                self.used.add(self.slot_ids[id(obj)])
                 return ("slot", self.slot_ids[id(obj)])
             self.constants.append(obj)
             return ("constant", len(self.constants) - 1)
@@ -103,7 +105,9 @@ class _Rebuild:
         pickler = _RefPickler(buf, slots)
         pickler.dump(ctl)
         self.blob = buf.getvalue()
-        self.constants = [_primal(x) for x in pickler.constants]
+        self.constants = [_primal(x).detach() for x in pickler.constants]
+        #: the slots ``ctl`` holds (positions): a slot outside it would be baked in, not an input
+        self.used_slots = frozenset(pickler.used)
 
     def __call__(self, slots):
         return _RefUnpickler(io.BytesIO(self.blob), list(slots), self.constants).load()

@@ -264,25 +264,31 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
     """The ``"aot"`` engine: the stored build of this configuration, or a new one (``build``);
     where there is none, ``None`` after a warning saying why (the rollout then runs eagerly), or
     with ``fallback=False`` :class:`AotUnavailable` raised."""
-    first_ctrl = None if controls is None else controls[:, 0]
-    if engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0], first_ctrl):
-        raise ValueError("compile='aot' runs rollouts without gradients (under torch.no_grad(), or with nothing "
-                         "that requires grad); for gradients use compile='step' or 'scan'")
-    from torchelbow.sim import aot_jvp
+    from torchelbow.sim import aot_jvp, aot_vjp
 
-    slots: list[torch.Tensor] = []  # the configuration's forward-mode dual tensors (tangents to carry)
+    first_ctrl = None if controls is None else controls[:, 0]
+    reverse = engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0], first_ctrl)
+    slots: list[torch.Tensor] = []  # the configuration's dual tensors (tangents to carry) or, reverse, grad ones
+    forward_mode = False
     try:
-        key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls, slots)
-        forward_mode = aot.is_forward_mode(slots, state, ctl_state, monitor)
-        if forward_mode and controls is not None:
-            raise AotUnavailable("forward-mode (dual) rollouts are built for closed loops only")
-        step = aot.find_build(key, ctl_state, controls is not None, plant.device)
+        key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls, slots, reverse=reverse)
+        forward_mode = not reverse and aot.is_forward_mode(slots, state, ctl_state, monitor)
+        if (forward_mode or reverse) and controls is not None:
+            raise AotUnavailable(f"{'forward-mode (dual)' if forward_mode else 'differentiable'} rollouts are built "
+                                 "for closed loops only")
+        if reverse:
+            aot_vjp.check_slots(ctl, slots)
+            step = aot_vjp.find_builds(key, state, ctl_state, monitor, len(slots), plant.device)
+        else:
+            step = aot.find_build(key, ctl_state, controls is not None, plant.device)
         if step is None and not build:
             raise AotBuildMissing(f"no stored build of this configuration in {aot.aot_dir()} (aot_build=False)")
         if step is None:
-            _announce_once(("aot", key), "aot", ctl, state.q.shape[0], plant.dtype, False, times.shape[0],
+            _announce_once(("aot", key), "aot", ctl, state.q.shape[0], plant.dtype, reverse, times.shape[0],
                            forward_mode)
-            if forward_mode:
+            if reverse:
+                step = aot_vjp.build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots)
+            elif forward_mode:
                 step = aot_jvp.build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots)
             else:
                 step = aot.build(key, plant, ctl, state, ctl_state, monitor, times, controls, fields)
@@ -293,6 +299,9 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
         return None
     log.debug("ahead-of-time build %s", step.path)
 
+    if reverse:  # one autograd node for the whole rollout (its backward: the adjoint build)
+        with _compiled.no_cyclic_gc():
+            return aot_vjp.vjp_rollout(step, plant, ctl, state, ctl_state, monitor, times, fields, slots, progress)
     with torch.no_grad(), _compiled.no_cyclic_gc():  # not torch._dynamo's settings: nothing is traced here
         if forward_mode:
             return aot_jvp.jvp_rollout(step, plant, ctl, state, ctl_state, monitor, times, fields, slots, progress)
