@@ -173,6 +173,8 @@ def test_gradients_aot_does_not_build_run_eagerly_saying_why(model):
     assert torch.equal(grad, ref) and float(grad.abs().max()) > 0
     with pytest.raises(AotUnavailable, match=r"closed loops only"):
         rollout(plant, state, controls, compile="aot", aot_fallback=False)
+    with pytest.raises(ValueError, match=r"checkpoint_every applies to autograd graphs.*compile='aot' keeps none"):
+        rollout(plant, state, controls, compile="aot", checkpoint_every=2)
     grad_plant = ElbowPlant(model, gravity=SHORT.gravity, dtype=F64)
     grad_plant.fpmax.requires_grad_(True)
     trials = [Trial(_params(), 90.0)]

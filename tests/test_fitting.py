@@ -329,7 +329,7 @@ def _no_simulation(*args, **kwargs):
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
                          checkpoint_every=0), "checkpoint_every must be a whole number of plant steps ≥ 1"),
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), SHORT,
-                         compile="aot", checkpoint_every=50), "compile='aot' computes them by forward mode"),
+                         compile="aot", checkpoint_every=50), "compile='aot' computes them by forward mode or through a build pair"),
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),
                          StretchProtocol(start_deg=160.0, end_deg=80.0)), "start_deg (160.0) must be smaller than end_deg"),
     (lambda: StretchLoss(_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0),

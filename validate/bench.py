@@ -126,7 +126,8 @@ class BenchConfig:
     backward_batch: int = 12  # the 12 parameter sets of the sweep at 90 deg/s
     backward_steps: int = 1100  # 2.2 s: the 90 deg/s stretch with its holds
     backward_hold_before_s: float = StretchProtocol.hold_before_s
-    backward_variants: tuple[str, ...] = ("compiled_float64", "compiled_float32", "step_float64", "eager_float64")
+    backward_variants: tuple[str, ...] = ("aot_float64", "compiled_float64", "compiled_float32", "step_float64",
+                                          "eager_float64")
     memory_batch: int = 108
     memory_steps: int = 1100
     checkpoint_every: int = 100
@@ -585,7 +586,10 @@ def bench_backward(cfg: BenchConfig, plants: dict[torch.dtype, ElbowPlant]) -> d
         out[v] = {"forward_s": _median(tf), "forward_backward_s": _median(tb), "ratio": _median(tb) / _median(tf),
                   "first_call_forward_s": c_fwd, "first_call_backward_s": c_bwd,
                   "grad_norm": float(grad.norm()), "grad": grad.tolist()}
-    head = next((v for v in ("compiled_float64", "compiled_float32", "eager_float64") if v in out), next(iter(out)))
+    # the headline: the fastest gradient engine measured (the "aot" build pair: forward+backward over
+    # its own plain build's forward), else the scan
+    head = next((v for v in ("aot_float64", "compiled_float64", "compiled_float32", "eager_float64") if v in out),
+                next(iter(out)))
     return {"ratio": out[head]["ratio"], "variant": head, "batch": cfg.backward_batch, "steps": cfg.backward_steps,
             "hold_before_s": cfg.backward_hold_before_s,
             "loss": "mean squared robot torque", "wrt": "reflex length and velocity gains (B, R)", "variants": out}

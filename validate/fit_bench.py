@@ -23,8 +23,10 @@ reaches its RMSE in a fifth of CMA-ES's time" can be decided; its RMSE at the gr
 time is reported too, ``rmse_at_gradient_wall_nm``, and when it first reached the gradient fit's RMSE,
 ``s_to_gradient_rmse``), each generation's population evaluated as one
 batch through the loss (no gradient).
-Both include their own ``torch.compile`` (``--compile step``, the default, ``scan``, or ``aot``: the
-gradient by forward mode; ``--no-compile`` for eager). ``--budget evals`` instead gives CMA-ES as many
+Both include their own compilation (``--compile aot``, the default: ahead-of-time builds, the
+gradient by forward mode for the McPherson case's 2 parameters and by reverse mode through a build
+pair for the 18-parameter case, :mod:`torchelbow.sim.aot_vjp`; ``step`` or ``scan``:
+``torch.compile``; ``--no-compile`` for eager). ``--budget evals`` instead gives CMA-ES as many
 simulated parameter sets as the gradient fit used (each gradient evaluation of ``R`` restarts
 counts ``R``; a backward costs ≈ 2× a forward, so this favours CMA-ES in time).
 
@@ -35,7 +37,8 @@ seeds reuse it). The McPherson rows also report the fit's ``rmse_grid_nm`` (81�
 hand-picked G = 2, λ = 0.35's.
 
 The 18-parameter case runs the full paper protocol (the 10 °/s trial lasts 9.3 s, 4651 steps; one
-loss + gradient evaluation of 2 restarts × 9 velocities takes ≈ 7 s compiled);
+loss + gradient evaluation of 2 restarts × 9 velocities takes ≈ 1.2 s through the ``aot`` build pair,
+≈ 7 s with ``step``);
 ``--many-protocol short`` uses 80°→130° with 0.2 s holds (2701 steps) instead. Sizes are flags;
 the default run takes ≈ 15–20 min on a 2-core CPU.
 """
@@ -304,9 +307,10 @@ def main(argv=None) -> int:
                         "(median, min, max, std of RMSE and wall time) is printed; overrides --seed")
     engine = p.add_mutually_exclusive_group()  # --no-compile and an engine contradict each other
     engine.add_argument("--no-compile", action="store_true", help="eager rollouts")
-    engine.add_argument("--compile", choices=("step", "scan", "aot"), default="step",
-                        help="the gradient fit's compiled engine (rollout's compile=): step (cached on disk, the "
-                             "default), scan, or aot (the gradient by forward mode: one tangent per parameter)")
+    engine.add_argument("--compile", choices=("step", "scan", "aot"), default="aot",
+                        help="the gradient fit's compiled engine (rollout's compile=): aot (the default: ahead-of-time "
+                             "builds, the gradient by forward mode for up to 4 parameters, else by reverse mode through "
+                             "a build pair), step (cached on disk) or scan")
     p.add_argument("--cma-compile", choices=("step", "scan"), default="scan",
                    help="CMA-ES's compiled engine (default scan: faster for its large no-grad batches)")
     p.add_argument("--progress", action="store_true", help="progress bar of the gradient fit")

@@ -364,8 +364,9 @@ class StretchLoss:
             raise ValueError(f"baseline_velocity_deg_s must be > 0 deg/s, got {baseline_velocity_deg_s}")
         compile_mode(compile)  # a bad value fails here, naming the allowed ones
         if compile == "aot" and checkpoint_every is not None:
-            raise ValueError("checkpoint_every applies to gradients by autograd (compile=False, 'step' or 'scan'); "
-                             "compile='aot' computes them by forward mode, which keeps no graph to checkpoint")
+            raise ValueError("checkpoint_every applies to gradients by autograd graphs (compile=False, 'step' or "
+                             "'scan'); compile='aot' computes them by forward mode or through a build pair, which "
+                             "keep no graph to checkpoint")
         self.compile = compile
         self.checkpoint_every = checkpoint_every
         if not curves:

@@ -1,6 +1,7 @@
 """Ahead-of-time compiled rollout steps (AOTInductor): built once per configuration and machine, loaded in milliseconds.
 
-The ``"aot"`` engine of ``rollout(compile=...)``, for rollouts without gradients. The rollout's step
+The ``"aot"`` engine of ``rollout(compile=...)``; this module builds rollouts without gradients
+(forward-mode tangents: :mod:`torchelbow.sim.aot_jvp`; autograd: :mod:`torchelbow.sim.aot_vjp`). The rollout's step
 (:func:`~torchelbow.sim.engine.kept_step`: plant, controller, monitor, recorded fields) is exported
 with ``torch.export`` and compiled by AOTInductor into a shared library, packaged as
 ``<cache_dir()>/torchelbow-aot/<key>.pt2``. A later process finds it by the configuration's

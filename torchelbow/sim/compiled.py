@@ -8,11 +8,13 @@ Three compiled engines (:data:`COMPILE_MODES`):
 * ``"scan"`` (:func:`compiled_scan`): the whole rollout is one ``scan`` whose loop runs in
   generated code — faster per step, but torch 2.13 stores a compiled *scan* in neither cache, so
   each process traces and lowers it again (minutes with gradients), reusing only identical kernels' C++.
-* ``"aot"`` (:mod:`torchelbow.sim.aot`, rollouts without gradients): the step compiled ahead of time
-  by AOTInductor into a shared library, one build per configuration (values included) and machine
-  (about a minute), stored in :func:`cache_dir` and loaded by later processes in milliseconds,
-  without ``torch.compile``. A configuration holding forward-mode dual tensors (a fit's parameters,
-  :mod:`torchelbow.sim.aot_jvp`) is built with their tangents, the duals as the build's inputs.
+* ``"aot"`` (:mod:`torchelbow.sim.aot`): the step compiled ahead of time by AOTInductor into a
+  shared library, one build per configuration (values included) and machine (about a minute),
+  stored in :func:`cache_dir` and loaded by later processes in milliseconds, without
+  ``torch.compile``. A configuration holding forward-mode dual tensors (a fit's parameters,
+  :mod:`torchelbow.sim.aot_jvp`) is built with their tangents, the duals as the build's inputs; one
+  holding tensors that require grad (autograd on), as a forward step and its adjoint step with those
+  tensors as inputs (:mod:`torchelbow.sim.aot_vjp`): the rollout one autograd node.
 
 Nothing here changes process-wide settings for longer than a compiled call: the Inductor
 decompositions the scan needs are handed to this module's own Inductor backend (not written into

@@ -117,11 +117,15 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
             vectorised along the batch: about 2x faster per step than ``"step"``), one build per
             process serving every batch size ≥ 2 and every length (a batch of one builds its own),
             but built again in every process (minutes with gradients: torch 2.13 does not cache a
-            compiled scan). ``"aot"`` (no gradients): the step compiled ahead of time
+            compiled scan). ``"aot"``: the step compiled ahead of time
             (:mod:`torchelbow.sim.aot`), one build per configuration — every parameter value
             included — and machine (about a minute, checked against the eager step on its first
             steps; equal to eager to round-off), loaded by later processes in milliseconds; for rerunning the same
-            experiment. ``False``: eager. Compiling pays off for repeated
+            experiment. With autograd on and controller tensors (or the initial state) that
+            require grad, a build pair with those tensors as inputs instead — one pair serves
+            every value — the rollout one autograd node whose backward runs the adjoint build
+            (:mod:`torchelbow.sim.aot_vjp`; closed loops only: open-loop controls or plant buffers
+            that require grad run eagerly, saying why). ``False``: eager. Compiling pays off for repeated
             rollouts (fitting, training, sweeps) and long ones. The controller must be traceable
             without side effects (a pure function of ``obs`` and its state); otherwise ``"scan"``
             falls back to ``"step"``, ``"aot"`` to eager (with a warning saying why).
@@ -171,6 +175,10 @@ def rollout(plant, initial_state: PlantState, controls: torch.Tensor | None = No
     n_steps = check_n_steps(n_steps)
     if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or int(checkpoint_every) < 1):
         raise ValueError(f"checkpoint_every must be a positive number of steps or None, got {checkpoint_every}")
+    if checkpoint_every is not None and mode == "aot":
+        raise ValueError("checkpoint_every applies to autograd graphs (compile=False, 'step' or 'scan'); "
+                         "compile='aot' keeps none (with gradients it stores one state per step, see "
+                         "torchelbow.sim.aot_vjp)")
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(steps_done, n_steps) or None, got "
                         f"{type(progress).__name__}")
