@@ -557,15 +557,17 @@ def test_a_child_build_that_fails_or_cannot_start_leaves_the_work_to_the_parent(
     """The child that builds a loss' reflexes-off runs is best effort: one that fails is reported
     at DEBUG with its error, one that cannot be started (an unpicklable loss) is not started, and
     neither leaves files behind; the loss then runs them itself (``StretchLoss.passive``)."""
+    from torchelbow.sim.child import ChildProcess
+
     caplog.set_level(logging.DEBUG, logger="torchelbow")
     # pickles, but is no loss: the child fails on it
-    child = fitting._ChildBuild.start(types.SimpleNamespace(_baseline_velocity_deg_s=10.0))
+    child = ChildProcess.start(fitting._passive_child, types.SimpleNamespace(_baseline_velocity_deg_s=10.0), "test")
     assert child is not None and child._folder.is_dir()
-    child.wait()
-    assert child._proc.returncode != 0 and not child._folder.exists()
+    assert child.wait() is False
+    assert child.returncode != 0 and not child._folder.exists()
     (failed,) = [r.getMessage() for r in caplog.records if "ended with status" in r.getMessage()]
     assert "_passive_terms" in failed  # the child's own error, from its stderr
-    assert fitting._ChildBuild.start(types.SimpleNamespace(f=lambda: 0)) is None
+    assert ChildProcess.start(fitting._passive_child, types.SimpleNamespace(f=lambda: 0), "test") is None
     assert any("no child process" in r.getMessage() for r in caplog.records)
 
 

@@ -72,10 +72,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import pickle
-import subprocess
-import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Sequence
@@ -86,6 +82,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from torchelbow.sim.child import ChildProcess
 from torchelbow.sim.compiled import compile_mode
 from torchelbow.backends.simulator import TorchSimulator
 from torchelbow.sim.rollout import AotBuildMissing, AotFallbackWarning, AotUnavailable
@@ -437,7 +434,7 @@ class StretchLoss:
         #: compile="aot" could not build or load its gradient's build: gradients by eager autograd
         self._aot_gradient_unavailable = False
         #: the child process building the reflexes-off runs' step (see _start_passive_build), if any
-        self._passive_build: _ChildBuild | None = None
+        self._passive_build: ChildProcess | None = None
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -449,14 +446,14 @@ class StretchLoss:
         """The reflexes-off terms (computed on first use: constructing a loss simulates nothing)."""
         if self._passive is None:
             if self._passive_build is not None:  # its build is being made beside this process: wait
-                self._passive_build.wait()
+                self._passive_build.wait()  # (a child that failed leaves the build to these runs)
                 self._passive_build = None
             self._passive = self._passive_terms(self._baseline_velocity_deg_s)
         return self._passive
 
     def _start_passive_build(self) -> None:
         """With ``compile="aot"``, before the first forward-mode evaluation: where the reflexes-off
-        runs have no stored build, start making it in a child process (:class:`_ChildBuild`) while
+        runs have no stored build, start making it in a child process (:class:`~torchelbow.sim.child.ChildProcess`) while
         this one builds the forward-mode step; :attr:`passive` waits for it and then loads it.
         Each build is mostly one thread (Inductor's lowering, then g++), so on two cores a first
         fit takes about the longer build instead of both. Where the build is stored, the terms are
@@ -468,7 +465,10 @@ class StretchLoss:
             self._passive = self._passive_terms(self._baseline_velocity_deg_s, aot_build=False)
         except AotBuildMissing:
             if (os.cpu_count() or 1) > 1:
-                self._passive_build = _ChildBuild.start(self)
+                self._passive_build = ChildProcess.start(_passive_child, self, "the reflexes-off runs' step")
+                if self._passive_build is not None:
+                    log.info("building the reflexes-off runs' ahead-of-time step in a second process (pid %d), "
+                             "beside this one's", self._passive_build.pid)
         except AotUnavailable:  # refused before: the terms run eagerly when needed, saying why
             pass
 
@@ -754,63 +754,9 @@ class _ForwardModeRMSE(torch.autograd.Function):
         return grad.unsqueeze(1) * jacobian, None, None
 
 
-class _ChildBuild:
-    """A child process that runs a loss' reflexes-off runs once, so that their ahead-of-time build
-    is made beside the parent's own build; the parent then loads it. Best effort: where the child
-    cannot start or fails, the parent's runs build as without it (the child's reason logged at
-    DEBUG). A plain ``python -c`` process, not ``multiprocessing``: spawning would import the
-    parent's ``__main__`` again, which a user's unguarded script cannot bear."""
-
-    def __init__(self, proc: subprocess.Popen, folder: Path):
-        import shutil
-        import weakref
-
-        self._proc = proc
-        self._folder = folder
-        # its files go with it even if nothing waits for the child (an error before the terms are needed)
-        self._cleanup = weakref.finalize(self, shutil.rmtree, folder, True)
-
-    @classmethod
-    def start(cls, loss: StretchLoss) -> _ChildBuild | None:
-        import shutil
-
-        folder = Path(tempfile.mkdtemp(prefix="torchelbow-passive-build-"))
-        spec = folder / "loss.pkl"
-        try:
-            spec.write_bytes(pickle.dumps(loss))
-            # the parent's import path, so that the child imports this same torchelbow
-            env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
-            code = "import sys; from torchelbow.experiment.fitting import _run_child_build; _run_child_build(sys.argv[1])"
-            with open(folder / "stderr.txt", "wb") as err:
-                proc = subprocess.Popen([sys.executable, "-c", code, str(spec)], stdin=subprocess.DEVNULL,
-                                        stdout=subprocess.DEVNULL, stderr=err, env=env)
-        except Exception as exc:  # pickling raises many types; so does starting a process
-            log.debug("the reflexes-off runs build here: no child process (%s: %s)", type(exc).__name__, exc)
-            shutil.rmtree(folder, ignore_errors=True)
-            return None
-        log.info("building the reflexes-off runs' ahead-of-time step in a second process (pid %d), beside this one's",
-                 proc.pid)
-        return cls(proc, folder)
-
-    def wait(self) -> None:
-        """Wait for the child (killed if the wait is interrupted) and remove its files."""
-        try:
-            self._proc.wait()
-        except BaseException:
-            self._proc.kill()
-            raise
-        finally:
-            if self._proc.returncode not in (None, 0):
-                tail = (self._folder / "stderr.txt").read_text(errors="replace")[-2000:]
-                log.debug("the child building the reflexes-off runs' step ended with status %s: %s",
-                          self._proc.returncode, tail)
-            self._cleanup()
-
-
-def _run_child_build(spec: str) -> None:
-    """The child of :class:`_ChildBuild`: the pickled loss' reflexes-off runs (their build stored)."""
-    with open(spec, "rb") as f:
-        loss = pickle.load(f)
+def _passive_child(loss: StretchLoss) -> None:
+    """A child process' work (:class:`~torchelbow.sim.child.ChildProcess`): the pickled loss'
+    reflexes-off runs, so that their ahead-of-time build is stored for the parent to load."""
     loss._passive_terms(loss._baseline_velocity_deg_s)
 
 

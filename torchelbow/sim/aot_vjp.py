@@ -21,7 +21,9 @@ baked in as for :mod:`torchelbow.sim.aot` (same key rules, cache folder, refusal
 is traced: ``make_fx`` records the step (and, for the adjoint, ``torch.autograd.grad`` of it) as
 plain aten operations, then ``torch.export`` and AOTInductor, as for a forward-mode build.
 
-Both builds are checked before they are stored, on the first :data:`~torchelbow.sim.aot.VERIFY_STEPS`
+With a second core the adjoint step is compiled in a child process while this one compiles the
+forward step (:class:`~torchelbow.sim.child.ChildProcess`; best effort: where the child cannot
+start or fails, it is compiled here after the forward step). Both builds are checked before they are stored, on the first :data:`~torchelbow.sim.aot.VERIFY_STEPS`
 steps of the rollout they are built for: the forward step against the eager step (every output,
 and the stored state), the adjoint step against ``torch.autograd.grad`` of the eager step at the
 same states with seeded random cotangents (every cotangent it returns).
@@ -46,19 +48,10 @@ import torch
 
 from torchelbow.sim import aot, engine
 from torchelbow.sim.aot_jvp import _Rebuild
+from torchelbow.sim.child import ChildProcess
 from torchelbow.sim.state import PlantState
 
-__all__ = ["is_reverse_mode", "build", "find_builds", "vjp_rollout", "AotReverseSteps"]
-
-
-def is_reverse_mode(slots: list[torch.Tensor], state: PlantState, ctl_state: Any, monitor) -> bool:
-    """Whether a rollout needs gradients from the ``"aot"`` engine: autograd is on and tensors of its
-    configuration (``slots``, collected by :func:`~torchelbow.sim.aot.fingerprint`) or of its
-    starting state require grad."""
-    if not torch.is_grad_enabled():
-        return False
-    carry = aot._carry(aot._layout(ctl_state, False), state, ctl_state, monitor)
-    return bool(slots) or any(isinstance(x, torch.Tensor) and x.requires_grad for x in carry)
+__all__ = ["build", "find_builds", "check_slots", "vjp_rollout", "AotReverseSteps"]
 
 
 # ----------------------------------------------------------------------------- the traced steps
@@ -251,8 +244,9 @@ def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, time
         raise
 
 
-def _compile(fn: Callable, example: list[torch.Tensor], package: Path, batch: int) -> None:
-    """``fn`` of ``example`` traced (``make_fx``), exported and compiled by AOTInductor into ``package``."""
+def _compile(fn: Callable, example: list[torch.Tensor], package: Path, options: dict) -> None:
+    """``fn`` of ``example`` traced (``make_fx``), exported and compiled by AOTInductor (``options``)
+    into ``package``."""
     import torch._inductor  # (binds the local name torch: first, before any use)
     from torch.fx.experimental.proxy_tensor import make_fx
 
@@ -260,8 +254,19 @@ def _compile(fn: Callable, example: list[torch.Tensor], package: Path, batch: in
     graph.graph.eliminate_dead_code()  # autograd's own checks answered while tracing: nodes without users
     graph.recompile()
     exported = torch.export.export(graph, tuple(example), strict=False)
-    torch._inductor.aoti_compile_and_package(exported, package_path=str(package),
-                                             inductor_configs=aot._inductor_options(batch))
+    torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
+
+
+def _compile_adjoint(job: tuple) -> None:
+    """A child process' work (:class:`~torchelbow.sim.child.ChildProcess`): the adjoint step's
+    package, compiled while the parent compiles the forward step."""
+    plant, rebuild, layout, fields, carry, slot_values, times, example, package, options = job
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # one eager step first, as in the parent: it fills the plant's term caches (not pickled), which
+        # the trace then reads as constants instead of deriving them from values
+        _records(plant, rebuild(slot_values), layout.base, carry, times, fields)
+        _compile(_adjoint_step(plant, rebuild, layout, fields), example, Path(package), options)
 
 
 def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> AotReverseSteps:
@@ -291,11 +296,21 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             rebuild = _Rebuild(ctl, slots)
+            options = aot._inductor_options(state.q.shape[0])
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_forward, tmp_adjoint = Path(tmp) / "forward.pt2", Path(tmp) / "adjoint.pt2"
-                _compile(_forward_step(plant, rebuild, layout, fields), forward_example, tmp_forward, state.q.shape[0])
+                # each compilation is mostly one thread: with a second core the adjoint is compiled in a
+                # child meanwhile (best effort: where it cannot, it is compiled here after the forward)
+                child = None
+                if (os.cpu_count() or 1) > 1:
+                    job = (plant, rebuild, layout, fields, carry, slot_values, times[:1], adjoint_example,
+                           str(tmp_adjoint), options)
+                    child = ChildProcess.start(_compile_adjoint, job, "the adjoint step")
+                _compile(_forward_step(plant, rebuild, layout, fields), forward_example, tmp_forward, options)
                 forward_s = time.perf_counter() - t0
-                _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, state.q.shape[0])
+                in_child = child is not None and child.wait() and tmp_adjoint.is_file()
+                if not in_child:
+                    _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, options)
                 steps = AotReverseSteps(aot.AotStep(tmp_forward, base, dev, {"records": [[list(s), str(d)] for s, d in records]}),
                                         aot.AotStep(tmp_adjoint, base, dev, {}), layout)
                 info = _verify(steps, plant, ctl, rebuild, layout, carry, slot_values, times, fields)
@@ -307,7 +322,8 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise aot.AotUnavailable(f"the steps with gradients could not be compiled ahead of time "
                                  f"({type(exc).__name__}: {first})") from exc
-    info.update(built_s=time.perf_counter() - t0, forward_built_s=forward_s, torch=torch.__version__,
+    info.update(built_s=time.perf_counter() - t0, forward_built_s=forward_s, adjoint_in_child=in_child,
+                torch=torch.__version__,
                 batch=int(state.q.shape[0]), dtype=str(state.q.dtype), device=str(dev), fields=list(fields),
                 reverse_mode=True, slots=len(slots), records=[[list(shape), str(dtype)] for shape, dtype in records],
                 built=time.strftime("%Y-%m-%dT%H:%M:%S"))
