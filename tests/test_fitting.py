@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import types
 import warnings
 from pathlib import Path
@@ -460,17 +461,22 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
 
 
-def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypatch):
+def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, tmp_path, monkeypatch):
     """``compile="aot"`` with more parameters than ``FORWARD_MODE_MAX_PARAMETERS`` (lowered here to 1):
     the gradient by reverse mode through the build pair with gradients (``torchelbow.sim.aot_vjp``:
     each rollout one autograd node, its backward the adjoint build) is autograd's through the eager
     rollouts, to float64 round-off, for two value sets and again for other values from the same pair
     (the parameters are its inputs). A no-grad evaluation and the rollouts without gradient
     (``grid_rmse``: three sets, two groups) run the pair's forward step: equal to eager to round-off,
-    and nothing else is built. The pair's record says both builds were checked."""
+    and nothing else is built. The pair's record says both builds were checked. (The module's cache
+    copied: its reflexes-off build is reused, and the CLI test's count of its builds is kept.)"""
+    import shutil
+
     from torchelbow.sim import aot as sim_aot, aot_jvp, aot_vjp
 
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(fit_cache))
+    cache = tmp_path / "cache"
+    shutil.copytree(fit_cache, cache)
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(cache))
     monkeypatch.setattr(fitting, "FORWARD_MODE_MAX_PARAMETERS", 1)
     built = []  # the builds made in this process, by module
 
@@ -509,11 +515,12 @@ def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     grid_ref = eager.grid_rmse(sets)
     assert bool((grid_ref > 0.05).all()) and len(set(grid_ref.tolist())) == 3, grid_ref
     torch.testing.assert_close(grid, grid_ref, rtol=1e-9, atol=1e-9)
-    builds = [json.loads(f.read_text()) for f in sorted((fit_cache / "torchelbow-aot").glob("*.json"))]
+    builds = [json.loads(f.read_text()) for f in sorted((cache / "torchelbow-aot").glob("*.json"))]
     (info,) = [b for b in builds if b.get("reverse_mode")]
     assert info["slots"] > 0 and info["batch"] == 2 * 2  # sets × curves: the values are not replicated
     assert info["verified_steps"] > 0 and 0 <= info["max_abs_diff"] < 1e-9
-    assert len(list((fit_cache / "torchelbow-aot").glob("*.adjoint.pt2"))) == 1
+    assert info["adjoint_in_child"] == ((os.cpu_count() or 1) > 1)  # compiled beside the forward step
+    assert len(list((cache / "torchelbow-aot").glob("*.adjoint.pt2"))) == 1
 
 
 def test_without_its_forward_mode_build_the_loss_takes_autograd_gradients(generator, tmp_path, monkeypatch):
