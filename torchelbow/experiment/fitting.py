@@ -588,9 +588,10 @@ class StretchLoss:
         evaluation, no fitted delay): the sets in groups of that build's number of sets (the last
         group padded with its last set), run as in :meth:`rmse_and_jacobian` and their tangents
         dropped — ≈ 0.1 s a group instead of seconds eagerly, equal to eager to round-off (the
-        build's verification). A fitted delay's whole steps are a build's constant, so another
-        delay could need a new build: such losses, and every other, run once eagerly, as a no-grad
-        rollout would otherwise need its own compilation (tens of seconds)."""
+        build's verification); or through its build pair with gradients (reverse mode), its forward
+        step with the values as its inputs, nothing run backward. A fitted delay's whole steps are a
+        build's constant, so another delay could need a new build: such losses, and every other, run
+        once eagerly, as a no-grad rollout would otherwise need its own compilation (tens of seconds)."""
         from torch.autograd import forward_ad
 
         values = values.detach()
