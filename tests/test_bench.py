@@ -149,6 +149,19 @@ def test_the_five_times_cma_goal_is_decided_per_seed_or_undecided():
     assert _five_times_less_than_cma({"many_runs": [{"gradient_wall_s": 1.0, "cma_s_to_same_rmse": None}]}) is None
 
 
+def test_the_18_parameter_goal_reads_the_first_run_and_the_later_ones_apart():
+    """The goal "≤ 60 s first run": the first seed's fit (it makes the builds) decides it, not the
+    median over the seeds, whose later fits load them; the later seeds decide "again"."""
+    from validate.bench import _targets
+
+    runs = [{"seed": s, "gradient_wall_s": t, "cma_s_to_same_rmse": None} for s, t in ((0, 83.4), (1, 25.9), (2, 23.4))]
+    fit = {"mcpherson_cold_s": 60.0, "mcpherson_warm_s": 7.0, "many_s": 25.9, "many_runs": runs, "cma_time_factor": 5.0}
+    targets = _targets({"fit": fit})
+    assert targets["18-parameter fit first run <= 60 s"] is False
+    assert targets["18-parameter fit again <= 60 s"] is True
+    assert targets["18-parameter fit >= 5x less wall than CMA-ES"] is True
+
+
 def test_cma_baseline_restarts_until_its_budget_is_spent():
     """CMA-ES (the gradient-free baseline of validate.fit_bench) on a cheap stand-in loss whose minimum
     it finds long before the budget ends: it restarts with twice the population (IPOP) instead of

@@ -717,7 +717,11 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
         def stat(key):
             xs = [r[key] for r in runs if r[key] is not None]
             return {"median": _median(xs), "min": min(xs), "max": max(xs)} if xs else None
-        out.update({"many_s": stat("gradient_wall_s")["median"], "many_rmse_nm": stat("gradient_rmse_nm")["median"],
+        out.update({"many_s": stat("gradient_wall_s")["median"],
+                    # the first seed's fit makes its builds (the cache holds only the McPherson runs'): the first run
+                    "many_first_s": runs[0]["gradient_wall_s"],
+                    "many_again_s": max((r["gradient_wall_s"] for r in runs[1:]), default=None),
+                    "many_rmse_nm": stat("gradient_rmse_nm")["median"],
                     "cma_many_s_to_same_rmse": (stat("cma_s_to_same_rmse") or {}).get("median"),
                     "many_spread": {k: stat(k) for k in ("gradient_wall_s", "gradient_rmse_nm", "cma_rmse_nm",
                                                          "cma_s_to_same_rmse")},
@@ -828,7 +832,11 @@ def _targets(r: dict) -> dict:
         out["McPherson fit cold <= 20 s"] = fit["mcpherson_cold_s"] <= TARGETS["mcpherson_cold_s"]
         out["McPherson fit warm <= 10 s"] = fit["mcpherson_warm_s"] <= TARGETS["mcpherson_warm_s"]
         if fit.get("many_s") is not None:
-            out["18-parameter fit <= 60 s"] = fit["many_s"] <= TARGETS["many_s"]
+            first = fit.get("many_first_s", fit["many_runs"][0]["gradient_wall_s"])
+            out["18-parameter fit first run <= 60 s"] = first <= TARGETS["many_s"]
+            again = fit.get("many_again_s", max((x["gradient_wall_s"] for x in fit["many_runs"][1:]), default=None))
+            if again is not None:
+                out["18-parameter fit again <= 60 s"] = again <= TARGETS["many_s"]
             out["18-parameter fit >= 5x less wall than CMA-ES"] = _five_times_less_than_cma(fit)
     return out
 
@@ -1025,11 +1033,15 @@ def markdown_tables(r: dict) -> str:
                 cma = sp.get("cma_s_to_same_rmse")
                 factor = fit.get("cma_time_factor", 1.0)
                 cma_text = f"{cma['median']:.0f} s" if cma else f"not reached in {factor:g}× the time"
-                out.append(f"| 18-parameter fit (`fit_bench --cases many`), seeds {[x['seed'] for x in fit['many_runs']]} | "
-                           f"{sp['gradient_wall_s']['median']:.0f} [{sp['gradient_wall_s']['min']:.0f}, "
-                           f"{sp['gradient_wall_s']['max']:.0f}], RMSE {sp['gradient_rmse_nm']['median']:.3g} N·m; CMA-ES "
-                           f"same time: {sp['cma_rmse_nm']['median']:.3g} N·m, to same RMSE: "
-                           f"{cma_text} | – | ≤ 60, ≥ 5× less than CMA-ES |")
+                runs = fit["many_runs"]
+                same = ", ".join("no generation done" if not math.isfinite(x["cma_rmse_nm"]) else f"{x['cma_rmse_nm']:.3g} N·m"
+                                 for x in runs)
+                again = ", ".join(f"{x['gradient_wall_s']:.1f}" for x in runs[1:]) or "–"
+                rmses = ", ".join(f"{x['gradient_rmse_nm']:.3g}" for x in runs)
+                out.append(f"| 18-parameter fit (`fit_bench --cases many`), seeds {[x['seed'] for x in runs]}: RMSE "
+                           f"{rmses} N·m; CMA-ES in the same "
+                           f"time: {same}; to the same RMSE: {cma_text} | {runs[0]['gradient_wall_s']:.1f} | {again} | "
+                           "≤ 60, ≥ 5× less than CMA-ES |")
     if r.get("targets"):
         out += ["", "Targets: " + "; ".join(f"{k}: {_verdict(v, 'met', '**not met**')}" for k, v in r["targets"].items())
                 + "."]

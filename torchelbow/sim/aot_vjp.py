@@ -23,8 +23,9 @@ plain aten operations, then ``torch.export`` and AOTInductor, as for a forward-m
 
 With a second core the adjoint step is compiled in a child process while this one compiles the
 forward step (:class:`~torchelbow.sim.child.ChildProcess`; best effort: where the child cannot
-start or fails, it is compiled here after the forward step). Both builds are checked before they are stored, on the first :data:`~torchelbow.sim.aot.VERIFY_STEPS`
-steps of the rollout they are built for: the forward step against the eager step (every output,
+start or fails, it is compiled here after the forward step). Both builds are checked before they
+are stored, on the first :data:`~torchelbow.sim.aot.VERIFY_STEPS` steps of the rollout they are
+built for: the forward step against the eager step (every output,
 and the stored state), the adjoint step against ``torch.autograd.grad`` of the eager step at the
 same states with seeded random cotangents (every cotangent it returns).
 
