@@ -387,6 +387,14 @@ def _cli_curves() -> list[ReferenceCurve]:
     return [load_reference_csv(MCPHERSON, 90), load_reference_csv(MCPHERSON, 60)]
 
 
+def _value_and_grad(loss, values) -> tuple[torch.Tensor, torch.Tensor]:
+    """``loss`` at ``values`` (S, P) and its gradient, each set's RMSE summed."""
+    x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
+    value = loss(x)
+    (grad,) = torch.autograd.grad(value.sum(), x)
+    return value.detach(), grad
+
+
 def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypatch, caplog):
     """``compile="aot"``: the gradient by forward mode through an ahead-of-time build of the step's
     tangent (``torchelbow.sim.aot_jvp``; the parameters' replicas in one batch) is autograd's through
@@ -419,17 +427,11 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     args = (_cli_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), CLI_PROTOCOL)
     eager, aot = StretchLoss(*args), StretchLoss(*args, compile="aot")
 
-    def value_and_grad(loss, values):
-        x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
-        value = loss(x)
-        (grad,) = torch.autograd.grad(value.sum(), x)
-        return value.detach(), grad
-
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager
         for i, values in enumerate(([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]])):
-            v_ref, g_ref = value_and_grad(eager, values)
-            v_aot, g_aot = value_and_grad(aot, values)
+            v_ref, g_ref = _value_and_grad(eager, values)
+            v_aot, g_aot = _value_and_grad(aot, values)
             assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
             torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
             torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
@@ -489,17 +491,11 @@ def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, tmp_path
     args = (_cli_curves(), default_fit_parameters("length"), spasticity_preset("length", 0.0), CLI_PROTOCOL)
     eager, aot = StretchLoss(*args), StretchLoss(*args, compile="aot")
 
-    def value_and_grad(loss, values):
-        x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
-        value = loss(x)
-        (grad,) = torch.autograd.grad(value.sum(), x)
-        return value.detach(), grad
-
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="compile='aot'")  # no fallback to eager
         for values in ([[2.2, 0.2], [1.4, 0.3]], [[1.9, 0.28], [2.5, 0.15]]):
-            v_ref, g_ref = value_and_grad(eager, values)
-            v_aot, g_aot = value_and_grad(aot, values)
+            v_ref, g_ref = _value_and_grad(eager, values)
+            v_aot, g_aot = _value_and_grad(aot, values)
             assert bool((v_ref > 0.1).all()) and bool((g_ref.abs() > 1e-3).all())
             torch.testing.assert_close(v_aot, v_ref, rtol=1e-10, atol=1e-12)
             torch.testing.assert_close(g_aot, g_ref, rtol=1e-9, atol=1e-12)
@@ -541,20 +537,14 @@ def test_without_its_forward_mode_build_the_loss_takes_autograd_gradients(genera
                                        plant=generator.plant, compile=compile, passive=generator.passive)
     eager, loss = make(False), make("aot")
 
-    def value_and_grad(loss, values):
-        x = torch.tensor(values, dtype=torch.float64, requires_grad=True)
-        value = loss(x)
-        (grad,) = torch.autograd.grad(value.sum(), x)
-        return value.detach(), grad
-
     values = [[2.2, 0.2], [1.4, 0.3]]
     with pytest.warns(AotFallbackWarning, match=r"test: no compiler.*by autograd through eager rollouts"):
-        v, g = value_and_grad(loss, values)
-    v_ref, g_ref = value_and_grad(eager, values)
+        v, g = _value_and_grad(loss, values)
+    v_ref, g_ref = _value_and_grad(eager, values)
     assert torch.equal(v, v_ref) and torch.equal(g, g_ref) and bool((g_ref.abs() > 1e-3).all())
     with warnings.catch_warnings():
         warnings.simplefilter("error", AotFallbackWarning)  # said once: the loss does not try again
-        v2, g2 = value_and_grad(loss, values)
+        v2, g2 = _value_and_grad(loss, values)
         assert torch.equal(v2, v_ref) and torch.equal(g2, g_ref)
         assert torch.equal(loss.grid_rmse(torch.tensor(values, dtype=torch.float64)),
                            eager.grid_rmse(torch.tensor(values, dtype=torch.float64)))

@@ -503,14 +503,21 @@ def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, tim
     except AotUnavailable:
         raise
     except Exception as exc:  # export and Inductor raise many types; the rollout falls back, saying why
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise AotUnavailable(f"the step could not be compiled ahead of time ({type(exc).__name__}: {first})") from exc
+        raise _compile_failure(exc, "the step") from exc
     info.update(built_s=time.perf_counter() - t0, torch=torch.__version__, batch=int(state.q.shape[0]),
                 dtype=str(state.q.dtype), device=str(state.q.device), fields=list(fields),
                 records=[[list(shape), str(dtype)] for shape, dtype in records],
                 built=time.strftime("%Y-%m-%dT%H:%M:%S"))
     meta.write_text(json.dumps(info, indent=1))
     return AotStep(package, layout, state.q.device, info)
+
+
+def _compile_failure(exc: Exception, what: str) -> AotUnavailable:
+    """The :class:`AotUnavailable` of a build of ``what`` that failed with ``exc`` (its type and the
+    first line of its message: tracing, export and Inductor raise many types)."""
+    text = str(exc).strip()
+    first = text.splitlines()[0] if text else ""
+    return AotUnavailable(f"{what} could not be compiled ahead of time ({type(exc).__name__}: {first})")
 
 
 def _verify(step: AotStep, plant, ctl, layout: _Layout, carry: list[torch.Tensor], times: torch.Tensor,

@@ -114,10 +114,10 @@ class _Rebuild:
 
 
 # ----------------------------------------------------------------------------- the traced step
-class _Layout:
-    """Positions of a forward-mode build's flat inputs: the carry, the tangents of its floating
-    entries, the slots and their tangents, the step counter, the chunk's times, one buffer per
-    recorded field and one per recorded field's tangent."""
+class _SlotLayout:
+    """What a build with slots (a forward-mode build, or a build pair with gradients:
+    :mod:`torchelbow.sim.aot_vjp`) needs to place its flat inputs: the carry's length and floating
+    entries, the numbers of slots and of recorded fields."""
 
     def __init__(self, base: aot._Layout, carry: list[torch.Tensor], n_slots: int, n_fields: int):
         self.base = base
@@ -126,10 +126,9 @@ class _Layout:
         self.n_slots = n_slots
         self.n_fields = n_fields
 
-    def inputs(self, carry, d_carry, slots, d_slots, k, times, outs, d_outs) -> list[torch.Tensor]:
-        return [*carry, *d_carry, *slots, *d_slots, k, times, *outs, *d_outs]
-
-    def split(self, flat):
+    @staticmethod
+    def taker(flat) -> Callable[[int], list[torch.Tensor]]:
+        """``take(n)``: the next ``n`` entries of ``flat``, in order."""
         at = 0
 
         def take(n):
@@ -138,6 +137,19 @@ class _Layout:
             at += n
             return out
 
+        return take
+
+
+class _Layout(_SlotLayout):
+    """Positions of a forward-mode build's flat inputs: the carry, the tangents of its floating
+    entries, the slots and their tangents, the step counter, the chunk's times, one buffer per
+    recorded field and one per recorded field's tangent."""
+
+    def inputs(self, carry, d_carry, slots, d_slots, k, times, outs, d_outs) -> list[torch.Tensor]:
+        return [*carry, *d_carry, *slots, *d_slots, k, times, *outs, *d_outs]
+
+    def split(self, flat):
+        take = self.taker(flat)
         carry, d_carry = take(self.n_carry), take(len(self.floating))
         slots, d_slots = take(self.n_slots), take(self.n_slots)
         (k,), (times,) = take(1), take(1)
@@ -192,15 +204,16 @@ def _start(state, ctl_state, monitor):
     return base, carry, d_carry
 
 
-def _records(plant, ctl, base, carry, times, fields):
-    """Each recorded field's (shape, dtype) per step, from one eager step (floating fields only)."""
+def _records(plant, ctl, base, carry, times, fields, what: str = "a forward-mode build"):
+    """Each recorded field's (shape, dtype) per step, from one eager step (floating fields only:
+    :class:`~torchelbow.sim.aot.AotUnavailable` naming ``what`` otherwise)."""
     with torch.no_grad():
         state, ctl_state, monitor = aot._uncarry(base, carry)
         rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[0], None, fields)[3]
     out = []
     for name, x in zip(fields, rec):
         if not x.is_floating_point():
-            raise aot.AotUnavailable(f"a forward-mode build records floating fields only ({name!r} is {x.dtype})")
+            raise aot.AotUnavailable(f"{what} records floating fields only ({name!r} is {x.dtype})")
         out.append((tuple(x.shape), x.dtype))
     return out
 
@@ -261,10 +274,8 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
                 os.replace(tmp_package, package)
     except aot.AotUnavailable:
         raise
-    except Exception as exc:  # tracing and Inductor raise many types; the rollout falls back, saying why
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise aot.AotUnavailable(f"the forward-mode step could not be compiled ahead of time ({type(exc).__name__}: "
-                                 f"{first})") from exc
+    except Exception as exc:  # the rollout falls back, saying why
+        raise aot._compile_failure(exc, "the forward-mode step") from exc
     info.update(built_s=time.perf_counter() - t0, torch=torch.__version__, batch=int(state.q.shape[0]),
                 dtype=str(state.q.dtype), device=str(dev), fields=list(fields), forward_mode=True,
                 slots=len(slots), records=[[list(shape), str(dtype)] for shape, dtype in records],

@@ -48,7 +48,7 @@ from typing import Any
 import torch
 
 from torchelbow.sim import aot, engine
-from torchelbow.sim.aot_jvp import _Rebuild
+from torchelbow.sim import aot_jvp
 from torchelbow.sim.child import ChildProcess
 from torchelbow.sim.state import PlantState
 
@@ -56,7 +56,7 @@ __all__ = ["build", "find_builds", "check_slots", "vjp_rollout", "AotReverseStep
 
 
 # ----------------------------------------------------------------------------- the traced steps
-class _Layout:
+class _Layout(aot_jvp._SlotLayout):
     """Positions of the two builds' flat inputs.
 
     forward: the carry, the slots, the step counter, the chunk's times, one buffer per recorded
@@ -65,44 +65,26 @@ class _Layout:
     recorded field, the carry's floating entries' cotangents (in: of the next state; out: of the
     state before) and the slots' cotangents (added to)."""
 
-    def __init__(self, base: aot._Layout, carry: list[torch.Tensor], n_slots: int, n_fields: int):
-        self.base = base
-        self.n_carry = len(carry)
-        self.floating = [i for i, x in enumerate(carry) if x.is_floating_point()]
-        self.n_slots = n_slots
-        self.n_fields = n_fields
-
     def forward_inputs(self, carry, slots, k, times, outs, store) -> list[torch.Tensor]:
         return [*carry, *slots, k, times, *outs, *store]
 
     def adjoint_inputs(self, store, slots, k, times, d_outs, d_carry, d_slots) -> list[torch.Tensor]:
         return [*store, *slots, k, times, *d_outs, *d_carry, *d_slots]
 
-    def _taker(self, flat):
-        at = 0
-
-        def take(n):
-            nonlocal at
-            out = list(flat[at:at + n])
-            at += n
-            return out
-
-        return take
-
     def split_forward(self, flat):
-        take = self._taker(flat)
+        take = self.taker(flat)
         carry, slots = take(self.n_carry), take(self.n_slots)
         (k,), (times,) = take(1), take(1)
         return carry, slots, k, times, take(self.n_fields), take(self.n_carry)
 
     def split_adjoint(self, flat):
-        take = self._taker(flat)
+        take = self.taker(flat)
         store, slots = take(self.n_carry), take(self.n_slots)
         (k,), (times,) = take(1), take(1)
         return store, slots, k, times, take(self.n_fields), take(len(self.floating)), take(self.n_slots)
 
 
-def _forward_step(plant, rebuild: _Rebuild, layout: _Layout, fields: tuple[str, ...]) -> Callable:
+def _forward_step(plant, rebuild: aot_jvp._Rebuild, layout: _Layout, fields: tuple[str, ...]) -> Callable:
     """The forward build's function: step ``k`` of the chunk, its starting state into row ``k`` of
     the stores, its recorded values into row ``k`` of the buffers, the next state into the carry."""
     base = layout.base
@@ -126,7 +108,7 @@ def _forward_step(plant, rebuild: _Rebuild, layout: _Layout, fields: tuple[str, 
     return step
 
 
-def _step_vjp(plant, rebuild: _Rebuild, layout: _Layout, fields, carry, slots, t, d_next, d_rec):
+def _step_vjp(plant, rebuild: aot_jvp._Rebuild, layout: _Layout, fields, carry, slots, t, d_next, d_rec):
     """Cotangents ``(of the carry's floating entries, of the slots)`` of one step from ``carry``
     (``torch.autograd.grad`` of :func:`~torchelbow.sim.engine.kept_step`), given those of its next
     state's floating entries ``d_next`` and of its recorded values ``d_rec``; zeros where a value
@@ -152,7 +134,7 @@ def _step_vjp(plant, rebuild: _Rebuild, layout: _Layout, fields, carry, slots, t
     return grads[:n], grads[n:]
 
 
-def _adjoint_step(plant, rebuild: _Rebuild, layout: _Layout, fields: tuple[str, ...]) -> Callable:
+def _adjoint_step(plant, rebuild: aot_jvp._Rebuild, layout: _Layout, fields: tuple[str, ...]) -> Callable:
     """The adjoint build's function: step ``k`` of the chunk backwards: the carry's cotangents
     become those of the state step ``k`` started from (row ``k`` of the stores), the slots'
     cotangents are added to, and ``k`` counts down."""
@@ -207,23 +189,14 @@ def find_builds(key: str, state, ctl_state: Any, monitor, n_slots: int, device: 
                            _Layout(base, carry, n_slots, len(forward.records)))
 
 
-def _records(plant, ctl, base, carry, times, fields):
-    """Each recorded field's (shape, dtype) per step, from one eager step (floating fields only)."""
-    with torch.no_grad():
-        state, ctl_state, monitor = aot._uncarry(base, carry)
-        rec = engine.kept_step(plant, ctl, state, ctl_state, monitor, times[0], None, fields)[3]
-    out = []
-    for name, x in zip(fields, rec):
-        if not x.is_floating_point():
-            raise aot.AotUnavailable(f"a build with gradients records floating fields only ({name!r} is {x.dtype})")
-        out.append((tuple(x.shape), x.dtype))
-    return out
+#: what a build pair is called where its recorded fields are refused
+_WHAT = "a build with gradients"
 
 
 def check_slots(ctl, slots: list[torch.Tensor]) -> None:
     """Raise :class:`~torchelbow.sim.aot.AotUnavailable` unless every slot is the controller's (the
     builds rebuild the controller around their inputs; a plant tensor would be baked in as a constant)."""
-    rebuild = _Rebuild(ctl, slots)
+    rebuild = aot_jvp._Rebuild(ctl, slots)
     if len(rebuild.used_slots) != len(slots):
         raise aot.AotUnavailable("tensors outside the controller (e.g. the plant's buffers) require grad; "
                                  "the builds with gradients take the controller's tensors only")
@@ -266,7 +239,7 @@ def _compile_adjoint(job: tuple) -> None:
         warnings.simplefilter("ignore")
         # one eager step first, as in the parent: it fills the plant's term caches (not pickled), which
         # the trace then reads as constants instead of deriving them from values
-        _records(plant, rebuild(slot_values), layout.base, carry, times, fields)
+        aot_jvp._records(plant, rebuild(slot_values), layout.base, carry, times, fields, _WHAT)
         _compile(_adjoint_step(plant, rebuild, layout, fields), example, Path(package), options)
 
 
@@ -274,7 +247,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
     base, carry = _start(state, ctl_state, monitor)
     layout = _Layout(base, carry, len(slots), len(fields))
     slot_values = [aot._dense(x.detach()) for x in slots]
-    records = _records(plant, ctl, base, carry, times, fields)
+    records = aot_jvp._records(plant, ctl, base, carry, times, fields, _WHAT)
     n = aot.CHUNK_STEPS
     dev = state.q.device
     step_times = aot._padded(times, n)
@@ -296,7 +269,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rebuild = _Rebuild(ctl, slots)
+            rebuild = aot_jvp._Rebuild(ctl, slots)
             options = aot._inductor_options(state.q.shape[0])
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_forward, tmp_adjoint = Path(tmp) / "forward.pt2", Path(tmp) / "adjoint.pt2"
@@ -319,10 +292,8 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
                 os.replace(tmp_forward, package)
     except aot.AotUnavailable:
         raise
-    except Exception as exc:  # tracing and Inductor raise many types; the rollout falls back, saying why
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise aot.AotUnavailable(f"the steps with gradients could not be compiled ahead of time "
-                                 f"({type(exc).__name__}: {first})") from exc
+    except Exception as exc:  # the rollout falls back, saying why
+        raise aot._compile_failure(exc, "the steps with gradients") from exc
     info.update(built_s=time.perf_counter() - t0, forward_built_s=forward_s, adjoint_in_child=in_child,
                 torch=torch.__version__,
                 batch=int(state.q.shape[0]), dtype=str(state.q.dtype), device=str(dev), fields=list(fields),
@@ -332,7 +303,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
     return find_builds(key, state, ctl_state, monitor, len(slots), dev)
 
 
-def _verify(steps: AotReverseSteps, plant, ctl, rebuild: _Rebuild, layout: _Layout, carry, slot_values, times,
+def _verify(steps: AotReverseSteps, plant, ctl, rebuild: aot_jvp._Rebuild, layout: _Layout, carry, slot_values, times,
             fields) -> dict:
     """The first :data:`~torchelbow.sim.aot.VERIFY_STEPS` steps of both builds against eager: the
     forward step's carry, records and stored state against :func:`~torchelbow.sim.engine.kept_step`;
