@@ -717,10 +717,8 @@ def bench_fit(cfg: BenchConfig, work: Path) -> dict:
         def stat(key):
             xs = [r[key] for r in runs if r[key] is not None]
             return {"median": _median(xs), "min": min(xs), "max": max(xs)} if xs else None
-        out.update({"many_s": stat("gradient_wall_s")["median"],
-                    # the first seed's fit makes its builds (the cache holds only the McPherson runs'): the first run
-                    "many_first_s": runs[0]["gradient_wall_s"],
-                    "many_again_s": max((r["gradient_wall_s"] for r in runs[1:]), default=None),
+        first, again = _first_and_again(runs)
+        out.update({"many_s": stat("gradient_wall_s")["median"], "many_first_s": first, "many_again_s": again,
                     "many_rmse_nm": stat("gradient_rmse_nm")["median"],
                     "cma_many_s_to_same_rmse": (stat("cma_s_to_same_rmse") or {}).get("median"),
                     "many_spread": {k: stat(k) for k in ("gradient_wall_s", "gradient_rmse_nm", "cma_rmse_nm",
@@ -832,13 +830,18 @@ def _targets(r: dict) -> dict:
         out["McPherson fit cold <= 20 s"] = fit["mcpherson_cold_s"] <= TARGETS["mcpherson_cold_s"]
         out["McPherson fit warm <= 10 s"] = fit["mcpherson_warm_s"] <= TARGETS["mcpherson_warm_s"]
         if fit.get("many_s") is not None:
-            first = fit.get("many_first_s", fit["many_runs"][0]["gradient_wall_s"])
+            first, again = _first_and_again(fit["many_runs"])
             out["18-parameter fit first run <= 60 s"] = first <= TARGETS["many_s"]
-            again = fit.get("many_again_s", max((x["gradient_wall_s"] for x in fit["many_runs"][1:]), default=None))
             if again is not None:
                 out["18-parameter fit again <= 60 s"] = again <= TARGETS["many_s"]
             out["18-parameter fit >= 5x less wall than CMA-ES"] = _five_times_less_than_cma(fit)
     return out
+
+
+def _first_and_again(runs: list[dict]) -> tuple[float, float | None]:
+    """The 18-parameter fit's first run (the first seed's: it makes the builds, the cache holding only
+    the McPherson runs') and the slowest of the later ones (None with one seed), wall seconds."""
+    return runs[0]["gradient_wall_s"], max((r["gradient_wall_s"] for r in runs[1:]), default=None)
 
 
 def _five_times_less_than_cma(fit: dict) -> bool | None:

@@ -452,9 +452,10 @@ class StretchLoss:
         return self._passive
 
     def _start_passive_build(self) -> None:
-        """With ``compile="aot"``, before the first forward-mode evaluation: where the reflexes-off
-        runs have no stored build, start making it in a child process (:class:`~torchelbow.sim.child.ChildProcess`) while
-        this one builds the forward-mode step; :attr:`passive` waits for it and then loads it.
+        """With ``compile="aot"``, before the first evaluation through a build: where the reflexes-off
+        runs have no stored build, start making it in a child process
+        (:class:`~torchelbow.sim.child.ChildProcess`) while this one builds its gradient's step
+        (forward mode's, or the pair with gradients); :attr:`passive` waits for it and then loads it.
         Each build is mostly one thread (Inductor's lowering, then g++), so on two cores a first
         fit takes about the longer build instead of both. Where the build is stored, the terms are
         computed here at once (≈ 0.2 s: a child would cost seconds of imports); where it was

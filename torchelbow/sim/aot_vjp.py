@@ -248,6 +248,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
     layout = _Layout(base, carry, len(slots), len(fields))
     slot_values = [aot._dense(x.detach()) for x in slots]
     records = aot_jvp._records(plant, ctl, base, carry, times, fields, _WHAT)
+    recorded = [[list(shape), str(dtype)] for shape, dtype in records]  # as the record and the loader keep them
     n = aot.CHUNK_STEPS
     dev = state.q.device
     step_times = aot._padded(times, n)
@@ -285,7 +286,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
                 in_child = child is not None and child.wait() and tmp_adjoint.is_file()
                 if not in_child:
                     _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, options)
-                steps = AotReverseSteps(aot.AotStep(tmp_forward, base, dev, {"records": [[list(s), str(d)] for s, d in records]}),
+                steps = AotReverseSteps(aot.AotStep(tmp_forward, base, dev, {"records": recorded}),
                                         aot.AotStep(tmp_adjoint, base, dev, {}), layout)
                 info = _verify(steps, plant, ctl, rebuild, layout, carry, slot_values, times, fields)
                 os.replace(tmp_adjoint, adjoint)
@@ -297,7 +298,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
     info.update(built_s=time.perf_counter() - t0, forward_built_s=forward_s, adjoint_in_child=in_child,
                 torch=torch.__version__,
                 batch=int(state.q.shape[0]), dtype=str(state.q.dtype), device=str(dev), fields=list(fields),
-                reverse_mode=True, slots=len(slots), records=[[list(shape), str(dtype)] for shape, dtype in records],
+                reverse_mode=True, slots=len(slots), records=recorded,
                 built=time.strftime("%Y-%m-%dT%H:%M:%S"))
     meta.write_text(json.dumps(info, indent=1))  # last: a pair without its record is not found
     return find_builds(key, state, ctl_state, monitor, len(slots), dev)
@@ -395,7 +396,7 @@ class _Run:
 
     def forward(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         T, N, P = self.T, aot.CHUNK_STEPS, self.padded
-        outs = [torch.zeros((P, *shape), dtype=dtype, device=self.dev) for shape, dtype in self.steps.records]
+        outs = [torch.empty((P, *shape), dtype=dtype, device=self.dev) for shape, dtype in self.steps.records]
         self.store = [torch.empty((P, *x.shape), dtype=x.dtype, device=self.dev) for x in self.carry]
         k = torch.zeros((), dtype=torch.long, device=self.dev)
         carry = self.carry

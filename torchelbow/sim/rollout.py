@@ -277,7 +277,6 @@ def _run_aot(plant, ctl, state, ctl_state, monitor, times, controls, fields, pro
     first_ctrl = None if controls is None else controls[:, 0]
     reverse = engine.differentiable_step(plant, ctl, state, ctl_state, monitor, times[0], first_ctrl)
     slots: list[torch.Tensor] = []  # the configuration's dual tensors (tangents to carry) or, reverse, grad ones
-    forward_mode = False
     try:
         key = aot.fingerprint(plant, ctl, state, ctl_state, monitor, fields, controls, slots, reverse=reverse)
         forward_mode = not reverse and aot.is_forward_mode(slots, state, ctl_state, monitor)
