@@ -550,6 +550,34 @@ def test_without_its_forward_mode_build_the_loss_takes_autograd_gradients(genera
                            eager.grid_rmse(torch.tensor(values, dtype=torch.float64)))
 
 
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_rollouts_without_gradient_whose_build_is_gone_run_eagerly_saying_why(generator, tmp_path, monkeypatch,
+                                                                               mode):
+    """After an ``"aot"`` fit (here: a loss that records a build of 2 sets, forward mode or the
+    reverse-mode pair), the rollouts without gradient (``grid_rmse``) go through that build; where
+    it cannot be loaded or made any more (its cache cleared and no compiler), they say so and run
+    once eagerly without gradient — the eager loss' numbers bit for bit — instead of raising."""
+    from torchelbow.sim import aot, aot_jvp, aot_vjp
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+
+    def no_compiler(*args, **kwargs):
+        raise aot.AotUnavailable("the step could not be compiled ahead of time (test: no compiler)")
+
+    for module in (aot, aot_jvp, aot_vjp):
+        monkeypatch.setattr(module, "build", no_compiler)
+    ref = _generate(generator, [1.8, 0.25])
+    make = lambda compile: StretchLoss(_curves(ref), generator.parameters, generator.base, SHORT,  # noqa: E731
+                                       plant=generator.plant, compile=compile, passive=generator.passive)
+    eager, loss = make(False), make("aot")
+    setattr(loss, f"_{mode}_mode_sets", 2)  # as an evaluation through the build leaves it
+    sets = torch.tensor([[2.2, 0.2], [1.4, 0.3], [1.9, 0.28]], dtype=torch.float64)
+    with pytest.warns(AotFallbackWarning, match=r"test: no compiler.*rollouts without gradient run eagerly"):
+        grid = loss.grid_rmse(sets)
+    grid_ref = eager.grid_rmse(sets)
+    assert len(set(grid_ref.tolist())) == 3 and torch.equal(grid, grid_ref), (grid, grid_ref)
+
+
 def test_a_child_build_that_fails_or_cannot_start_leaves_the_work_to_the_parent(caplog):
     """The child that builds a loss' reflexes-off runs is best effort: one that fails is reported
     at DEBUG with its error, one that cannot be started (an unpicklable loss) is not started, and

@@ -598,21 +598,32 @@ class StretchLoss:
         values = values.detach()
         S = self._forward_mode_sets or self._reverse_mode_sets
         if S is None or any(p.is_delay for p in self.parameters):
-            with torch.no_grad():
-                return [(self.simulate(values, compile=False), values.shape[0])]
+            return self._eager_runs_without_gradient(values)
         runs = []
-        for group in values.split(S):
-            n = group.shape[0]
-            padded = torch.cat([group, group[-1:].expand(S - n, -1)])
-            if self._forward_mode_sets is not None:
-                with torch.no_grad(), forward_ad.dual_level():
-                    res = self._simulate_replicas(padded)
-            else:  # the build pair's forward step (its inputs are values that require grad); no backward
-                with torch.enable_grad():
-                    res = self.simulate(padded.requires_grad_(True), aot_fallback=False)
-                res = replace(res, record=res.record.detach())
-            runs.append((res, n))  # out of the dual level: its tensors are plain again
+        try:
+            for group in values.split(S):
+                n = group.shape[0]
+                padded = torch.cat([group, group[-1:].expand(S - n, -1)])
+                if self._forward_mode_sets is not None:
+                    with torch.no_grad(), forward_ad.dual_level():
+                        res = self._simulate_replicas(padded, aot_fallback=False)
+                else:  # the build pair's forward step (its inputs are values that require grad); no backward
+                    with torch.enable_grad():
+                        res = self.simulate(padded.requires_grad_(True), aot_fallback=False)
+                    res = replace(res, record=res.record.detach())
+                runs.append((res, n))  # out of the dual level: its tensors are plain again
+        except AotUnavailable as exc:
+            # (the build gone since the fit, e.g. its cache cleared): eager forward mode or an eager
+            # rollout with gradients would cost many times one plain eager run of every set
+            warnings.warn(f"compile='aot': {exc}; the rollouts without gradient run eagerly instead",
+                          AotFallbackWarning, stacklevel=3)
+            return self._eager_runs_without_gradient(values)
         return runs
+
+    def _eager_runs_without_gradient(self, values: torch.Tensor) -> list[tuple[StretchResult, int]]:
+        """All S sets of ``values`` (S, P) in one eager no-grad rollout (:meth:`_runs_without_gradient`)."""
+        with torch.no_grad():
+            return [(self.simulate(values, compile=False), values.shape[0])]
 
     def reflex_curves(self, values: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray]]:
         """Simulated ``T_s`` vs angle on the ramp, per trial (parameter set-major), for plotting
