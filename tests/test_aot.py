@@ -99,6 +99,36 @@ def test_small_batches_build_serial_code_whose_key_ignores_the_thread_count(monk
     monkeypatch.setattr(aot, "MIN_BATCH_PER_THREAD", 1)  # the same batch now builds on the threads it has
     assert _key(small) != keys[1]
 
+def test_stack_buffers_are_kept_within_their_budget(tmp_path, monkeypatch):
+    """``compile_package``: a small batch's intermediate buffers are arrays on the stack, counted from
+    the package's generated code; one that would declare more than STACK_MAX_BYTES is compiled
+    again with per-call buffers; both give the same numbers. Above STACK_MAX_BATCH trials the
+    buffers are allocated per call from the start, and the key says which."""
+    import torch._inductor
+
+    class Step(torch.nn.Module):
+        def forward(self, x, w):
+            s = torch.sin(x).sum(dim=0)  # a reduction whose result a second loop reads: a buffer
+            return torch.cos(x * s) * s.max() + w.sum()
+
+    x = torch.randn(8, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    w = torch.ones(5, 5, dtype=torch.float64)
+    exported = torch.export.export(Step(), (x, w), strict=False)
+    on_stack, on_heap = tmp_path / "stack.pt2", tmp_path / "heap.pt2"
+    aot.compile_package(exported, on_stack, 8)
+    size = aot.stack_bytes(on_stack)
+    assert size is not None and size >= 5 * 8, size  # at least the (5,) float64 sums
+    monkeypatch.setattr(aot, "STACK_MAX_BYTES", size - 1)
+    aot.compile_package(exported, on_heap, 8)
+    assert aot.stack_bytes(on_heap) == 0
+    expected = Step()(x, w)
+    for package in (on_stack, on_heap):
+        torch.testing.assert_close(torch._inductor.aoti_load_package(str(package))(x, w), expected,
+                                   rtol=1e-12, atol=1e-12)
+    assert aot._inductor_options(aot.STACK_MAX_BATCH)["aot_inductor.allow_stack_allocation"]
+    assert not aot._inductor_options(aot.STACK_MAX_BATCH + 1)["aot_inductor.allow_stack_allocation"]
+
+
 def test_the_key_covers_the_sources_the_step_runs_not_the_cli(monkeypatch, tmp_path):
     """An edit to the step's parts (sim, model, control, and the parts whose code the configuration
     holds) is a new key; an edit to the CLI, the figures or the outputs is not."""
@@ -333,6 +363,7 @@ def test_a_build_is_made_once_loaded_by_a_new_process_without_compiling_and_matc
     n_steps = len(runs[0]["torque"][0])
     assert info["verified_steps"] == min(aot.VERIFY_STEPS, n_steps) and info["batch"] == 3
     assert 0 <= info["max_abs_diff"] < 1e-9
+    assert 0 < info["stack_bytes"] <= aot.STACK_MAX_BYTES  # its buffers on the stack (a batch of 3)
     assert runs[0]["inductor_imported"] and not runs[1]["inductor_imported"]
     assert runs[1]["torque"] == runs[0]["torque"] and runs[1]["force"] == runs[0]["force"]
     torch.testing.assert_close(torch.tensor(runs[1]["torque"]), torch.tensor(runs[1]["eager_torque"]),

@@ -88,6 +88,13 @@ def _suptitle(fig: Figure, text: str, fontsize: float = 11) -> None:
     fig.suptitle(text, fontsize=fontsize, y=1 - 0.1 / fig.get_size_inches()[1], va="top")
 
 
+def _title(ax, text: str, **kw) -> None:
+    """An axes title at the axes' top (y = 1). Left to matplotlib (y = None), the title is placed by
+    measuring the x axis' and y axis' tick labels again at every draw (≈ 7 % of the paper figures'
+    time); with the x ticks at the bottom, as on every axes here, it lands at y = 1 all the same."""
+    ax.set_title(text, y=1.0, **kw)
+
+
 def _bottom_legend(fig: Figure, handles, labels, ncol: int) -> None:
     """A figure legend centred below the panels (in the room :func:`_panel_grid` left for it)."""
     fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, 0.005), ncol=ncol, fontsize=8,
@@ -194,7 +201,7 @@ def plot_torque_angle_grid(an: StretchAnalysis, path: Path, *, quantity: str = "
                             bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.0))
             else:
                 ax.text(0.5, 0.5, "not simulated", ha="center", va="center", transform=ax.transAxes, color="0.5")
-            ax.set_title(f"{model}, G = {g:g}, λ = {threshold:g}", fontsize=10)
+            _title(ax, f"{model}, G = {g:g}, λ = {threshold:g}", fontsize=10)
             if j == 0:
                 ax.set_ylabel(ylab, fontsize=9)
             if i == len(models) - 1:
@@ -295,7 +302,7 @@ def plot_fig3(an: StretchAnalysis, path: Path, *, models: Sequence[str] = FIG3_M
             _flag_saturated(ax, an, idx, colors)
             ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
             ax.grid(alpha=0.3)
-            ax.set_title(f"({next(letters)}) {model}, G = {g:g}" + (" vs time" if vs_time else ""), fontsize=9)
+            _title(ax, f"({next(letters)}) {model}, G = {g:g}" + (" vs time" if vs_time else ""), fontsize=9)
             if j == 0:
                 ax.set_ylabel("reflex torque $T_s$ [N·m]", fontsize=8)
             if i == len(models) - 1:
@@ -330,7 +337,7 @@ def plot_fig4(an: StretchAnalysis, path: Path, *, muscle: str = "BIClong", veloc
             ramp_end = float(an.result.ramp_end_s[idx[0]])
         ax.axvspan(an.result.ramp_start_s, ramp_end, color="0.92", zorder=0)
         ax.set_ylim(-0.03, 1.05)
-        ax.set_title(f"{muscle}, {velocity_deg_s:g} °/s, G = {g:g}", fontsize=10)
+        _title(ax, f"{muscle}, {velocity_deg_s:g} °/s, G = {g:g}", fontsize=10)
         ax.set_xlabel("time [s]", fontsize=9)
         ax.set_ylabel("excitation / activation [0–1]", fontsize=9)
         ax.grid(alpha=0.3)
@@ -374,7 +381,7 @@ def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
     ax.axhline(0.0, color="0.7", lw=0.6, zorder=0)
     ax.set_xlabel("elbow angle θ [deg] (180 = extended)")
     ax.set_ylabel("reflex torque $T_s$ [N·m]")
-    ax.set_title(f"Fig. 5 — hybrid model at {velocity_deg_s:g} °/s vs patient data" + _profile_title(an),
+    _title(ax, f"Fig. 5 — hybrid model at {velocity_deg_s:g} °/s vs patient data" + _profile_title(an),
                  fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
@@ -460,8 +467,8 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
             k = int(np.argmax(ts >= an.settings["onset_fraction"] * m.peak_reflex_torque_nm))
             ax2.plot(an.ramp_angle_deg[b][k], ts[k], "v", color=colors[m.velocity_deg_s], ms=6)
     ax1.legend(fontsize=7)
-    ax2.set_title("reflex torque $T_s$ (▼ onset)", fontsize=9)
-    ax1.set_title("robot torque during the stretch", fontsize=9)
+    _title(ax2, "reflex torque $T_s$ (▼ onset)", fontsize=9)
+    _title(ax1, "robot torque during the stretch", fontsize=9)
     _suptitle(fig, title, fontsize=10)
     files.append(_save(fig, out_dir / "torque_angle.png", dpi))
     done(files[-1].name)
@@ -479,7 +486,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
     ax.set_ylabel(_total_label(an))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=9)
+    _title(ax, title, fontsize=9)
     files.append(_save(fig, out_dir / "torque_time.png", dpi))
     done(files[-1].name)
 
@@ -493,7 +500,7 @@ def stretch_figures(an: StretchAnalysis, out_dir: Path, trials: Sequence[int] | 
             ax.plot(s["t"], s["excitation"][:, k], color=colors[an.metrics[b].velocity_deg_s], lw=1.0,
                     label=_vlabel(an.metrics[b].velocity_deg_s))
         ax.set_ylim(-0.03, 1.05)
-        ax.set_title(f"{name} excitation", fontsize=10)
+        _title(ax, f"{name} excitation", fontsize=10)
         ax.set_xlabel("time [s]")
         ax.set_ylabel("excitation [0–1]")
         ax.grid(alpha=0.3)
@@ -524,7 +531,7 @@ def plot_fit(curves, fitted, initial, result, path: Path, dpi: int = DPI, profil
         ax.plot(a_fit, t_fit, "-", color=col, lw=2, label=f"fitted {_vlabel(c.velocity_deg_s)}")
         ax.plot(a_init, t_init, ":", color=col, lw=1.2, label=f"initial {_vlabel(c.velocity_deg_s)}")
     params = ", ".join(f"{k} = {v:.3g}" for k, v in result.params.items())
-    ax.set_title(f"fit ({profile} profile): {params}\n"
+    _title(ax, f"fit ({profile} profile): {params}\n"
                  f"RMSE = {result.rmse_nm:.2f} N·m (initial {result.initial_rmse_nm:.2f} N·m)",
                  fontsize=9)
     ax.set_xlabel("elbow angle [deg] (180 = extended)")

@@ -42,10 +42,12 @@ import logging
 import os
 import pickle
 import platform
+import re
 import tempfile
 import time
 import types
 import warnings
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -55,7 +57,8 @@ import torch
 from torchelbow.sim import engine
 from torchelbow.sim.state import PlantState
 
-__all__ = ["is_dual", "is_forward_mode", "AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "CHUNK_STEPS",
+__all__ = ["is_dual", "is_forward_mode", "AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "STACK_MAX_BATCH",
+           "STACK_MAX_BYTES", "CHUNK_STEPS", "stack_bytes", "compile_package",
            "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep", "find_build", "build", "aot_rollout"]
 
 log = logging.getLogger("torchelbow")
@@ -73,6 +76,15 @@ VERIFY_RTOL = {torch.float64: 1e-9, torch.float32: 1e-3}
 AOT_OPTIONS: dict = {}
 #: trials per thread below which a build runs on fewer threads (see :func:`build_threads`)
 MIN_BATCH_PER_THREAD = 128
+#: trials up to which a build's intermediate buffers are arrays on the stack of the calling thread
+#: (AOTInductor's ``allow_stack_allocation``) instead of tensors allocated at every call: at a fit's
+#: batch the allocations were most of a step (batch 12, float64, 1100 steps of the benchmark's
+#: backward problem: forward 49 → 27 ms, forward + backward through the build pair 171 → 117 ms);
+#: at the paper sweep's 144 trials they are not (0.95 s either way)
+STACK_MAX_BATCH = 512
+#: the most stack a build's generated code may declare for those buffers (a thread's stack is
+#: commonly 8 MiB); one that declares more is compiled again with its buffers allocated per call
+STACK_MAX_BYTES = 1 << 20
 
 #: the libraries whose code a step may run, their versions part of every key
 _LIBRARIES = ("torch", "numpy", "mujoco", "pytorch_kinematics")
@@ -256,7 +268,43 @@ def build_threads(batch: int) -> int:
 
 
 def _inductor_options(batch: int) -> dict:
-    return {"cpp.threads": build_threads(batch), **AOT_OPTIONS}
+    return {"cpp.threads": build_threads(batch), "aot_inductor.allow_stack_allocation": batch <= STACK_MAX_BATCH,
+            **AOT_OPTIONS}
+
+
+#: sizes of the C++ element types of the stack buffers AOTInductor declares (``<type> <name>_storage[<n>];``)
+_CPP_SIZES = {"double": 8, "float": 4, "int64_t": 8, "int32_t": 4, "int16_t": 2, "int8_t": 1, "uint8_t": 1, "bool": 1,
+              "half": 2, "bfloat16": 2, "c10::Half": 2, "c10::BFloat16": 2}
+_STACK_BUFFER = re.compile(r"^\s*([\w:]+) \w+_storage\[(\d+)\];", re.M)
+
+
+def stack_bytes(package: Path) -> int | None:
+    """Bytes of the stack buffers the generated code of ``package`` declares (0 for one whose buffers
+    are all allocated per call), or ``None`` where the package holds no wrapper source to read."""
+    with zipfile.ZipFile(package) as z:
+        sources = [n for n in z.namelist() if n.endswith(".wrapper.cpp")]
+        if not sources:
+            return None
+        text = "\n".join(z.read(n).decode("utf-8", "replace") for n in sources)
+    return sum(int(n) * _CPP_SIZES.get(t, 8) for t, n in _STACK_BUFFER.findall(text))
+
+
+def compile_package(exported, package: Path, batch: int) -> None:
+    """AOTInductor's package of ``exported`` (a ``batch``-trial step) at ``package``, with the options of
+    :func:`_inductor_options`; compiled again with per-call buffers where its stack buffers would
+    exceed :data:`STACK_MAX_BYTES` (or cannot be counted)."""
+    import torch._inductor  # (binds the local name torch: first, before any use)
+
+    options = _inductor_options(batch)
+    torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
+    if options["aot_inductor.allow_stack_allocation"]:
+        size = stack_bytes(package)
+        if size is None or size > STACK_MAX_BYTES:
+            log.debug("torchelbow: a %d-trial build declares %s bytes of stack buffers (at most %d): compiled again "
+                      "with its buffers allocated per call", batch, size, STACK_MAX_BYTES)
+            torch._inductor.aoti_compile_and_package(exported, package_path=str(package),
+                                                     inductor_configs={**options,
+                                                                       "aot_inductor.allow_stack_allocation": False})
 
 
 def _meta(x: torch.Tensor) -> tuple:
@@ -280,7 +328,7 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     head = {
         "format": AOT_FORMAT, "torch": torch.__version__, "libraries": _versions(),
         "machine": platform.machine(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "options": sorted(_inductor_options(state.q.shape[0]).items()),
+        "options": sorted(_inductor_options(state.q.shape[0]).items()), "stack_max_bytes": STACK_MAX_BYTES,
         "fields": list(fields), "carry": [_meta(x) for x in _carry(layout, state, ctl_state, monitor)],
         "ctl_state_spec": str(layout.spec), "others": repr(sorted(layout.others.items())),
         "controls": None if controls is None else _meta(controls),
@@ -495,10 +543,10 @@ def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, tim
             exported = torch.export.export(module, tuple(example), strict=False)
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_package = Path(tmp) / "step.pt2"
-                torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp_package),
-                                                         inductor_configs=_inductor_options(state.q.shape[0]))
+                compile_package(exported, tmp_package, state.q.shape[0])
                 step = AotStep(tmp_package, layout, state.q.device, {})
                 info = _verify(step, plant, ctl, layout, carry, times, controls, fields)
+                info["stack_bytes"] = stack_bytes(tmp_package)
                 os.replace(tmp_package, package)
     except AotUnavailable:
         raise

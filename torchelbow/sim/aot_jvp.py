@@ -235,7 +235,6 @@ def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, time
 
 
 def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> aot.AotStep:
-    import torch._inductor  # (binds the local name torch: first, before any use)
     from torch.fx.experimental.proxy_tensor import make_fx
 
     base, carry, d_carry = _start(state, ctl_state, monitor)
@@ -267,10 +266,10 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
             exported = torch.export.export(graph, tuple(example), strict=False)
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_package = Path(tmp) / "step.pt2"
-                torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp_package),
-                                                         inductor_configs=aot._inductor_options(state.q.shape[0]))
+                aot.compile_package(exported, tmp_package, state.q.shape[0])
                 step = aot.AotStep(tmp_package, base, dev, {"records": [[list(s), str(d)] for s, d in records]})
                 info = _verify(step, plant, ctl, layout, carry, d_carry, slots, times, fields)
+                info["stack_bytes"] = aot.stack_bytes(tmp_package)
                 os.replace(tmp_package, package)
     except aot.AotUnavailable:
         raise

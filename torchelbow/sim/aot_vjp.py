@@ -218,29 +218,28 @@ def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, time
         raise
 
 
-def _compile(fn: Callable, example: list[torch.Tensor], package: Path, options: dict) -> None:
-    """``fn`` of ``example`` traced (``make_fx``), exported and compiled by AOTInductor (``options``)
-    into ``package``."""
-    import torch._inductor  # (binds the local name torch: first, before any use)
+def _compile(fn: Callable, example: list[torch.Tensor], package: Path, batch: int) -> None:
+    """``fn`` of ``example`` traced (``make_fx``), exported and compiled by AOTInductor into ``package``
+    (:func:`~torchelbow.sim.aot.compile_package`: the options of a ``batch``-trial build)."""
     from torch.fx.experimental.proxy_tensor import make_fx
 
     graph = make_fx(fn)(*[x.clone() for x in example])  # make_fx writes into its (real) example: copies
     graph.graph.eliminate_dead_code()  # autograd's own checks answered while tracing: nodes without users
     graph.recompile()
     exported = torch.export.export(graph, tuple(example), strict=False)
-    torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
+    aot.compile_package(exported, package, batch)
 
 
 def _compile_adjoint(job: tuple) -> None:
     """A child process' work (:class:`~torchelbow.sim.child.ChildProcess`): the adjoint step's
     package, compiled while the parent compiles the forward step."""
-    plant, rebuild, layout, fields, carry, slot_values, times, example, package, options = job
+    plant, rebuild, layout, fields, carry, slot_values, times, example, package, batch = job
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # one eager step first, as in the parent: it fills the plant's term caches (not pickled), which
         # the trace then reads as constants instead of deriving them from values
         aot_jvp._records(plant, rebuild(slot_values), layout.base, carry, times, fields, _WHAT)
-        _compile(_adjoint_step(plant, rebuild, layout, fields), example, Path(package), options)
+        _compile(_adjoint_step(plant, rebuild, layout, fields), example, Path(package), batch)
 
 
 def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> AotReverseSteps:
@@ -271,7 +270,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             rebuild = aot_jvp._Rebuild(ctl, slots)
-            options = aot._inductor_options(state.q.shape[0])
+            batch = int(state.q.shape[0])
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_forward, tmp_adjoint = Path(tmp) / "forward.pt2", Path(tmp) / "adjoint.pt2"
                 # each compilation is mostly one thread: with a second core the adjoint is compiled in a
@@ -279,16 +278,17 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
                 child = None
                 if (os.cpu_count() or 1) > 1:
                     job = (plant, rebuild, layout, fields, carry, slot_values, times[:1], adjoint_example,
-                           str(tmp_adjoint), options)
+                           str(tmp_adjoint), batch)
                     child = ChildProcess.start(_compile_adjoint, job, "the adjoint step")
-                _compile(_forward_step(plant, rebuild, layout, fields), forward_example, tmp_forward, options)
+                _compile(_forward_step(plant, rebuild, layout, fields), forward_example, tmp_forward, batch)
                 forward_s = time.perf_counter() - t0
                 in_child = child is not None and child.wait() and tmp_adjoint.is_file()
                 if not in_child:
-                    _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, options)
+                    _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, batch)
                 steps = AotReverseSteps(aot.AotStep(tmp_forward, base, dev, {"records": recorded}),
                                         aot.AotStep(tmp_adjoint, base, dev, {}), layout)
                 info = _verify(steps, plant, ctl, rebuild, layout, carry, slot_values, times, fields)
+                info.update(stack_bytes=aot.stack_bytes(tmp_forward), adjoint_stack_bytes=aot.stack_bytes(tmp_adjoint))
                 os.replace(tmp_adjoint, adjoint)
                 os.replace(tmp_forward, package)
     except aot.AotUnavailable:
