@@ -103,7 +103,8 @@ def test_stack_buffers_are_kept_within_their_budget(tmp_path, monkeypatch):
     """``compile_package``: a small batch's intermediate buffers are arrays on the stack, counted from
     the package's generated code; one that would declare more than STACK_MAX_BYTES is compiled
     again with per-call buffers; both give the same numbers. Above STACK_MAX_BATCH trials the
-    buffers are allocated per call from the start, and the key says which."""
+    buffers are allocated per call from the start, and so are they where the batch's expected bytes
+    exceed the budget."""
     import torch._inductor
 
     class Step(torch.nn.Module):
@@ -115,18 +116,19 @@ def test_stack_buffers_are_kept_within_their_budget(tmp_path, monkeypatch):
     w = torch.ones(5, 5, dtype=torch.float64)
     exported = torch.export.export(Step(), (x, w), strict=False)
     on_stack, on_heap = tmp_path / "stack.pt2", tmp_path / "heap.pt2"
-    aot.compile_package(exported, on_stack, 8)
+    aot.compile_package(exported, on_stack, 8, 64)
     size = aot.stack_bytes(on_stack)
     assert size is not None and size >= 5 * 8, size  # at least the (5,) float64 sums
     monkeypatch.setattr(aot, "STACK_MAX_BYTES", size - 1)
-    aot.compile_package(exported, on_heap, 8)
+    aot.compile_package(exported, on_heap, 8, 64)
     assert aot.stack_bytes(on_heap) == 0
     expected = Step()(x, w)
     for package in (on_stack, on_heap):
         torch.testing.assert_close(torch._inductor.aoti_load_package(str(package))(x, w), expected,
                                    rtol=1e-12, atol=1e-12)
-    assert aot._inductor_options(aot.STACK_MAX_BATCH)["aot_inductor.allow_stack_allocation"]
-    assert not aot._inductor_options(aot.STACK_MAX_BATCH + 1)["aot_inductor.allow_stack_allocation"]
+    n = aot.STACK_MAX_BATCH
+    assert aot.stack_first(n, aot.STACK_MAX_BYTES // n) and not aot.stack_first(n + 1, 1)
+    assert not aot.stack_first(n, aot.STACK_MAX_BYTES // n + 1)  # expected over the budget: heap at once
 
 
 def test_the_key_covers_the_sources_the_step_runs_not_the_cli(monkeypatch, tmp_path):

@@ -461,6 +461,7 @@ def test_a_forward_mode_aot_loss_gives_the_autograd_gradient(fit_cache, monkeypa
     (info,) = [b for b in builds if b.get("forward_mode")]
     assert info["slots"] > 0 and info["batch"] == 2 * 2 * 2  # parameters × sets × curves
     assert info["verified_steps"] > 0 and info["verified_random_tangent_steps"] == info["verified_steps"]
+    assert info["stack_bytes"] > 0
 
 
 def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, tmp_path, monkeypatch):
@@ -516,6 +517,7 @@ def test_a_reverse_mode_aot_loss_gives_the_autograd_gradient(fit_cache, tmp_path
     assert info["slots"] > 0 and info["batch"] == 2 * 2  # sets × curves: the values are not replicated
     assert info["verified_steps"] > 0 and 0 <= info["max_abs_diff"] < 1e-9
     assert info["adjoint_in_child"] == ((os.cpu_count() or 1) > 1)  # compiled beside the forward step
+    assert info["stack_bytes"] > 0 and info["adjoint_stack_bytes"] > 0  # a small batch's buffers on the stack
     assert len(list((cache / "torchelbow-aot").glob("*.adjoint.pt2"))) == 1
 
 

@@ -58,7 +58,8 @@ from torchelbow.sim import engine
 from torchelbow.sim.state import PlantState
 
 __all__ = ["is_dual", "is_forward_mode", "AOT_FORMAT", "VERIFY_STEPS", "VERIFY_RTOL", "AOT_OPTIONS", "MIN_BATCH_PER_THREAD", "STACK_MAX_BATCH",
-           "STACK_MAX_BYTES", "CHUNK_STEPS", "stack_bytes", "compile_package",
+           "STACK_MAX_BYTES", "STACK_BYTES_PER_TRIAL", "CHUNK_STEPS", "stack_first", "stack_bytes",
+           "compile_package",
            "build_threads", "AotUnavailable", "fingerprint", "aot_dir", "AotStep", "find_build", "build", "aot_rollout"]
 
 log = logging.getLogger("torchelbow")
@@ -76,15 +77,18 @@ VERIFY_RTOL = {torch.float64: 1e-9, torch.float32: 1e-3}
 AOT_OPTIONS: dict = {}
 #: trials per thread below which a build runs on fewer threads (see :func:`build_threads`)
 MIN_BATCH_PER_THREAD = 128
-#: trials up to which a build's intermediate buffers are arrays on the stack of the calling thread
+#: trials up to which a build's intermediate buffers may be arrays on the stack of the calling thread
 #: (AOTInductor's ``allow_stack_allocation``) instead of tensors allocated at every call: at a fit's
-#: batch the allocations were most of a step (batch 12, float64, 1100 steps of the benchmark's
-#: backward problem: forward 49 → 27 ms, forward + backward through the build pair 171 → 117 ms);
-#: at the paper sweep's 144 trials they are not (0.95 s either way)
+#: batch those allocations were most of a step (the benchmark's backward problem, batch 12, float64,
+#: 1100 steps, side by side: forward 52–56 → 30–32 ms, forward + backward through the build pair
+#: 201–223 → 119–121 ms); at the paper sweep's 144 trials they are not (0.95 s either way)
 STACK_MAX_BATCH = 512
 #: the most stack a build's generated code may declare for those buffers (a thread's stack is
 #: commonly 8 MiB); one that declares more is compiled again with its buffers allocated per call
 STACK_MAX_BYTES = 1 << 20
+#: stack bytes per trial a plain build's buffers take (measured 1.40–1.47 KB at batch 2 and 12, float64):
+#: a batch expected above :data:`STACK_MAX_BYTES` is compiled with per-call buffers from the start
+STACK_BYTES_PER_TRIAL = 2048
 
 #: the libraries whose code a step may run, their versions part of every key
 _LIBRARIES = ("torch", "numpy", "mujoco", "pytorch_kinematics")
@@ -268,8 +272,13 @@ def build_threads(batch: int) -> int:
 
 
 def _inductor_options(batch: int) -> dict:
-    return {"cpp.threads": build_threads(batch), "aot_inductor.allow_stack_allocation": batch <= STACK_MAX_BATCH,
-            **AOT_OPTIONS}
+    return {"cpp.threads": build_threads(batch), **AOT_OPTIONS}
+
+
+def stack_first(batch: int, bytes_per_trial: int) -> bool:
+    """Whether a ``batch``-trial build whose buffers take about ``bytes_per_trial`` each is compiled
+    with them on the stack (:data:`STACK_MAX_BATCH`, :data:`STACK_MAX_BYTES`)."""
+    return batch <= STACK_MAX_BATCH and batch * bytes_per_trial <= STACK_MAX_BYTES
 
 
 #: sizes of the C++ element types of the stack buffers AOTInductor declares (``<type> <name>_storage[<n>];``)
@@ -289,15 +298,16 @@ def stack_bytes(package: Path) -> int | None:
     return sum(int(n) * _CPP_SIZES.get(t, 8) for t, n in _STACK_BUFFER.findall(text))
 
 
-def compile_package(exported, package: Path, batch: int) -> None:
+def compile_package(exported, package: Path, batch: int, bytes_per_trial: int) -> None:
     """AOTInductor's package of ``exported`` (a ``batch``-trial step) at ``package``, with the options of
-    :func:`_inductor_options`; compiled again with per-call buffers where its stack buffers would
-    exceed :data:`STACK_MAX_BYTES` (or cannot be counted)."""
+    :func:`_inductor_options` and its buffers on the stack where :func:`stack_first` says so; compiled
+    again with per-call buffers where they would exceed :data:`STACK_MAX_BYTES` (or cannot be counted)."""
     import torch._inductor  # (binds the local name torch: first, before any use)
 
-    options = _inductor_options(batch)
+    stack = stack_first(batch, bytes_per_trial)
+    options = {**_inductor_options(batch), "aot_inductor.allow_stack_allocation": stack}
     torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
-    if options["aot_inductor.allow_stack_allocation"]:
+    if stack:
         size = stack_bytes(package)
         if size is None or size > STACK_MAX_BYTES:
             log.debug("torchelbow: a %d-trial build declares %s bytes of stack buffers (at most %d): compiled again "
@@ -328,7 +338,7 @@ def fingerprint(plant, ctl, state: PlantState, ctl_state: Any, monitor, fields: 
     head = {
         "format": AOT_FORMAT, "torch": torch.__version__, "libraries": _versions(),
         "machine": platform.machine(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "options": sorted(_inductor_options(state.q.shape[0]).items()), "stack_max_bytes": STACK_MAX_BYTES,
+        "options": sorted(_inductor_options(state.q.shape[0]).items()), "stack": [STACK_MAX_BATCH, STACK_MAX_BYTES],
         "fields": list(fields), "carry": [_meta(x) for x in _carry(layout, state, ctl_state, monitor)],
         "ctl_state_spec": str(layout.spec), "others": repr(sorted(layout.others.items())),
         "controls": None if controls is None else _meta(controls),
@@ -543,7 +553,7 @@ def _build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, tim
             exported = torch.export.export(module, tuple(example), strict=False)
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_package = Path(tmp) / "step.pt2"
-                compile_package(exported, tmp_package, state.q.shape[0])
+                compile_package(exported, tmp_package, state.q.shape[0], STACK_BYTES_PER_TRIAL)
                 step = AotStep(tmp_package, layout, state.q.device, {})
                 info = _verify(step, plant, ctl, layout, carry, times, controls, fields)
                 info["stack_bytes"] = stack_bytes(tmp_package)

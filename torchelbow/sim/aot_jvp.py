@@ -48,6 +48,10 @@ from torchelbow.sim.state import PlantState
 
 __all__ = ["build", "jvp_rollout"]
 
+#: stack bytes per trial of a forward-mode build's buffers (measured 5.7 KB at batch 8, float64; the
+#: tangents' replicas are trials): see :func:`torchelbow.sim.aot.stack_first`
+STACK_BYTES_PER_TRIAL = 6144
+
 
 def _with_tangents(layout: "_Layout", carry: list[torch.Tensor], d_carry: list[torch.Tensor]) -> list[torch.Tensor]:
     """``carry`` with its floating entries made dual tensors of tangents ``d_carry`` (current level)."""
@@ -266,7 +270,7 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
             exported = torch.export.export(graph, tuple(example), strict=False)
             with tempfile.TemporaryDirectory(dir=package.parent) as tmp:
                 tmp_package = Path(tmp) / "step.pt2"
-                aot.compile_package(exported, tmp_package, state.q.shape[0])
+                aot.compile_package(exported, tmp_package, state.q.shape[0], STACK_BYTES_PER_TRIAL)
                 step = aot.AotStep(tmp_package, base, dev, {"records": [[list(s), str(d)] for s, d in records]})
                 info = _verify(step, plant, ctl, layout, carry, d_carry, slots, times, fields)
                 info["stack_bytes"] = aot.stack_bytes(tmp_package)

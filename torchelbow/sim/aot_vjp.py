@@ -54,6 +54,10 @@ from torchelbow.sim.state import PlantState
 
 __all__ = ["build", "find_builds", "check_slots", "vjp_rollout", "AotReverseSteps"]
 
+#: stack bytes per trial of the forward step's and the adjoint step's buffers (measured 2.9 and 12.1 KB
+#: at batch 18, float64): see :func:`torchelbow.sim.aot.stack_first`
+FORWARD_STACK_BYTES_PER_TRIAL, ADJOINT_STACK_BYTES_PER_TRIAL = 3072, 12288
+
 
 # ----------------------------------------------------------------------------- the traced steps
 class _Layout(aot_jvp._SlotLayout):
@@ -218,16 +222,16 @@ def build(key: str, plant, ctl, state: PlantState, ctl_state: Any, monitor, time
         raise
 
 
-def _compile(fn: Callable, example: list[torch.Tensor], package: Path, batch: int) -> None:
+def _compile(fn: Callable, example: list[torch.Tensor], package: Path, batch: int, bytes_per_trial: int) -> None:
     """``fn`` of ``example`` traced (``make_fx``), exported and compiled by AOTInductor into ``package``
-    (:func:`~torchelbow.sim.aot.compile_package`: the options of a ``batch``-trial build)."""
+    (:func:`~torchelbow.sim.aot.compile_package`: a ``batch``-trial build)."""
     from torch.fx.experimental.proxy_tensor import make_fx
 
     graph = make_fx(fn)(*[x.clone() for x in example])  # make_fx writes into its (real) example: copies
     graph.graph.eliminate_dead_code()  # autograd's own checks answered while tracing: nodes without users
     graph.recompile()
     exported = torch.export.export(graph, tuple(example), strict=False)
-    aot.compile_package(exported, package, batch)
+    aot.compile_package(exported, package, batch, bytes_per_trial)
 
 
 def _compile_adjoint(job: tuple) -> None:
@@ -239,7 +243,8 @@ def _compile_adjoint(job: tuple) -> None:
         # one eager step first, as in the parent: it fills the plant's term caches (not pickled), which
         # the trace then reads as constants instead of deriving them from values
         aot_jvp._records(plant, rebuild(slot_values), layout.base, carry, times, fields, _WHAT)
-        _compile(_adjoint_step(plant, rebuild, layout, fields), example, Path(package), batch)
+        _compile(_adjoint_step(plant, rebuild, layout, fields), example, Path(package), batch,
+                 ADJOINT_STACK_BYTES_PER_TRIAL)
 
 
 def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> AotReverseSteps:
@@ -280,11 +285,13 @@ def _build(key, plant, ctl, state, ctl_state, monitor, times, fields, slots) -> 
                     job = (plant, rebuild, layout, fields, carry, slot_values, times[:1], adjoint_example,
                            str(tmp_adjoint), batch)
                     child = ChildProcess.start(_compile_adjoint, job, "the adjoint step")
-                _compile(_forward_step(plant, rebuild, layout, fields), forward_example, tmp_forward, batch)
+                _compile(_forward_step(plant, rebuild, layout, fields), forward_example, tmp_forward, batch,
+                         FORWARD_STACK_BYTES_PER_TRIAL)
                 forward_s = time.perf_counter() - t0
                 in_child = child is not None and child.wait() and tmp_adjoint.is_file()
                 if not in_child:
-                    _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, batch)
+                    _compile(_adjoint_step(plant, rebuild, layout, fields), adjoint_example, tmp_adjoint, batch,
+                             ADJOINT_STACK_BYTES_PER_TRIAL)
                 steps = AotReverseSteps(aot.AotStep(tmp_forward, base, dev, {"records": recorded}),
                                         aot.AotStep(tmp_adjoint, base, dev, {}), layout)
                 info = _verify(steps, plant, ctl, rebuild, layout, carry, slot_values, times, fields)
