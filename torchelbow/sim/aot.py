@@ -304,7 +304,9 @@ def compile_package(exported, package: Path, batch: int, bytes_per_trial: int) -
     again with per-call buffers where they would exceed :data:`STACK_MAX_BYTES` (or cannot be counted)."""
     import torch._inductor  # (binds the local name torch: first, before any use)
 
-    stack = stack_first(batch, bytes_per_trial)
+    args, kwargs = exported.example_inputs
+    on_cpu = all(x.device.type == "cpu" for x in [*args, *kwargs.values()] if isinstance(x, torch.Tensor))
+    stack = on_cpu and stack_first(batch, bytes_per_trial)  # (stack buffers are a CPU build's)
     options = {**_inductor_options(batch), "aot_inductor.allow_stack_allocation": stack}
     torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
     if stack:
