@@ -101,7 +101,8 @@ def test_small_batches_build_serial_code_whose_key_ignores_the_thread_count(monk
 
 def test_stack_buffers_are_kept_within_their_budget(tmp_path, monkeypatch):
     """``compile_package``: a small batch's intermediate buffers are arrays on the stack, counted from
-    the package's generated code; one that would declare more than STACK_MAX_BYTES is compiled
+    the package's generated code, also after a build with per-call buffers in the same process (Inductor
+    picks its CPU wrapper class at its first compilation); one that would declare more than STACK_MAX_BYTES is compiled
     again with per-call buffers; both give the same numbers. Above STACK_MAX_BATCH trials the
     buffers are allocated per call from the start, and so are they where the batch's expected bytes
     exceed the budget."""
@@ -115,7 +116,11 @@ def test_stack_buffers_are_kept_within_their_budget(tmp_path, monkeypatch):
     x = torch.randn(8, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     w = torch.ones(5, 5, dtype=torch.float64)
     exported = torch.export.export(Step(), (x, w), strict=False)
-    on_stack, on_heap = tmp_path / "stack.pt2", tmp_path / "heap.pt2"
+    large, on_stack, on_heap = tmp_path / "large.pt2", tmp_path / "stack.pt2", tmp_path / "heap.pt2"
+    # first a build with per-call buffers (as a process' first compilation can be: Inductor then picks
+    # its CPU wrapper for good), then one on the stack
+    aot.compile_package(exported, large, aot.STACK_MAX_BATCH + 1, 64)
+    assert aot.stack_bytes(large) == 0
     aot.compile_package(exported, on_stack, 8, 64)
     size = aot.stack_bytes(on_stack)
     assert size is not None and size >= 5 * 8, size  # at least the (5,) float64 sums
@@ -123,7 +128,7 @@ def test_stack_buffers_are_kept_within_their_budget(tmp_path, monkeypatch):
     aot.compile_package(exported, on_heap, 8, 64)
     assert aot.stack_bytes(on_heap) == 0
     expected = Step()(x, w)
-    for package in (on_stack, on_heap):
+    for package in (large, on_stack, on_heap):
         torch.testing.assert_close(torch._inductor.aoti_load_package(str(package))(x, w), expected,
                                    rtol=1e-12, atol=1e-12)
     n = aot.STACK_MAX_BATCH

@@ -34,6 +34,8 @@ apart after 100 steps of the paper sweep), as with the ``"step"`` and ``"scan"``
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import functools
 import hashlib
 import io
@@ -298,6 +300,33 @@ def stack_bytes(package: Path) -> int | None:
     return sum(int(n) * _CPP_SIZES.get(t, 8) for t, n in _STACK_BUFFER.findall(text))
 
 
+@contextlib.contextmanager
+def _array_ref_wrapper(wanted: bool):
+    """Inductor's CPU wrapper class that can put buffers on the stack, for the duration of a build.
+    Inductor registers its CPU code generators once per process, at its first compilation, and picks
+    that class only if ``allow_stack_allocation`` was set then: after any other compilation (a
+    ``"step"`` rollout, a build with per-call buffers) the option alone would do nothing."""
+    if not wanted:
+        yield
+        return
+    try:
+        from torch._inductor.codegen import common
+        from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
+
+        common.init_backend_registration()
+        registered = common.device_codegens["cpu"]
+        swapped = dataclasses.replace(registered, cpp_wrapper_codegen=CppWrapperCpuArrayRef)
+    except (ImportError, AttributeError, KeyError, TypeError) as exc:  # another torch: per-call buffers, counted
+        log.debug("torchelbow: Inductor's array-ref wrapper is not available (%s)", exc)
+        yield
+        return
+    common.device_codegens["cpu"] = swapped
+    try:
+        yield
+    finally:
+        common.device_codegens["cpu"] = registered
+
+
 def compile_package(exported, package: Path, batch: int, bytes_per_trial: int) -> None:
     """AOTInductor's package of ``exported`` (a ``batch``-trial step) at ``package``, with the options of
     :func:`_inductor_options` and its buffers on the stack where :func:`stack_first` says so; compiled
@@ -308,7 +337,8 @@ def compile_package(exported, package: Path, batch: int, bytes_per_trial: int) -
     on_cpu = all(x.device.type == "cpu" for x in [*args, *kwargs.values()] if isinstance(x, torch.Tensor))
     stack = on_cpu and stack_first(batch, bytes_per_trial)  # (stack buffers are a CPU build's)
     options = {**_inductor_options(batch), "aot_inductor.allow_stack_allocation": stack}
-    torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
+    with _array_ref_wrapper(stack):
+        torch._inductor.aoti_compile_and_package(exported, package_path=str(package), inductor_configs=options)
     if stack:
         size = stack_bytes(package)
         if size is None or size > STACK_MAX_BYTES:
