@@ -382,7 +382,7 @@ def plot_fig5(an: StretchAnalysis, path: Path, *, velocity_deg_s: float = 90.0,
     ax.set_xlabel("elbow angle θ [deg] (180 = extended)")
     ax.set_ylabel("reflex torque $T_s$ [N·m]")
     _title(ax, f"Fig. 5 — hybrid model at {velocity_deg_s:g} °/s vs patient data" + _profile_title(an),
-                 fontsize=10)
+           fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     return _save(fig, path, dpi), rows
@@ -532,8 +532,8 @@ def plot_fit(curves, fitted, initial, result, path: Path, dpi: int = DPI, profil
         ax.plot(a_init, t_init, ":", color=col, lw=1.2, label=f"initial {_vlabel(c.velocity_deg_s)}")
     params = ", ".join(f"{k} = {v:.3g}" for k, v in result.params.items())
     _title(ax, f"fit ({profile} profile): {params}\n"
-                 f"RMSE = {result.rmse_nm:.2f} N·m (initial {result.initial_rmse_nm:.2f} N·m)",
-                 fontsize=9)
+               f"RMSE = {result.rmse_nm:.2f} N·m (initial {result.initial_rmse_nm:.2f} N·m)",
+           fontsize=9)
     ax.set_xlabel("elbow angle [deg] (180 = extended)")
     ax.set_ylabel("reflex torque $T_s$ [N·m] (+ opposes extension)")
     ax.grid(alpha=0.3)
