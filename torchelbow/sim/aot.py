@@ -83,7 +83,8 @@ MIN_BATCH_PER_THREAD = 128
 #: (AOTInductor's ``allow_stack_allocation``) instead of tensors allocated at every call: at a fit's
 #: batch those allocations were most of a step (the benchmark's backward problem, batch 12, float64,
 #: 1100 steps, side by side: forward 52–56 → 30–32 ms, forward + backward through the build pair
-#: 201–223 → 119–121 ms); at the paper sweep's 144 trials they are not (0.95 s either way)
+#: 201–223 → 119–121 ms). (The paper sweep's build, batch 144, declares none: Inductor keeps a wrapper's
+#: buffers on the heap once it holds a fallback op such as ``searchsorted``; 0.95 s either way.)
 STACK_MAX_BATCH = 512
 #: the most stack a build's generated code may declare for those buffers (a thread's stack is
 #: commonly 8 MiB); one that declares more is compiled again with its buffers allocated per call
